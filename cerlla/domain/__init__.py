@@ -1,0 +1,1 @@
+"""Attributes, the 162 tasks and the Boolean expression grammar."""

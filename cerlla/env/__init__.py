@@ -1,0 +1,1 @@
+"""The Minigrid environment, its batched twin and their shared rendering."""

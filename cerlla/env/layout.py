@@ -1,0 +1,79 @@
+"""Episode layouts and the one sampler both environments draw them from.
+
+A layout is everything an episode starts from: its task, five objects on
+distinct free cells (the first from the task's goal set, four distractors
+uniform over the 18 objects), and the agent's cell and direction.  Positions
+are Minigrid ``(x, y)`` grid coordinates; the free cells of the 7x7 room are
+``1..5`` in each coordinate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cerlla.domain.attributes import NUM_OBJECTS
+
+GRID_SIZE = 7
+"""Cells per side, walls included."""
+NUM_FREE_CELLS = (GRID_SIZE - 2) ** 2
+NUM_PLACED_OBJECTS = 5
+"""One goal object and four distractors."""
+NUM_DISTRACTORS = NUM_PLACED_OBJECTS - 1
+MAX_STEPS = 100
+STEP_REWARD = -0.1
+"""r_0: the reward of every step."""
+GOAL_REWARD = 2.0
+"""r_tau: added when the picked object satisfies the task."""
+
+
+@dataclass
+class Layouts:
+    """A batch of ``B`` episode layouts.
+
+    Attributes:
+        task: ``(B,) int64``, index into the task list of the environment.
+        objects: ``(B, 5) int64``, object indices (see ``OBJECTS``); column 0 is the goal draw.
+        object_pos: ``(B, 5, 2) int64``, ``(x, y)`` of each object.
+        agent_pos: ``(B, 2) int64``, ``(x, y)`` of the agent.
+        agent_dir: ``(B,) int64``, Minigrid direction (0 right, 1 down, 2 left, 3 up).
+    """
+
+    task: np.ndarray
+    objects: np.ndarray
+    object_pos: np.ndarray
+    agent_pos: np.ndarray
+    agent_dir: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.task)
+
+    def __getitem__(self, index) -> "Layouts":
+        """The sub-batch at ``index`` (an int keeps a batch of one)."""
+        index = np.atleast_1d(np.arange(len(self))[index])
+        return Layouts(self.task[index], self.objects[index], self.object_pos[index],
+                       self.agent_pos[index], self.agent_dir[index])
+
+
+def sample_layouts(rng: np.random.Generator, task: np.ndarray, goal_table: np.ndarray) -> Layouts:
+    """Draw one layout per entry of ``task``.
+
+    Args:
+        rng: the random source (an environment's ``np_random``).
+        task: ``(B,) int``, the task of each layout.
+        goal_table: ``(T, 18) bool``, the goal set of each task; every row non-empty.
+    """
+    task = np.asarray(task, dtype=np.int64)
+    n = len(task)
+    goals = goal_table[task].astype(np.float64)
+    cumulative = np.cumsum(goals / goals.sum(axis=1, keepdims=True), axis=1)
+    goal = (rng.random((n, 1)) > cumulative).sum(axis=1).clip(max=NUM_OBJECTS - 1)
+    distractors = rng.integers(0, NUM_OBJECTS, size=(n, NUM_DISTRACTORS))
+    cells = rng.random((n, NUM_FREE_CELLS)).argsort(axis=1)[:, : NUM_PLACED_OBJECTS + 1]
+    xy = np.stack([cells % (GRID_SIZE - 2) + 1, cells // (GRID_SIZE - 2) + 1], axis=-1)
+    return Layouts(task=task,
+                   objects=np.concatenate([goal[:, None], distractors], axis=1),
+                   object_pos=xy[:, :NUM_PLACED_OBJECTS],
+                   agent_pos=xy[:, NUM_PLACED_OBJECTS],
+                   agent_dir=rng.integers(0, 4, size=n))

@@ -1,0 +1,179 @@
+"""The batched twin of :class:`~cerlla.env.pickup.PickUpObjectEnv`: ``B`` rooms stepped as arrays.
+
+Same dynamics, layouts, rewards and pixels as the Minigrid environment (tested
+frame by frame), at array speed.  Grids are ``(B, 7, 7)`` cell codes indexed
+``[b, y, x]``; each step re-renders only the two cells that can change (the
+agent's cell and the one in front of it).
+
+Autoreset is Gymnasium's ``SAME_STEP`` mode: when an episode ends, the
+observation returned is the first of the next episode and the last one is in
+``info["final_obs"]`` (rows where ``info["_final_obs"]`` is true).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from cerlla.domain.attributes import TYPES
+from cerlla.domain.tasks import TASKS, Task
+from cerlla.env.layout import (GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts,
+                               sample_layouts)
+from cerlla.env.pickup import PickUpObjectEnv, goal_table
+from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE, TILE_SIZE, WALL, render_codes, tile_table
+
+DIR_TO_VEC = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.int64)
+"""``(4, 2)``: the ``(dx, dy)`` of each Minigrid direction."""
+LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE, DONE = range(7)
+_BOX_CODES = np.array([OBJECT_CODE + i for i in range(18) if i % len(TYPES) == TYPES.index("box")])
+
+
+class PickUpVectorEnv(VectorEnv):
+    """``num_envs`` PickUpObject rooms as one ``gymnasium.vector.VectorEnv``.
+
+    Observations are ``{"image": (B, 56, 56, 3) uint8, "direction": (B,) int64,
+    "mission": tuple of B str}``.  ``info`` always holds, for every env:
+    ``"task"`` ``(B,)`` the task index (of the episode that was stepped),
+    ``"picked"`` ``(B,)`` the picked object index or -1, ``"success"`` ``(B,)`` bool.
+
+    Reset options: ``{"task": (B,) int}`` pins each env slot to a task index
+    (autoresets keep it); ``{"layouts": Layouts}`` starts every slot from an exact
+    layout (a batch of ``B``).  Without either, every episode draws its task
+    uniformly from ``tasks``.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"]}
+
+    def __init__(self, num_envs: int, tasks: Sequence[Task] = TASKS, max_steps: int = MAX_STEPS,
+                 render_mode: str | None = None):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        self.num_envs = num_envs
+        self.tasks = tuple(tasks)
+        self.max_steps = max_steps
+        self.render_mode = render_mode
+        self.goal_table = goal_table(self.tasks)
+        self.instructions = np.array([t.instruction for t in self.tasks], dtype=object)
+        reference = PickUpObjectEnv(tasks=self.tasks, max_steps=max_steps)
+        self.single_observation_space = reference.observation_space
+        self.single_action_space = reference.action_space
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._tiles = tile_table(TILE_SIZE)
+        b = num_envs
+        self.grid = np.full((b, GRID_SIZE, GRID_SIZE), EMPTY, dtype=np.int64)
+        self.agent_pos = np.zeros((b, 2), dtype=np.int64)
+        self.agent_dir = np.zeros(b, dtype=np.int64)
+        self.task = np.zeros(b, dtype=np.int64)
+        self.step_count = np.zeros(b, dtype=np.int64)
+        self.pinned_task: np.ndarray | None = None
+        self.layouts = Layouts(task=self.task, objects=np.zeros((b, 5), dtype=np.int64),
+                               object_pos=np.zeros((b, 5, 2), dtype=np.int64),
+                               agent_pos=np.zeros((b, 2), dtype=np.int64),
+                               agent_dir=np.zeros(b, dtype=np.int64))
+        """The layout each env slot's current episode started from."""
+        self.image = np.zeros((b, GRID_SIZE * TILE_SIZE, GRID_SIZE * TILE_SIZE, 3), dtype=np.uint8)
+        self._arange = np.arange(b)
+
+    # ------------------------------------------------------------ episodes
+
+    def _draw_tasks(self, envs: np.ndarray) -> np.ndarray:
+        if self.pinned_task is not None:
+            return self.pinned_task[envs]
+        return self.np_random.integers(len(self.tasks), size=len(envs))
+
+    def _start(self, envs: np.ndarray, layouts: Layouts) -> None:
+        """Start episodes in env slots ``envs`` from ``layouts`` and draw them."""
+        n = len(envs)
+        grid = np.full((n, GRID_SIZE, GRID_SIZE), EMPTY, dtype=np.int64)
+        grid[:, [0, -1], :] = WALL
+        grid[:, :, [0, -1]] = WALL
+        rows = np.repeat(np.arange(n), layouts.objects.shape[1])
+        pos = layouts.object_pos.reshape(-1, 2)
+        # Later objects overwrite earlier ones, as Minigrid's put_obj does (cells are distinct anyway).
+        grid[rows, pos[:, 1], pos[:, 0]] = OBJECT_CODE + layouts.objects.reshape(-1)
+        self.grid[envs] = grid
+        for name in ("objects", "object_pos", "agent_pos", "agent_dir"):
+            getattr(self.layouts, name)[envs] = getattr(layouts, name)
+        self.agent_pos[envs] = layouts.agent_pos
+        self.agent_dir[envs] = layouts.agent_dir
+        self.task[envs] = layouts.task
+        self.step_count[envs] = 0
+        codes = grid.copy()
+        codes[np.arange(n), layouts.agent_pos[:, 1], layouts.agent_pos[:, 0]] = AGENT_CODE + layouts.agent_dir
+        self.image[envs] = render_codes(codes, TILE_SIZE)
+
+    def _observe(self) -> dict[str, Any]:
+        return {"image": self.image.copy(), "direction": self.agent_dir.copy(),
+                "mission": tuple(self.instructions[self.task])}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "task" in options:
+            pinned = np.asarray(options["task"], dtype=np.int64).reshape(self.num_envs)
+            if pinned.min() < 0 or pinned.max() >= len(self.tasks):
+                raise ValueError(f"task indices must lie in [0, {len(self.tasks)})")
+            self.pinned_task = pinned
+        layouts = options.get("layouts")
+        if layouts is None:
+            layouts = sample_layouts(self.np_random, self._draw_tasks(self._arange), self.goal_table)
+        elif len(layouts) != self.num_envs:
+            raise ValueError(f"got {len(layouts)} layouts for {self.num_envs} envs")
+        self._start(self._arange, layouts)
+        return self._observe(), {"task": self.task.copy()}
+
+    # ------------------------------------------------------------ dynamics
+
+    def _redraw(self, envs: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+        """Re-render cell ``(x, y)`` of each env in ``envs``."""
+        codes = self.grid[envs, y, x]
+        here = (self.agent_pos[envs, 0] == x) & (self.agent_pos[envs, 1] == y)
+        codes = np.where(here, AGENT_CODE + self.agent_dir[envs], codes)
+        tiles = self._tiles[codes]  # (n, t, t, 3)
+        t = TILE_SIZE
+        view = self.image.reshape(self.num_envs, GRID_SIZE, t, GRID_SIZE, t, 3)
+        view[envs, y, :, x, :, :] = tiles
+
+    def step(self, actions):
+        actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+        if actions.min() < 0 or actions.max() > DONE:
+            raise ValueError(f"actions must lie in [0, {DONE}], got {actions.min()}..{actions.max()}")
+        envs = self._arange
+        old = self.agent_pos.copy()
+        front = old + DIR_TO_VEC[self.agent_dir]
+        ahead = self.grid[envs, front[:, 1], front[:, 0]]
+
+        self.agent_dir = np.where(actions == LEFT, (self.agent_dir - 1) % 4, self.agent_dir)
+        self.agent_dir = np.where(actions == RIGHT, (self.agent_dir + 1) % 4, self.agent_dir)
+        moves = (actions == FORWARD) & (ahead == EMPTY)
+        self.agent_pos[moves] = front[moves]
+        picks = (actions == PICKUP) & (ahead >= OBJECT_CODE) & (ahead < AGENT_CODE)
+        empties_box = (actions == TOGGLE) & np.isin(ahead, _BOX_CODES)  # Minigrid's Box.toggle
+        cleared = picks | empties_box
+        self.grid[envs[cleared], front[cleared, 1], front[cleared, 0]] = EMPTY
+        self._redraw(envs, old[:, 0], old[:, 1])
+        self._redraw(envs, front[:, 0], front[:, 1])
+
+        picked = np.where(picks, ahead - OBJECT_CODE, -1)
+        success = picks & self.goal_table[self.task, picked.clip(min=0)]
+        self.step_count += 1
+        terminated = picks
+        truncated = self.step_count >= self.max_steps
+        rewards = STEP_REWARD + GOAL_REWARD * success
+        info: dict[str, Any] = {"task": self.task.copy(), "picked": picked, "success": success}
+
+        done = np.flatnonzero(terminated | truncated)
+        if len(done):
+            final = self._observe()
+            info["final_obs"], info["_final_obs"] = final, terminated | truncated
+            layouts = sample_layouts(self.np_random, self._draw_tasks(done), self.goal_table)
+            self._start(done, layouts)
+        return self._observe(), rewards, terminated, truncated, info
+
+    def render(self):
+        return self.image.copy()

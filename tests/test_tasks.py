@@ -1,0 +1,43 @@
+"""The 162 tasks: templates, ground truth and goal sets."""
+
+from cerlla.domain.attributes import COLOURS, OBJECTS, TYPES
+from cerlla.domain.tasks import TASKS, task_by_instruction
+
+
+def test_there_are_162_distinct_tasks():
+    assert len(TASKS) == 162
+    assert len({t.instruction for t in TASKS}) == 162
+
+
+def test_table_2_rows_for_yellow_box():
+    expected = {
+        "pick up a yellow box": "yellow & box",
+        "pick up a box that is not yellow": "~yellow & box",
+        "pick up a yellow object that is not a box": "yellow & ~box",
+        "pick up an object that is not yellow and not a box": "~yellow & ~box",
+        "pick up a box or a yellow object": "yellow | box",
+        "pick up a box or an object that is not yellow": "~yellow | box",
+        "pick up a yellow object or not a box": "yellow | ~box",
+        "pick up an object that is not yellow or not a box": "~yellow | ~box",
+        "pick up a box": "box",
+        "pick up an object that is not a box": "~box",
+        "pick up a yellow object": "yellow",
+        "pick up an object that is not yellow": "~yellow",
+    }
+    for instruction, expression in expected.items():
+        assert task_by_instruction(instruction).expression == expression
+
+
+def test_goal_sets_follow_the_instruction_semantics():
+    for t in TASKS:
+        words = t.instruction.split()
+        colour = next(c for c in COLOURS if c in words) if any(c in words for c in COLOURS) else None
+        kind = next(k for k in TYPES if k in words) if any(k in words for k in TYPES) else None
+        goals = set(map(tuple, t.goals))
+        assert goals, t.instruction
+        assert goals <= set(OBJECTS)
+        assert all(len(g) == 2 for g in goals)
+        if colour and kind and t.expression == f"{colour} & {kind}":
+            assert goals == {(colour, kind)}
+    assert len(task_by_instruction("pick up an object that is not red or not a key").goals) == 17
+    assert len(task_by_instruction("pick up a key or a red object").goals) == 8
