@@ -1,43 +1,14 @@
-"""The ``cerlla`` command: one sub-command per job, one config dataclass each.
-
-Every config field's ``help`` metadata is its ``--help`` text; the fields are
-turned into flags by :func:`add_config`.
-"""
+"""The ``cerlla`` command: one sub-command per job, one config dataclass each."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-import typing
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass
 from typing import Callable, Optional
 
-
-def arg(default, help: str, positional: bool = False, choices=None):
-    """A config field with its ``--help`` text."""
-    return field(default=default, metadata={"help": help, "positional": positional, "choices": choices})
-
-
-def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
-    """Add one flag per field of ``config_cls`` (a dataclass) to ``parser``."""
-    hints = typing.get_type_hints(config_cls)
-    for f in fields(config_cls):
-        kind = hints[f.name]
-        if typing.get_origin(kind) is typing.Union:  # Optional[X]
-            kind = next(a for a in typing.get_args(kind) if a is not type(None))
-        meta = dict(f.metadata)
-        help_text = meta.get("help", "")
-        if f.default is not MISSING and f.default is not None and kind is not bool:
-            help_text += f" (default: {f.default})"
-        if meta.get("positional"):
-            nargs = "*" if typing.get_origin(kind) is list else None
-            parser.add_argument(f.name, help=help_text, nargs=nargs)
-        elif kind is bool:
-            parser.add_argument("--" + f.name.replace("_", "-"), action="store_true", help=help_text)
-        else:
-            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=f.default,
-                                choices=meta.get("choices"), help=help_text)
+from cerlla.config import add_config, arg, config_from_args
 
 
 # ---------------------------------------------------------------- tasks
@@ -99,6 +70,121 @@ def run_episode(cfg: EpisodeConfig) -> None:
     print(f"wrote {cfg.out}")
 
 
+# ---------------------------------------------------------------- world value functions
+
+def run_pretrain(cfg) -> None:
+    import torch
+
+    from cerlla.wvf.pretrain import Pretrainer
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    result = Pretrainer(cfg).run(progress=lambda line: print(line, flush=True))
+    print(json.dumps(result))
+
+
+@dataclass
+class EvaluateConfig:
+    """Success of the basis WVFs (and, with --oracle, of the oracle on every task), batched."""
+
+    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    oracle: bool = arg(False, "also run the oracle agent (ground-truth expressions) on all 162 tasks")
+    episodes: int = arg(100, "episodes per task")
+    seed: int = arg(0, "random seed of the layouts")
+    json: bool = arg(False, "print the result as JSON")
+
+
+def run_evaluate(cfg: EvaluateConfig) -> None:
+    import time
+
+    import numpy as np
+
+    from cerlla.steps import StepCounter
+    from cerlla.wvf.checkpoint import load_wvf
+    from cerlla.wvf.evaluate import basis_success, oracle_success
+
+    wvf = load_wvf(cfg.wvf)
+    counter, start = StepCounter(), time.perf_counter()
+    basis = basis_success(wvf.q_values, cfg.episodes, cfg.seed, counter)
+    tasks = oracle_success(wvf.q_values, cfg.episodes, cfg.seed + 1, counter) if cfg.oracle else {}
+    scores = list((tasks or basis).values())
+    result = {"basis": basis, "tasks": tasks, "mean": float(np.mean(scores)),
+              "pretrain_steps": wvf.pretrain_steps, "eval_steps": counter["eval"],
+              "wall_s": round(time.perf_counter() - start, 1)}
+    if cfg.json:
+        print(json.dumps(result))
+        return
+    for attribute, rate in basis.items():
+        print(f"basis {attribute:<7} {rate:6.1%}")
+    if tasks:
+        worst = sorted(tasks.items(), key=lambda kv: kv[1])[:5]
+        print(f"oracle mean over {len(tasks)} tasks: {result['mean']:.1%}; worst: "
+              + ", ".join(f"{t!r} {r:.0%}" for t, r in worst))
+    print(f"pretrain steps {wvf.pretrain_steps:,}; {counter['eval']:,} evaluation steps in {result['wall_s']} s")
+
+
+@dataclass
+class RenderConfig:
+    """Save one episode of a composed WVF policy as a GIF."""
+
+    expression: str = arg("", "the Boolean expression over Symbol_0..Symbol_8 (or attribute names)")
+    task: Optional[str] = arg(None, "the instruction (default: a random task)")
+    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    seed: int = arg(0, "random seed of the layout")
+    out: str = arg("episode.gif", "where to write the GIF")
+
+
+def run_render(cfg: RenderConfig) -> None:
+    from cerlla.domain.attributes import OBJECTS
+    from cerlla.domain.expression import parse
+    from cerlla.env.pickup import PickUpObjectEnv
+    from cerlla.env.render import caption_frame, save_gif
+    from cerlla.wvf.checkpoint import load_wvf
+    from cerlla.wvf.compose import compose, greedy_actions
+
+    wvf = load_wvf(cfg.wvf)
+    tree = parse(cfg.expression)
+    env = PickUpObjectEnv(task=cfg.task)
+    obs, _ = env.reset(seed=cfg.seed)
+    caption = f"{obs['mission']}\n{cfg.expression}"
+    frames, outcome = [caption_frame(obs["image"], caption)], "truncated"
+    while True:
+        q_min, q_max = wvf.q_values(obs["image"][None])
+        action = int(greedy_actions(compose(tree, q_min, q_max, wvf.symbol_map))[0])
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated:
+            outcome = f"picked the {' '.join(OBJECTS[info['picked']])}: {'success' if info['success'] else 'failure'}"
+        frames.append(caption_frame(obs["image"], f"{caption}\nstep {env.step_count}: {outcome if terminated else ''}"))
+        if terminated or truncated:
+            break
+    save_gif(frames, cfg.out)
+    print(f"{obs['mission']!r} with {cfg.expression!r}: {outcome} after {env.step_count} steps; wrote {cfg.out}")
+
+
+@dataclass
+class ExplainConfig:
+    """Print the goal set an expression selects under the checkpoint's hidden symbol map."""
+
+    expression: str = arg("", "the Boolean expression", positional=True)
+    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    json: bool = arg(False, "print the result as JSON")
+
+
+def run_explain(cfg: ExplainConfig) -> None:
+    from cerlla.domain.attributes import goals_of_mask
+    from cerlla.domain.expression import evaluate, parse, to_string
+    from cerlla.wvf.checkpoint import load_wvf
+
+    wvf = load_wvf(cfg.wvf)
+    tree = parse(cfg.expression)
+    goals = goals_of_mask(evaluate(tree, wvf.symbol_map))
+    if cfg.json:
+        print(json.dumps({"expression": to_string(tree), "goals": [list(g) for g in goals]}))
+        return
+    meaning = {s: a for s, a in wvf.symbol_map.items() if s in cfg.expression}
+    print(f"{to_string(tree)}\n  symbols: " + ", ".join(f"{s} = {a}" for s, a in sorted(meaning.items())))
+    print(f"  goals ({len(goals)}): " + ", ".join(" ".join(g) for g in goals))
+
+
 # ---------------------------------------------------------------- bench
 
 @dataclass
@@ -128,10 +214,19 @@ def run_bench_env(cfg: BenchEnvConfig) -> None:
 COMMANDS: dict[str, tuple[type, Callable]] = {
     "tasks": (TasksConfig, run_tasks),
     "episode": (EpisodeConfig, run_episode),
+    "evaluate": (EvaluateConfig, run_evaluate),
+    "render": (RenderConfig, run_render),
+    "explain": (ExplainConfig, run_explain),
 }
 GROUPS: dict[str, tuple[str, dict[str, tuple[type, Callable]]]] = {
     "bench": ("benchmarks of speed and sample efficiency", {"env": (BenchEnvConfig, run_bench_env)}),
 }
+
+
+def _commands() -> dict[str, tuple[type, Callable]]:
+    from cerlla.wvf.pretrain import PretrainConfig
+
+    return {**COMMANDS, "pretrain": (PretrainConfig, run_pretrain)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -143,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_config(p, config_cls)
         p.set_defaults(config_cls=config_cls, run=run)
 
-    for name, (config_cls, run) in COMMANDS.items():
+    for name, (config_cls, run) in _commands().items():
         add(sub, name, config_cls, run)
     for group, (help_text, commands) in GROUPS.items():
         gsub = sub.add_parser(group, help=help_text).add_subparsers(dest="subcommand", required=True)
@@ -154,12 +249,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = args.config_cls(**{f.name: getattr(args, f.name) for f in fields(args.config_cls)})
+    cfg = config_from_args(args.config_cls, args)
     try:
         args.run(cfg)
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
-    except (KeyError, ValueError) as err:
+    except (KeyError, ValueError, RuntimeError) as err:
         print(f"cerlla {args.command}: error: {err.args[0] if err.args else err}", file=sys.stderr)
         return 2
     return 0

@@ -41,7 +41,9 @@ def tile_table(tile_size: int = TILE_SIZE) -> np.ndarray:
 
     tiles = [tile(), tile(Wall())] + [tile(make_object(i)) for i in range(NUM_OBJECTS)]
     tiles += [tile(agent_dir=d) for d in range(4)]
-    table = np.stack(tiles)
+    # Minigrid's tiles are float after anti-aliasing; writing them into its uint8
+    # frame truncates, and so does this cast.
+    table = np.stack(tiles).astype(np.uint8)
     table.setflags(write=False)
     return table
 
@@ -91,3 +93,44 @@ def _wrap(text: str, width: int) -> list[str]:
 def save_gif(frames: list, path: str, ms_per_frame: int = 300) -> None:
     """Write PIL frames as a looping GIF."""
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=ms_per_frame, loop=0)
+
+
+class FrameCodec:
+    """Lossless compression of frames to cell codes and back.
+
+    Every 8x8 tile of a frame is one of the :data:`NUM_CODES` tiles, so a
+    ``(B, 56, 56, 3)`` frame is exactly a ``(B, 7, 7)`` grid of codes (49 bytes
+    instead of 9,408): replay buffers store codes and hand the learner frames.
+    Tiles are told apart by a fixed random projection, checked at build time to
+    separate every tile of the table.
+    """
+
+    def __init__(self, tile_size: int = TILE_SIZE):
+        self.tile_size = tile_size
+        self.table = tile_table(tile_size)
+        weights = np.random.default_rng(12345).random(tile_size * tile_size * 3)
+        self._weights = weights
+        keys = self.table.reshape(NUM_CODES, -1) @ weights
+        self._order = np.argsort(keys)
+        self._keys = keys[self._order]
+        if np.min(np.diff(self._keys)) < 1.0:
+            raise RuntimeError("tile projection does not separate the tiles")
+        self._boundaries = (self._keys[1:] + self._keys[:-1]) / 2
+
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        """``(B, H*t, W*t, 3) uint8`` -> ``(B, H, W) uint8`` cell codes.
+
+        Raises ValueError on a tile that is not in the table.
+        """
+        b, hp, wp, _ = frames.shape
+        t = self.tile_size
+        tiles = frames.reshape(b, hp // t, t, wp // t, t, 3).transpose(0, 1, 3, 2, 4, 5)
+        keys = tiles.reshape(b, hp // t, wp // t, -1) @ self._weights
+        pos = np.searchsorted(self._boundaries, keys)
+        if not np.allclose(self._keys[pos], keys, rtol=0, atol=1e-3):
+            raise ValueError("frame holds a tile that no cell code renders")
+        return self._order[pos].astype(np.uint8)
+
+    def decode(self, codes: np.ndarray) -> np.ndarray:
+        """``(B, H, W)`` cell codes -> ``(B, H*t, W*t, 3) uint8`` frames."""
+        return render_codes(codes.astype(np.int64), self.tile_size)

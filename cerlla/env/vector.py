@@ -177,3 +177,24 @@ class PickUpVectorEnv(VectorEnv):
 
     def render(self):
         return self.image.copy()
+
+    # ------------------------------------------------------------ checkpointing
+
+    _STATE = ("grid", "agent_pos", "agent_dir", "task", "step_count", "image")
+    _LAYOUT = ("objects", "object_pos", "agent_pos", "agent_dir")
+
+    def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
+        """Everything needed to continue exactly: ``(arrays, json-able)``."""
+        arrays = {name: getattr(self, name).copy() for name in self._STATE}
+        arrays.update({f"layout_{name}": getattr(self.layouts, name).copy() for name in self._LAYOUT})
+        if self.pinned_task is not None:
+            arrays["pinned_task"] = self.pinned_task.copy()
+        return arrays, {"np_random": self.np_random.bit_generator.state}
+
+    def load_state_dict(self, arrays: dict[str, np.ndarray], extra: dict) -> None:
+        for name in self._STATE:
+            getattr(self, name)[...] = arrays[name]
+        for name in self._LAYOUT:
+            getattr(self.layouts, name)[...] = arrays[f"layout_{name}"]
+        self.pinned_task = arrays["pinned_task"].copy() if "pinned_task" in arrays else None
+        self.np_random.bit_generator.state = extra["np_random"]

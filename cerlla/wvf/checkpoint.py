@@ -1,0 +1,123 @@
+"""WVF checkpoints: safetensors files written atomically, with their provenance.
+
+``wvf.safetensors`` holds the network weights; its metadata holds the format
+tag, the network config, the hidden symbol-to-attribute map, the pretraining
+step count, seed and cerlla version.  :func:`load_wvf` checks all of it and
+names what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from cerlla.domain.attributes import ATTRIBUTES
+from cerlla.domain.expression import SYMBOLS
+from cerlla.wvf.network import WVFNetwork
+
+FORMAT = "cerlla-wvf-1"
+WVF_FILE = "wvf.safetensors"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, corrupted or does not match this code."""
+
+
+def default_wvf_dir() -> Path:
+    """The checkpoint shipped inside the package (``cerlla/data/wvf``)."""
+    return Path(str(resources.files("cerlla") / "data" / "wvf"))
+
+
+def random_symbol_map(seed: int) -> dict[str, str]:
+    """``{"Symbol_k": attribute}``: a seeded random permutation of the nine attributes."""
+    order = np.random.default_rng(seed).permutation(len(ATTRIBUTES))
+    return {SYMBOLS[k]: ATTRIBUTES[i] for k, i in enumerate(order)}
+
+
+def atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
+    """Write a safetensors file so that a crash leaves the old file or the new, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Tensors and metadata of a safetensors file, or a :class:`CheckpointError` saying why not."""
+    from safetensors import safe_open
+
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        return load_file(str(path)), metadata
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(f"{path} is corrupted or not a safetensors file: {err}") from err
+
+
+@dataclass
+class WVF:
+    """A loaded world value function: the network and what the checkpoint says of it."""
+
+    network: WVFNetwork
+    symbol_map: dict[str, str]
+    pretrain_steps: int
+    seed: int
+    meta: dict
+
+    @torch.no_grad()
+    def q_values(self, frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, 56, 56, 3) uint8`` -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
+        q = self.network(torch.from_numpy(np.ascontiguousarray(frames)))
+        return q[:, 0], q[:, 1]
+
+
+def save_wvf(directory: str | Path, network: WVFNetwork, symbol_map: dict[str, str],
+             pretrain_steps: int, seed: int, extra: dict | None = None) -> Path:
+    from cerlla import __version__
+
+    path = Path(directory) / WVF_FILE
+    meta = {"format": FORMAT, "network": json.dumps(network.config), "symbol_map": json.dumps(symbol_map),
+            "pretrain_steps": str(pretrain_steps), "seed": str(seed), "cerlla_version": __version__,
+            "extra": json.dumps(extra or {})}
+    atomic_save(dict(network.state_dict()), path, meta)
+    return path
+
+
+def load_wvf(directory: str | Path | None = None) -> WVF:
+    """Load ``wvf.safetensors`` from ``directory`` (default: the shipped checkpoint)."""
+    directory = Path(directory) if directory is not None else default_wvf_dir()
+    path = directory / WVF_FILE if directory.is_dir() or not directory.suffix else directory
+    tensors, meta = read_safetensors(path)
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a cerlla WVF checkpoint (format {meta.get('format')!r}, "
+                              f"expected {FORMAT!r})")
+    try:
+        network = WVFNetwork(**json.loads(meta["network"]))
+        symbol_map = json.loads(meta["symbol_map"])
+        steps, seed = int(meta["pretrain_steps"]), int(meta["seed"])
+    except (KeyError, ValueError, TypeError) as err:
+        raise CheckpointError(f"{path} has incomplete metadata: {err}") from err
+    if sorted(symbol_map) != sorted(SYMBOLS) or sorted(symbol_map.values()) != sorted(ATTRIBUTES):
+        raise CheckpointError(f"{path}: the symbol map is not a permutation of the nine attributes")
+    try:
+        network.load_state_dict(tensors)
+    except RuntimeError as err:
+        raise CheckpointError(f"{path} does not match the network it declares: {err}") from err
+    network.eval()
+    return WVF(network, symbol_map, steps, seed, meta)

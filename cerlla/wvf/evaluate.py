@@ -1,0 +1,87 @@
+"""Batched rollouts of composed WVF policies in the fast environment."""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from cerlla.domain.expression import Expr
+from cerlla.domain.tasks import TASKS, Task
+from cerlla.env.vector import PickUpVectorEnv
+from cerlla.steps import StepCounter
+from cerlla.wvf.compose import compose, greedy_actions
+
+QFunction = Callable[[np.ndarray], tuple[torch.Tensor, torch.Tensor]]
+"""``(B, 56, 56, 3) uint8`` frames -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
+
+
+def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[Expr | None],
+                    episodes: int, seed: int, counter: StepCounter, purpose: str = "eval",
+                    symbol_map: dict[str, str] | None = None) -> np.ndarray:
+    """Success rate of each (task, expression) pair, all episodes at once.
+
+    Pair ``i`` runs ``episodes`` episodes of ``tasks[i]`` acting greedily on the
+    composed WVF of ``trees[i]``; ``None`` (an expression that did not parse)
+    fails every episode without a step.  Each env slot plays exactly one
+    episode; every step taken is added to ``counter`` under ``purpose``.
+
+    Returns ``(len(tasks),) float``: success rates in [0, 1].
+    """
+    live = [i for i, tree in enumerate(trees) if tree is not None]
+    success = np.zeros(len(tasks))
+    if not live:
+        return success
+    env_tasks = list(dict.fromkeys(tasks[i] for i in live))
+    vec = PickUpVectorEnv(len(live) * episodes, tasks=env_tasks)
+    pair = np.repeat(np.arange(len(live)), episodes)
+    task_ids = np.array([env_tasks.index(tasks[i]) for i in live])[pair]
+    obs, _ = vec.reset(seed=seed, options={"task": task_ids})
+    groups = {}
+    for k, i in enumerate(live):
+        groups.setdefault(trees[i], []).append(k)
+    group_of_pair = np.zeros(len(live), dtype=np.int64)
+    group_trees = list(groups)
+    for g, tree in enumerate(group_trees):
+        group_of_pair[groups[tree]] = g
+    group_of_env = group_of_pair[pair]
+
+    running = np.ones(vec.num_envs, dtype=bool)
+    won = np.zeros(vec.num_envs, dtype=bool)
+    actions = np.zeros(vec.num_envs, dtype=np.int64)
+    while running.any():
+        active = np.flatnonzero(running)
+        q_min, q_max = q_values(obs["image"][active])
+        for g in np.unique(group_of_env[active]):
+            rows = np.flatnonzero(group_of_env[active] == g)
+            q = compose(group_trees[g], q_min[rows], q_max[rows], symbol_map)
+            actions[active[rows]] = greedy_actions(q).numpy()
+        obs, _, terminated, truncated, info = vec.step(actions)
+        counter.add(purpose, len(active))
+        ended = running & (terminated | truncated)
+        won[ended] = info["success"][ended]
+        running &= ~ended
+    per_pair = won.reshape(len(live), episodes).mean(axis=1)
+    success[live] = per_pair
+    return success
+
+
+def basis_success(q_values: QFunction, episodes: int, seed: int, counter: StepCounter,
+                  purpose: str = "eval") -> dict[str, float]:
+    """Success of each basis WVF alone on its own task ("pick up a red object", ...)."""
+    from cerlla.domain.attributes import ATTRIBUTES, TYPES
+    from cerlla.domain.expression import Var
+    from cerlla.domain.tasks import task_by_instruction
+
+    tasks = [task_by_instruction(f"pick up a {a}" if a in TYPES else f"pick up a {a} object")
+             for a in ATTRIBUTES]
+    rates = rollout_success(q_values, tasks, [Var(a) for a in ATTRIBUTES], episodes, seed, counter, purpose)
+    return dict(zip(ATTRIBUTES, rates.tolist()))
+
+
+def oracle_success(q_values: QFunction, episodes: int, seed: int, counter: StepCounter,
+                   tasks: Sequence[Task] = TASKS, purpose: str = "eval") -> dict[str, float]:
+    """The oracle agent: each task's ground-truth expression, composed."""
+    rates = rollout_success(q_values, tasks, [t.tree for t in tasks], episodes, seed, counter, purpose)
+    return {t.instruction: r for t, r in zip(tasks, rates.tolist())}

@@ -1,0 +1,422 @@
+"""DQN pretraining of the min and max task WVFs with all-goal targets.
+
+One transition ``(s, a, s')`` gives exact targets for all 18 goals of both
+tasks (the extended reward of the paper's equation 1):
+
+- ``s'`` is not terminal: ``r = -0.1`` for every goal, bootstrapped (double DQN);
+- the agent picked up object ``x``: for goal ``x`` the max task gets
+  ``-0.1 + 2 = 1.9`` and the min task ``-0.1``; every other goal gets the
+  penalty ``r̄_MIN``; no bootstrap.
+
+Episodes that end in a pickup also give, for the picked goal, the return the
+agent actually got from each of their steps: in a deterministic room that
+return is achievable, so it is a lower bound on Q* ("optimality tightening",
+He et al. 2017) and the target is the larger of it and the one-step target.
+It carries the sparse hit signal back along the whole path at once.
+
+Targets are clipped to the range every true value lies in,
+``[min(r̄_MIN, -0.1 / (1 - gamma)), 1.9]``: bootstrapping through a max
+otherwise lets values drift far above anything reachable (seen here: Q near +9
+after 300k steps).  Outputs start at the value of never finishing,
+``-0.1 / (1 - gamma)``, so an unlearned goal never outbids a learned one in
+``max_g``.  Time-limit truncation is not terminal (time is not in the state).
+
+Experience comes from the batched twin; each env slot acts epsilon-greedily
+on the composed basis WVF of an attribute drawn per episode.  The replay stores frames losslessly as
+cell codes (:class:`~cerlla.env.render.FrameCodec`) and oversamples pickups,
+whose hit targets are the sparse signal.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from cerlla.config import arg
+from cerlla.domain.attributes import ATTRIBUTES, NUM_OBJECTS, attribute_mask
+from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
+from cerlla.env.render import FrameCodec
+from cerlla.env.vector import PickUpVectorEnv
+from cerlla.steps import StepCounter
+from cerlla.wvf.checkpoint import CheckpointError, atomic_save, random_symbol_map, read_safetensors, save_wvf
+from cerlla.wvf.compose import goal_vector, greedy_actions
+from cerlla.wvf.evaluate import basis_success
+from cerlla.wvf.network import MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
+
+BASIS_GOALS = torch.stack([goal_vector(attribute_mask(a)) for a in ATTRIBUTES])
+"""``(9, 18) bool``: the goals of each basis task."""
+STATE_FILE = "train_state.safetensors"
+LOG_FILE = "log.csv"
+LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "basis_mean", "basis_min")
+
+
+@dataclass
+class PretrainConfig:
+    """Pretrain the min and max task world value functions (DQN, all-goal targets)."""
+
+    steps: int = arg(1_000_000, "environment steps of experience")
+    seed: int = arg(0, "random seed (also draws the hidden symbol-to-attribute map)")
+    out: str = arg("runs/wvf", "run directory: checkpoints, log.csv, curve.png")
+    num_envs: int = arg(64, "rooms stepped together")
+    steps_per_update: int = arg(32, "environment steps per gradient update")
+    batch_size: int = arg(256, "transitions per gradient update")
+    lr: float = arg(5e-4, "Adam learning rate")
+    gamma: float = arg(0.95, "discount")
+    penalty: float = arg(-10.0, "r-bar_MIN: reward for ending at a goal other than the intended one")
+    buffer_size: int = arg(200_000, "replay capacity, transitions")
+    pickup_fraction: float = arg(0.25, "share of each batch drawn from pickup transitions")
+    hit_weight: float = arg(8.0, "loss weight of the picked goal's entries, against the 17 penalty entries beside them")
+    epsilon_start: float = arg(1.0, "initial exploration rate")
+    epsilon_end: float = arg(0.05, "final exploration rate")
+    epsilon_decay_steps: int = arg(300_000, "environment steps over which epsilon decays linearly")
+    target_tau: float = arg(0.01, "Polyak rate of the target network per update")
+    learning_starts: int = arg(5_000, "environment steps before the first update")
+    eval_every: int = arg(50_000, "environment steps between basis evaluations (their steps are counted apart)")
+    eval_episodes: int = arg(100, "episodes per basis task at each evaluation")
+    checkpoint_every: int = arg(50_000, "environment steps between checkpoints")
+    channels: int = arg(64, "convolution channels")
+    hidden: int = arg(256, "hidden units of the head")
+    resume: bool = arg(False, "continue the run in --out from its last checkpoint")
+
+
+class Replay:
+    """A ring buffer of transitions, frames stored as ``(7, 7) uint8`` cell codes.
+
+    ``end_goal`` and ``steps_to_end`` are filled in when the transition's
+    episode ends in a pickup: the object picked and the steps after this one.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity, self.size, self.added = capacity, 0, 0
+        self.arrays = {"obs": np.zeros((capacity, 7, 7), np.uint8), "next_obs": np.zeros((capacity, 7, 7), np.uint8),
+                       "action": np.zeros(capacity, np.int64), "picked": np.full(capacity, -1, np.int64),
+                       "end_goal": np.full(capacity, -1, np.int64), "steps_to_end": np.zeros(capacity, np.int64)}
+
+    @property
+    def cursor(self) -> int:
+        return self.added % self.capacity
+
+    def add(self, obs, next_obs, action, picked) -> None:
+        n = len(action)
+        idx = (self.cursor + np.arange(n)) % self.capacity
+        for name, value in (("obs", obs), ("next_obs", next_obs), ("action", action), ("picked", picked)):
+            self.arrays[name][idx] = value
+        self.arrays["end_goal"][idx] = -1
+        self.added += n
+        self.size = min(self.size + n, self.capacity)
+
+    def mark_episode(self, first_added: int, env: int, num_envs: int, picked: int) -> None:
+        """Record how an episode ended in all its transitions: those of slot ``env``
+        added at counts ``first_added + k * num_envs + env`` up to the last one."""
+        counts = np.arange(first_added + env, self.added, num_envs)
+        idx = counts % self.capacity
+        self.arrays["end_goal"][idx] = picked
+        self.arrays["steps_to_end"][idx] = np.arange(len(counts))[::-1]
+
+    def sample(self, rng: np.random.Generator, batch: int, pickup_fraction: float) -> dict[str, np.ndarray]:
+        valid = self.arrays["picked"][: self.size] >= 0
+        pickups = np.flatnonzero(valid)
+        n_pick = min(int(batch * pickup_fraction), len(pickups))
+        idx = np.concatenate([rng.choice(pickups, n_pick) if n_pick else np.zeros(0, np.int64),
+                              rng.integers(0, self.size, batch - n_pick)])
+        return {k: v[idx] for k, v in self.arrays.items()}
+
+
+def value_range(gamma: float, penalty: float) -> tuple[float, torch.Tensor]:
+    """Bounds every true WVF value lies in: from ending at a wrong goal or never
+    ending, up to picking the intended goal now (``(2, 1)`` upper bounds: min, max task)."""
+    upper = torch.tensor([[STEP_REWARD], [STEP_REWARD + GOAL_REWARD]])
+    return min(penalty, never_ending_value(gamma)), upper
+
+
+def never_ending_value(gamma: float) -> float:
+    """Discounted return of stepping forever: ``-0.1 / (1 - gamma)``."""
+    return STEP_REWARD / (1 - gamma)
+
+
+def achieved_returns(steps_to_end: torch.Tensor, gamma: float) -> torch.Tensor:
+    """``(B, 2)``: return of a path that picks its goal after ``steps_to_end`` more steps (min, max task)."""
+    discount = gamma ** steps_to_end.double()
+    path = STEP_REWARD * (1 - discount) / (1 - gamma)
+    end = torch.tensor([STEP_REWARD, STEP_REWARD + GOAL_REWARD], dtype=torch.float64)
+    return (path[:, None] + discount[:, None] * end).float()
+
+
+def td_targets(online: WVFNetwork, target: WVFNetwork, next_frames: torch.Tensor, picked: torch.Tensor,
+               gamma: float, penalty: float, end_goal: torch.Tensor | None = None,
+               steps_to_end: torch.Tensor | None = None) -> torch.Tensor:
+    """All-goal targets ``(B, 2, 18)`` of both tasks for a batch of transitions.
+
+    With ``end_goal`` (the object the episode ended by picking, -1 if unknown) and
+    ``steps_to_end``, the achieved return lower-bounds the target of that goal.
+    """
+    with torch.no_grad():
+        best = online(next_frames).argmax(dim=-1, keepdim=True)            # (B, 2, 18, 1)
+        bootstrap = target(next_frames).gather(-1, best).squeeze(-1)        # (B, 2, 18)
+        lower, upper = value_range(gamma, penalty)
+        y = torch.minimum((STEP_REWARD + gamma * bootstrap).clamp(min=lower), upper)
+        ended = picked >= 0
+        hit = F.one_hot(picked.clamp(min=0), NUM_OBJECTS).bool()             # (B, 18)
+        y_end = torch.full_like(y, penalty)
+        y_end[:, MAX_TASK] = torch.where(hit, STEP_REWARD + GOAL_REWARD, penalty)
+        y_end[:, MIN_TASK] = torch.where(hit, STEP_REWARD, penalty)
+        y = torch.where(ended[:, None, None], y_end, y)
+        if end_goal is not None:
+            rows = torch.nonzero(end_goal >= 0).squeeze(-1)
+            goals = end_goal[rows]
+            bound = achieved_returns(steps_to_end[rows], gamma)               # (n, 2)
+            y[rows, :, goals] = torch.maximum(y[rows, :, goals], bound)
+        return y
+
+
+class Pretrainer:
+    """The training loop, its state, and its checkpoints (for exact resume)."""
+
+    def __init__(self, cfg: PretrainConfig):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.online = WVFNetwork(cfg.channels, cfg.hidden)
+        with torch.no_grad():
+            self.online.head[-1].bias.fill_(never_ending_value(cfg.gamma))
+        self.target = WVFNetwork(cfg.channels, cfg.hidden)
+        self.target.load_state_dict(self.online.state_dict())
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
+        self.replay = Replay(cfg.buffer_size)
+        self.codec = FrameCodec()
+        self.env = PickUpVectorEnv(cfg.num_envs)
+        obs, _ = self.env.reset(seed=cfg.seed)
+        self.frames = obs["image"]
+        self.behaviour_task = self.rng.integers(0, len(ATTRIBUTES), cfg.num_envs)
+        self.episode_start = np.zeros(cfg.num_envs, dtype=np.int64)
+        """Replay count ``added`` when each slot's episode began."""
+        if cfg.buffer_size < cfg.num_envs * self.env.max_steps:
+            raise ValueError("buffer_size must hold a whole episode of every env slot")
+        self.counter = StepCounter()
+        self.updates, self.wall_s = 0, 0.0
+        self.symbol_map = random_symbol_map(cfg.seed)
+        self.last_eval: dict[str, float] = {}
+
+    # ------------------------------------------------------------ acting and learning
+
+    def epsilon(self) -> float:
+        c = self.cfg
+        frac = min(1.0, self.counter["train"] / max(1, c.epsilon_decay_steps))
+        return c.epsilon_start + frac * (c.epsilon_end - c.epsilon_start)
+
+    def act(self) -> np.ndarray:
+        with torch.no_grad():
+            q = self.online(torch.from_numpy(self.frames))                         # (B, 2, 18, 7)
+        has = BASIS_GOALS[torch.from_numpy(self.behaviour_task)][..., None]       # (B, 18, 1)
+        greedy = greedy_actions(torch.where(has, q[:, MAX_TASK], q[:, MIN_TASK])).numpy()
+        explore = self.rng.random(len(greedy)) < self.epsilon()
+        return np.where(explore, self.rng.integers(0, NUM_ACTIONS, len(greedy)), greedy)
+
+    def collect(self) -> None:
+        """One vector step: act, store the transitions, redraw goals of ended episodes."""
+        actions = self.act()
+        obs, _, terminated, truncated, info = self.env.step(actions)
+        ended = terminated | truncated
+        next_frames = obs["image"].copy()
+        if ended.any():
+            next_frames[ended] = info["final_obs"]["image"][ended]
+            self.behaviour_task[ended] = self.rng.integers(0, len(ATTRIBUTES), int(ended.sum()))
+        self.replay.add(self.codec.encode(self.frames), self.codec.encode(next_frames), actions, info["picked"])
+        for env in np.flatnonzero(ended):
+            if terminated[env]:
+                self.replay.mark_episode(int(self.episode_start[env]), int(env), len(actions), int(info["picked"][env]))
+            self.episode_start[env] = self.replay.added
+        self.frames = obs["image"]
+        self.counter.add("train", len(actions))
+
+    def update(self) -> float:
+        c = self.cfg
+        batch = self.replay.sample(self.rng, c.batch_size, c.pickup_fraction)
+        frames = torch.from_numpy(self.codec.decode(batch["obs"]))
+        next_frames = torch.from_numpy(self.codec.decode(batch["next_obs"]))
+        picked = torch.from_numpy(batch["picked"])
+        y = td_targets(self.online, self.target, next_frames, picked, c.gamma, c.penalty,
+                       torch.from_numpy(batch["end_goal"]), torch.from_numpy(batch["steps_to_end"]))
+        action = torch.from_numpy(batch["action"])
+        q = self.online(frames)                                              # (B, 2, 18, 7)
+        q_taken = q.gather(-1, action.view(-1, 1, 1, 1).expand(-1, 2, NUM_OBJECTS, 1)).squeeze(-1)
+        weight = torch.ones_like(y)
+        weight[picked >= 0] += (c.hit_weight - 1) * F.one_hot(picked[picked >= 0], NUM_OBJECTS)[:, None, :]
+        loss = (F.smooth_l1_loss(q_taken, y, reduction="none") * weight).sum() / weight.sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
+        self.optimizer.step()
+        with torch.no_grad():
+            for p_t, p in zip(self.target.parameters(), self.online.parameters()):
+                p_t.lerp_(p, c.target_tau)
+        self.updates += 1
+        return loss.item()
+
+    @torch.no_grad()
+    def q_values(self, frames: np.ndarray):
+        q = self.online(torch.from_numpy(np.ascontiguousarray(frames)))
+        return q[:, MIN_TASK], q[:, MAX_TASK]
+
+    def evaluate(self) -> dict[str, float]:
+        self.online.eval()
+        rates = basis_success(self.q_values, self.cfg.eval_episodes, seed=10_000 + self.counter["train"],
+                              counter=self.counter, purpose="eval")
+        self.online.train()
+        self.last_eval = rates
+        return rates
+
+    # ------------------------------------------------------------ checkpoints
+
+    def save(self) -> None:
+        """Write the training state, then the WVF (each atomically)."""
+        tensors = {f"online.{k}": v for k, v in self.online.state_dict().items()}
+        tensors.update({f"target.{k}": v for k, v in self.target.state_dict().items()})
+        opt = self.optimizer.state_dict()
+        for idx, state in opt["state"].items():
+            tensors.update({f"adam.{idx}.{k}": v.reshape(-1) if k == "step" else v for k, v in state.items()})
+        tensors.update({f"replay.{k}": torch.from_numpy(v[: self.replay.size].copy())
+                        for k, v in self.replay.arrays.items()})
+        env_arrays, env_extra = self.env.state_dict()
+        tensors.update({f"env.{k}": torch.from_numpy(v) for k, v in env_arrays.items()})
+        tensors["behaviour_task"] = torch.from_numpy(self.behaviour_task.copy())
+        tensors["episode_start"] = torch.from_numpy(self.episode_start.copy())
+        tensors["frames"] = torch.from_numpy(self.frames.copy())
+        tensors["torch_rng"] = torch.get_rng_state()
+        meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": json.dumps(opt["param_groups"]),
+                "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
+                "updates": str(self.updates), "wall_s": repr(self.wall_s),
+                "rng": json.dumps(self.rng.bit_generator.state), "env": json.dumps(env_extra),
+                "last_eval": json.dumps(self.last_eval)}
+        atomic_save(tensors, self.out / STATE_FILE, meta)
+        save_wvf(self.out, self.online, self.symbol_map, self.counter["train"], self.cfg.seed,
+                 extra={"config": asdict(self.cfg), "counter": self.counter.to_dict(),
+                        "wall_s": round(self.wall_s, 1), "basis": self.last_eval})
+
+    def load(self) -> None:
+        tensors, meta = read_safetensors(self.out / STATE_FILE)
+        saved = json.loads(meta["config"])
+        mismatched = {k for k in ("num_envs", "channels", "hidden", "buffer_size", "seed")
+                      if saved[k] != getattr(self.cfg, k)}
+        if mismatched:
+            raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
+
+        def group(prefix):
+            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+        self.online.load_state_dict(group("online."))
+        self.target.load_state_dict(group("target."))
+        adam = group("adam.")
+        state = {}
+        for key, value in adam.items():
+            idx, name = key.split(".", 1)
+            state.setdefault(int(idx), {})[name] = value.reshape(()) if name == "step" else value
+        self.optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+        replay = group("replay.")
+        self.replay.size = len(replay["action"])
+        for k, v in replay.items():
+            self.replay.arrays[k][: self.replay.size] = v.numpy()
+        self.replay.added = int(meta["replay_added"])
+        self.env.load_state_dict({k: v.numpy() for k, v in group("env.").items()}, json.loads(meta["env"]))
+        self.behaviour_task = tensors["behaviour_task"].numpy().copy()
+        self.episode_start = tensors["episode_start"].numpy().copy()
+        self.frames = tensors["frames"].numpy().copy()
+        torch.set_rng_state(tensors["torch_rng"])
+        self.rng.bit_generator.state = json.loads(meta["rng"])
+        self.counter = StepCounter(json.loads(meta["counter"]))
+        self.updates, self.wall_s = int(meta["updates"]), float(meta["wall_s"])
+        self.last_eval = json.loads(meta["last_eval"])
+
+    # ------------------------------------------------------------ the run
+
+    def log(self, row: dict) -> None:
+        path = self.out / LOG_FILE
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def run(self, progress=print) -> dict:
+        c = self.cfg
+        self.out.mkdir(parents=True, exist_ok=True)
+        if c.resume and (self.out / STATE_FILE).exists():
+            self.load()
+            progress(f"resumed {self.out} at {self.counter['train']:,} steps")
+        elif (self.out / LOG_FILE).exists():
+            (self.out / LOG_FILE).unlink()
+        start, start_steps, losses = time.perf_counter(), self.counter["train"], []
+        next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
+        next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every
+        debt = 0
+        while self.counter["train"] < c.steps:
+            self.collect()
+            debt += c.num_envs
+            if self.counter["train"] >= c.learning_starts:
+                while debt >= c.steps_per_update:
+                    losses.append(self.update())
+                    debt -= c.steps_per_update
+            else:
+                debt = 0
+            steps = self.counter["train"]
+            if steps >= next_eval or steps >= c.steps:
+                next_eval += c.eval_every
+                rates = self.evaluate()
+                elapsed = time.perf_counter() - start
+                self.wall_s_now = self.wall_s + elapsed
+                sps = (steps - start_steps) / max(elapsed, 1e-9)
+                eta = (c.steps - steps) / max(sps, 1e-9)
+                loss = float(np.mean(losses)) if losses else float("nan")
+                losses = []
+                row = {"env_steps": steps, "updates": self.updates, "wall_s": round(self.wall_s + elapsed, 1),
+                       "loss": round(loss, 5), "epsilon": round(self.epsilon(), 3),
+                       "basis_mean": round(float(np.mean(list(rates.values()))), 4),
+                       "basis_min": round(float(min(rates.values())), 4)}
+                self.log(row)
+                progress(f"steps {steps:,}/{c.steps:,}  {sps:,.0f} steps/s  updates {self.updates:,}  "
+                         f"loss {loss:.4f}  eps {row['epsilon']:.2f}  basis mean {row['basis_mean']:.1%} "
+                         f"min {row['basis_min']:.1%}  ETA {eta / 60:.1f} min")
+            if steps >= next_ckpt or steps >= c.steps:
+                next_ckpt += c.checkpoint_every
+                self.wall_s += time.perf_counter() - start
+                start, start_steps = time.perf_counter(), steps
+                self.save()
+                plot_log(self.out / LOG_FILE, self.out / "curve.png")
+        return {"env_steps": self.counter["train"], "eval_steps": self.counter["eval"],
+                "updates": self.updates, "wall_s": round(self.wall_s, 1), "basis": self.last_eval}
+
+
+def plot_log(log_path: Path, png_path: Path) -> None:
+    """Basis success (mean and worst of the nine) against pretraining steps, as PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not log_path.exists():
+        return
+    with log_path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    steps = [int(r["env_steps"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, [float(r["basis_mean"]) for r in rows], label="basis WVFs, mean")
+    ax.plot(steps, [float(r["basis_min"]) for r in rows], label="basis WVFs, worst")
+    ax.axhline(0.98, ls="--", c="grey", label="98% (paper, after 19M steps)")
+    ax.set_xlabel("pretraining environment steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1.02)
+    ax.legend(loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)

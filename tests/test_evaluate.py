@@ -1,0 +1,43 @@
+"""Batched evaluation of composed policies, checked with exact WVFs."""
+
+import numpy as np
+
+from cerlla.domain.expression import parse
+from cerlla.domain.tasks import TASKS, task_by_instruction
+from cerlla.steps import StepCounter
+from cerlla.wvf.evaluate import rollout_success
+from optimal import optimal_q
+
+
+def exact(frames):
+    return optimal_q(frames, sweeps=20)
+
+
+def test_exact_wvfs_composed_by_ground_truth_solve_tasks():
+    tasks = [task_by_instruction(i) for i in ("pick up a box that is not yellow", "pick up a red key",
+                                              "pick up an object that is not red or not a key",
+                                              "pick up a ball or an object that is not green")]
+    counter = StepCounter()
+    rates = rollout_success(exact, tasks, [t.tree for t in tasks], episodes=4, seed=0, counter=counter)
+    assert rates.mean() >= 0.9
+    assert 0 < counter["eval"] <= 4 * 4 * 20  # optimal episodes are short
+
+
+def test_wrong_expression_fails_and_unparsed_costs_no_steps():
+    task = task_by_instruction("pick up a red key")
+    counter = StepCounter()
+    rates = rollout_success(exact, [task, task], [parse("~red & ~key"), None], episodes=4, seed=1,
+                            counter=counter)
+    assert rates[0] == 0.0 and rates[1] == 0.0
+    steps_with_one = counter["eval"]
+    counter2 = StepCounter()
+    rollout_success(exact, [task], [None], episodes=4, seed=1, counter=counter2)
+    assert counter2["eval"] == 0 and steps_with_one > 0
+
+
+def test_symbols_go_through_the_map():
+    task = task_by_instruction("pick up a box that is not yellow")
+    smap = {f"Symbol_{i}": a for i, a in enumerate(["box", "yellow", "red", "green", "blue", "purple", "grey", "key", "ball"])}
+    rates = rollout_success(exact, [task], [parse("Symbol_0 & ~Symbol_1")], episodes=4, seed=2,
+                            counter=StepCounter(), symbol_map=smap)
+    assert rates[0] >= 0.75

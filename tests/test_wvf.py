@@ -1,0 +1,166 @@
+"""World value functions: algebra laws, composition, checkpoints and resume."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cerlla.domain.attributes import ATTRIBUTES
+from cerlla.domain.expression import SYMBOLS, parse
+from cerlla.wvf.checkpoint import CheckpointError, load_wvf, random_symbol_map, save_wvf
+from cerlla.wvf.compose import basis, compose, greedy_actions
+from cerlla.wvf.network import WVFNetwork
+from cerlla.wvf.pretrain import STATE_FILE, PretrainConfig, Pretrainer, td_targets
+
+
+@pytest.fixture
+def values():
+    """Random Q_min <= Q_max tensors, (B, 18, 7), as the max task dominates the min task."""
+    g = torch.Generator().manual_seed(0)
+    q_min = torch.randn(16, 18, 7, generator=g)
+    q_max = q_min + torch.rand(16, 18, 7, generator=g) * 3
+    return q_min, q_max
+
+
+def c(text, values):
+    return compose(parse(text), *values)
+
+
+def close(a, b):
+    return torch.allclose(a, b, atol=1e-5)  # equal up to float rounding of (max + min) - Q
+
+
+def test_boolean_algebra_laws(values):
+    laws = [
+        ("~(red & key)", "~red | ~key"),               # De Morgan
+        ("~(red | key)", "~red & ~key"),
+        ("~~ball", "ball"),                            # double negation
+        ("red & red", "red"), ("red | red", "red"),    # idempotence
+        ("red & (red | key)", "red"), ("red | (red & key)", "red"),  # absorption
+        ("red & (key | box)", "(red & key) | (red & box)"),         # distributivity
+    ]
+    for a, b in laws:
+        assert close(c(a, values), c(b, values)), (a, b)
+
+
+def test_identities_with_the_max_and_min_tasks(values):
+    q_min, q_max = values
+    assert close(c("red | ~red", values), q_max)
+    assert close(c("red & ~red", values), q_min)
+    q_red = basis(q_min, q_max, "red")
+    assert torch.allclose(torch.maximum(q_red, q_max), q_max)
+    assert torch.allclose(torch.minimum(q_red, q_min), q_min)
+
+
+def test_basis_takes_max_exactly_at_goals_with_the_attribute(values):
+    q_min, q_max = values
+    q_key = basis(q_min, q_max, "key")
+    for g, obj in enumerate(__import__("cerlla.domain.attributes", fromlist=["OBJECTS"]).OBJECTS):
+        assert torch.equal(q_key[:, g], (q_max if obj[1] == "key" else q_min)[:, g])
+
+
+def test_equivalent_expressions_give_the_same_greedy_policy(values):
+    smap = random_symbol_map(3)
+    inverse = {a: s for s, a in smap.items()}
+    a = f"~({inverse['red']} & {inverse['key']}) | {inverse['ball']}"
+    b = f"{inverse['ball']} | ~{inverse['key']} | ~{inverse['red']}"
+    qa = compose(parse(a), *values, smap)
+    qb = compose(parse(b), *values, smap)
+    assert torch.equal(greedy_actions(qa), greedy_actions(qb))
+
+
+def test_symbol_map_is_a_seeded_permutation():
+    assert random_symbol_map(0) == random_symbol_map(0)
+    assert random_symbol_map(0) != random_symbol_map(1)
+    assert sorted(random_symbol_map(5)) == sorted(SYMBOLS)
+    assert sorted(random_symbol_map(5).values()) == sorted(ATTRIBUTES)
+
+
+def test_td_targets_give_hit_and_penalty_at_pickups():
+    net = WVFNetwork(channels=4, hidden=8)
+    frames = torch.zeros(2, 56, 56, 3, dtype=torch.uint8)
+    y = td_targets(net, net, frames, torch.tensor([5, -1]), gamma=0.9, penalty=-7.0)
+    assert y.shape == (2, 2, 18)
+    assert y[0, 1, 5] == pytest.approx(1.9) and y[0, 0, 5] == pytest.approx(-0.1)
+    others = [g for g in range(18) if g != 5]
+    assert torch.all(y[0, :, others] == -7.0)
+    with torch.no_grad():
+        q = net(frames[1:])
+    expected = -0.1 + 0.9 * q[0].max(dim=-1).values
+    expected[0] = expected[0].clamp(-7.0, -0.1)   # no min-task value exceeds -0.1 ...
+    expected[1] = expected[1].clamp(-7.0, 1.9)    # ... nor a max-task value 1.9
+    assert torch.allclose(y[1], expected)
+
+
+def test_achieved_return_lower_bounds_the_picked_goal_only():
+    net = WVFNetwork(channels=4, hidden=8)
+    frames = torch.zeros(1, 56, 56, 3, dtype=torch.uint8)
+    plain = td_targets(net, net, frames, torch.tensor([-1]), gamma=0.9, penalty=-7.0)
+    bounded = td_targets(net, net, frames, torch.tensor([-1]), gamma=0.9, penalty=-7.0,
+                         end_goal=torch.tensor([3]), steps_to_end=torch.tensor([2]))
+    path = -0.1 - 0.1 * 0.9
+    assert bounded[0, 1, 3] == pytest.approx(max(plain[0, 1, 3].item(), path + 0.81 * 1.9), abs=1e-6)
+    assert bounded[0, 0, 3] == pytest.approx(max(plain[0, 0, 3].item(), path + 0.81 * -0.1), abs=1e-6)
+    others = [g for g in range(18) if g != 3]
+    assert torch.equal(bounded[0, :, others], plain[0, :, others])
+
+
+def test_checkpoint_round_trip(tmp_path):
+    net = WVFNetwork(channels=4, hidden=8)
+    save_wvf(tmp_path, net, random_symbol_map(2), pretrain_steps=123, seed=2)
+    wvf = load_wvf(tmp_path)
+    assert wvf.pretrain_steps == 123 and wvf.symbol_map == random_symbol_map(2)
+    frames = np.zeros((3, 56, 56, 3), np.uint8)
+    q_min, q_max = wvf.q_values(frames)
+    with torch.no_grad():
+        q = net(torch.from_numpy(frames))
+    assert torch.equal(q_min, q[:, 0]) and torch.equal(q_max, q[:, 1])
+
+
+def test_corrupted_and_mismatched_checkpoints_are_clear_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_wvf(tmp_path / "nowhere")
+    save_wvf(tmp_path, WVFNetwork(channels=4, hidden=8), random_symbol_map(0), 1, 0)
+    path = tmp_path / "wvf.safetensors"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupted"):
+        load_wvf(tmp_path)
+    # Weights that do not fit the declared network.
+    from safetensors.torch import save_file
+    meta = {"format": "cerlla-wvf-1", "network": json.dumps({"channels": 8, "hidden": 8}),
+            "symbol_map": json.dumps(random_symbol_map(0)), "pretrain_steps": "1", "seed": "0"}
+    save_file(dict(WVFNetwork(channels=4, hidden=8).state_dict()), str(path), metadata=meta)
+    with pytest.raises(CheckpointError, match="does not match"):
+        load_wvf(tmp_path)
+    save_file({"x": torch.zeros(1)}, str(path), metadata={"format": "other"})
+    with pytest.raises(CheckpointError, match="not a cerlla WVF checkpoint"):
+        load_wvf(tmp_path)
+
+
+def tiny(out, steps, resume=False):
+    return PretrainConfig(steps=steps, out=str(out), num_envs=8, steps_per_update=8, batch_size=16,
+                          buffer_size=2_000, learning_starts=64, eval_every=10**9, checkpoint_every=256,
+                          eval_episodes=2, channels=4, hidden=16, resume=resume)
+
+
+def test_resume_continues_exactly(tmp_path):
+    straight = Pretrainer(tiny(tmp_path / "a", 512))
+    straight.run(progress=lambda _: None)
+    Pretrainer(tiny(tmp_path / "b", 256)).run(progress=lambda _: None)
+    resumed = Pretrainer(tiny(tmp_path / "b", 512, resume=True))
+    resumed.run(progress=lambda _: None)
+    assert resumed.counter["train"] == straight.counter["train"] == 512
+    assert resumed.updates == straight.updates
+    for (name, p), q in zip(straight.online.state_dict().items(), resumed.online.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert (tmp_path / "b" / STATE_FILE).exists() and (tmp_path / "b" / "curve.png").exists()
+
+
+def test_resume_refuses_a_different_run(tmp_path):
+    Pretrainer(tiny(tmp_path, 256)).run(progress=lambda _: None)
+    cfg = tiny(tmp_path, 512, resume=True)
+    cfg.num_envs = 16
+    with pytest.raises(CheckpointError, match="num_envs"):
+        Pretrainer(cfg).run(progress=lambda _: None)
