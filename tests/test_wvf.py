@@ -164,3 +164,37 @@ def test_resume_refuses_a_different_run(tmp_path):
     cfg.num_envs = 16
     with pytest.raises(CheckpointError, match="num_envs"):
         Pretrainer(cfg).run(progress=lambda _: None)
+
+
+def test_short_pretraining_learns_measurably(tmp_path):
+    """A small run fits the exact targets of pickup transitions (the hit for the picked
+    object, the penalty for the 17 others, both tasks) far better than where it started."""
+    cfg = tiny(tmp_path, 4_000)
+    cfg.steps_per_update, cfg.channels = 4, 8
+    trainer = Pretrainer(cfg)
+    for _ in range(100):
+        trainer.collect()
+    arrays = trainer.replay.arrays
+    picks = np.flatnonzero(arrays["picked"][: trainer.replay.size] >= 0)
+    assert len(picks) >= 5
+    frames = torch.from_numpy(trainer.codec.decode(arrays["obs"][picks]))
+    picked = torch.from_numpy(arrays["picked"][picks])
+
+    exact = td_targets(trainer.online, trainer.target, frames, picked, cfg.gamma, cfg.penalty)  # no bootstrap
+
+    def pickup_error():
+        with torch.no_grad():
+            return (trainer.online(frames)[..., 3] - exact).abs().mean().item()
+
+    before = pickup_error()
+    trainer.run(progress=lambda _: None)
+    assert pickup_error() < 0.5 * before
+
+
+def test_shipped_checkpoint_loads_with_its_provenance():
+    from cerlla.wvf.checkpoint import default_wvf_dir
+
+    wvf = load_wvf()
+    card = (default_wvf_dir() / "CARD.md").read_text()
+    assert f"{wvf.pretrain_steps:,}" in card and f"--seed {wvf.seed}" in card
+    assert sorted(wvf.symbol_map.values()) == sorted(ATTRIBUTES)

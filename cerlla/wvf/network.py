@@ -51,6 +51,11 @@ class WVFNetwork(nn.Module):
             nn.Linear(hidden, 2 * NUM_OBJECTS * NUM_ACTIONS),
         )
 
+    def init_values(self, value: float) -> None:
+        """Start every output at ``value`` (e.g. the return of never finishing)."""
+        with torch.no_grad():
+            self.head[-1].bias.fill_(value)
+
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.pixels(frames.permute(0, 3, 1, 2).float().div_(255.0)))
         x = self.blocks(x).amax(dim=(2, 3))

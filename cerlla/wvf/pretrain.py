@@ -61,14 +61,14 @@ LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "basis_mean",
 class PretrainConfig:
     """Pretrain the min and max task world value functions (DQN, all-goal targets)."""
 
-    steps: int = arg(1_000_000, "environment steps of experience")
+    steps: int = arg(300_000, "environment steps of experience")
     seed: int = arg(0, "random seed (also draws the hidden symbol-to-attribute map)")
     out: str = arg("runs/wvf", "run directory: checkpoints, log.csv, curve.png")
     num_envs: int = arg(64, "rooms stepped together")
-    steps_per_update: int = arg(32, "environment steps per gradient update")
+    steps_per_update: int = arg(16, "environment steps per gradient update")
     batch_size: int = arg(256, "transitions per gradient update")
     lr: float = arg(5e-4, "Adam learning rate")
-    gamma: float = arg(0.95, "discount")
+    gamma: float = arg(0.9, "discount")
     penalty: float = arg(-10.0, "r-bar_MIN: reward for ending at a goal other than the intended one")
     buffer_size: int = arg(200_000, "replay capacity, transitions")
     pickup_fraction: float = arg(0.25, "share of each batch drawn from pickup transitions")
@@ -81,7 +81,7 @@ class PretrainConfig:
     eval_every: int = arg(50_000, "environment steps between basis evaluations (their steps are counted apart)")
     eval_episodes: int = arg(100, "episodes per basis task at each evaluation")
     checkpoint_every: int = arg(50_000, "environment steps between checkpoints")
-    channels: int = arg(64, "convolution channels")
+    channels: int = arg(32, "convolution channels")
     hidden: int = arg(256, "hidden units of the head")
     resume: bool = arg(False, "continue the run in --out from its last checkpoint")
 
@@ -185,8 +185,7 @@ class Pretrainer:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.online = WVFNetwork(cfg.channels, cfg.hidden)
-        with torch.no_grad():
-            self.online.head[-1].bias.fill_(never_ending_value(cfg.gamma))
+        self.online.init_values(never_ending_value(cfg.gamma))
         self.target = WVFNetwork(cfg.channels, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)

@@ -1,0 +1,67 @@
+"""The `cerlla` command end to end, in subprocesses, on tiny settings."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from cerlla.wvf.checkpoint import random_symbol_map, save_wvf
+from cerlla.wvf.network import WVFNetwork
+
+
+def cerlla(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "cerlla.cli", *args], capture_output=True, text=True,
+                          env={"SDL_VIDEODRIVER": "dummy", "PATH": "/usr/bin:/bin"})
+    if check and proc.returncode != 0:
+        raise AssertionError(proc.stderr)
+    return proc
+
+
+@pytest.fixture(scope="module")
+def wvf_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("wvf")
+    save_wvf(path, WVFNetwork(channels=4, hidden=8), random_symbol_map(0), pretrain_steps=10, seed=0)
+    return path
+
+
+def test_tasks_json():
+    tasks = json.loads(cerlla("tasks", "--json").stdout)
+    assert len(tasks) == 162
+    assert tasks[0] == {"instruction": "pick up a red key", "expression": "red & key", "goals": [["red", "key"]]}
+
+
+def test_explain_uses_the_hidden_map(wvf_dir):
+    smap = random_symbol_map(0)
+    key_symbol = next(s for s, a in smap.items() if a == "key")
+    out = json.loads(cerlla("explain", f"~{key_symbol}", "--wvf", str(wvf_dir), "--json").stdout)
+    assert len(out["goals"]) == 12 and all(g[1] != "key" for g in out["goals"])
+
+
+def test_evaluate_json_has_every_field(wvf_dir):
+    out = json.loads(cerlla("evaluate", "--wvf", str(wvf_dir), "--oracle", "--episodes", "1", "--json").stdout)
+    assert set(out["basis"]) == {"red", "green", "blue", "purple", "yellow", "grey", "key", "ball", "box"}
+    assert len(out["tasks"]) == 162 and out["pretrain_steps"] == 10
+    assert 0.0 <= out["mean"] <= 1.0
+
+
+def test_render_writes_a_gif(wvf_dir, tmp_path):
+    gif = tmp_path / "e.gif"
+    cerlla("render", "--wvf", str(wvf_dir), "--expression", "Symbol_0 & ~Symbol_1",
+           "--task", "pick up a red key", "--out", str(gif))
+    assert gif.read_bytes()[:3] == b"GIF"
+
+
+def test_bad_expression_is_a_clear_error(wvf_dir):
+    proc = cerlla("explain", "Symbol_1 &", "--wvf", str(wvf_dir), check=False)
+    assert proc.returncode == 2 and "dangling operator '&'" in proc.stderr and "position 10" in proc.stderr
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    proc = cerlla("evaluate", "--wvf", str(tmp_path / "none"), check=False)
+    assert proc.returncode == 2 and "no checkpoint" in proc.stderr
+
+
+def test_bench_env_json():
+    out = json.loads(cerlla("bench", "env", "--json", "--seconds", "0.2", "--num-envs", "8").stdout)
+    assert set(out) == {"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"} and out["num_envs"] == 8
