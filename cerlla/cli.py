@@ -73,11 +73,8 @@ def run_episode(cfg: EpisodeConfig) -> None:
 # ---------------------------------------------------------------- world value functions
 
 def run_pretrain(cfg) -> None:
-    import torch
-
     from cerlla.wvf.pretrain import Pretrainer
 
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     result = Pretrainer(cfg).run(progress=lambda line: print(line, flush=True))
     print(json.dumps(result))
 
@@ -171,7 +168,7 @@ class ExplainConfig:
 
 def run_explain(cfg: ExplainConfig) -> None:
     from cerlla.domain.attributes import goals_of_mask
-    from cerlla.domain.expression import evaluate, parse, to_string
+    from cerlla.domain.expression import evaluate, operands_of, parse, to_string
     from cerlla.wvf.checkpoint import load_wvf
 
     wvf = load_wvf(cfg.wvf)
@@ -180,7 +177,7 @@ def run_explain(cfg: ExplainConfig) -> None:
     if cfg.json:
         print(json.dumps({"expression": to_string(tree), "goals": [list(g) for g in goals]}))
         return
-    meaning = {s: a for s, a in wvf.symbol_map.items() if s in cfg.expression}
+    meaning = {s: a for s, a in wvf.symbol_map.items() if s in operands_of(tree)}
     print(f"{to_string(tree)}\n  symbols: " + ", ".join(f"{s} = {a}" for s, a in sorted(meaning.items())))
     print(f"  goals ({len(goals)}): " + ", ".join(" ".join(g) for g in goals))
 

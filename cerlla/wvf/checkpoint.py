@@ -81,11 +81,9 @@ class WVF:
     seed: int
     meta: dict
 
-    @torch.no_grad()
     def q_values(self, frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, 56, 56, 3) uint8`` -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
-        q = self.network(torch.from_numpy(np.ascontiguousarray(frames)))
-        return q[:, 0], q[:, 1]
+        return self.network.q_values(frames)
 
 
 def save_wvf(directory: str | Path, network: WVFNetwork, symbol_map: dict[str, str],

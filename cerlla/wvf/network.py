@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -55,6 +56,12 @@ class WVFNetwork(nn.Module):
         """Start every output at ``value`` (e.g. the return of never finishing)."""
         with torch.no_grad():
             self.head[-1].bias.fill_(value)
+
+    @torch.no_grad()
+    def q_values(self, frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, 56, 56, 3) uint8`` array -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
+        q = self(torch.from_numpy(np.ascontiguousarray(frames)))
+        return q[:, MIN_TASK], q[:, MAX_TASK]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.pixels(frames.permute(0, 3, 1, 2).float().div_(255.0)))

@@ -260,14 +260,9 @@ class Pretrainer:
         self.updates += 1
         return loss.item()
 
-    @torch.no_grad()
-    def q_values(self, frames: np.ndarray):
-        q = self.online(torch.from_numpy(np.ascontiguousarray(frames)))
-        return q[:, MIN_TASK], q[:, MAX_TASK]
-
     def evaluate(self) -> dict[str, float]:
         self.online.eval()
-        rates = basis_success(self.q_values, self.cfg.eval_episodes, seed=10_000 + self.counter["train"],
+        rates = basis_success(self.online.q_values, self.cfg.eval_episodes, seed=10_000 + self.counter["train"],
                               counter=self.counter, purpose="eval")
         self.online.train()
         self.last_eval = rates
@@ -371,7 +366,6 @@ class Pretrainer:
                 next_eval += c.eval_every
                 rates = self.evaluate()
                 elapsed = time.perf_counter() - start
-                self.wall_s_now = self.wall_s + elapsed
                 sps = (steps - start_steps) / max(elapsed, 1e-9)
                 eta = (c.steps - steps) / max(sps, 1e-9)
                 loss = float(np.mean(losses)) if losses else float("nan")
