@@ -171,6 +171,7 @@ def test_short_pretraining_learns_measurably(tmp_path):
     object, the penalty for the 17 others, both tasks) far better than where it started."""
     cfg = tiny(tmp_path, 4_000)
     cfg.steps_per_update, cfg.channels = 4, 8
+    cfg.penalty = -10.0  # a wide gap between start (-1) and the penalty entries, so learning shows plainly
     trainer = Pretrainer(cfg)
     for _ in range(100):
         trainer.collect()

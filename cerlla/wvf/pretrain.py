@@ -69,7 +69,8 @@ class PretrainConfig:
     batch_size: int = arg(256, "transitions per gradient update")
     lr: float = arg(5e-4, "Adam learning rate")
     gamma: float = arg(0.9, "discount")
-    penalty: float = arg(-10.0, "r-bar_MIN: reward for ending at a goal other than the intended one")
+    penalty: float = arg(-2.0, "r-bar_MIN: reward for ending at a goal other than the intended one; "
+                               "safe below the never-ending return -0.1/(1-gamma) (-1 at gamma 0.9)")
     buffer_size: int = arg(200_000, "replay capacity, transitions")
     pickup_fraction: float = arg(0.25, "share of each batch drawn from pickup transitions")
     hit_weight: float = arg(8.0, "loss weight of the picked goal's entries, against the 17 penalty entries beside them")
