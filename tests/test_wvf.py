@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cerlla.domain.attributes import ATTRIBUTES
+from cerlla.domain.attributes import ATTRIBUTES, OBJECTS
 from cerlla.domain.expression import SYMBOLS, parse
 from cerlla.wvf.checkpoint import CheckpointError, load_wvf, random_symbol_map, save_wvf
 from cerlla.wvf.compose import basis, compose, greedy_actions
@@ -56,7 +56,7 @@ def test_identities_with_the_max_and_min_tasks(values):
 def test_basis_takes_max_exactly_at_goals_with_the_attribute(values):
     q_min, q_max = values
     q_key = basis(q_min, q_max, "key")
-    for g, obj in enumerate(__import__("cerlla.domain.attributes", fromlist=["OBJECTS"]).OBJECTS):
+    for g, obj in enumerate(OBJECTS):
         assert torch.equal(q_key[:, g], (q_max if obj[1] == "key" else q_min)[:, g])
 
 

@@ -19,10 +19,14 @@ def goal_vector(mask: int) -> torch.Tensor:
     return torch.tensor([bool(mask >> i & 1) for i in range(NUM_OBJECTS)])
 
 
+def select(q_min: torch.Tensor, q_max: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """Q_max at the goals in ``goals`` (``(18,)`` or ``(B, 18)`` bool), Q_min elsewhere."""
+    return torch.where(goals.to(q_max.device).unsqueeze(-1), q_max, q_min)
+
+
 def basis(q_min: torch.Tensor, q_max: torch.Tensor, attribute: str) -> torch.Tensor:
     """The basis WVF of ``attribute``: Q_max at goals with the attribute, Q_min elsewhere."""
-    has = goal_vector(attribute_mask(attribute)).to(q_max.device).unsqueeze(-1)
-    return torch.where(has, q_max, q_min)
+    return select(q_min, q_max, goal_vector(attribute_mask(attribute)))
 
 
 def compose(tree: Expr, q_min: torch.Tensor, q_max: torch.Tensor,

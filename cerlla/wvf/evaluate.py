@@ -38,14 +38,8 @@ def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[
     pair = np.repeat(np.arange(len(live)), episodes)
     task_ids = np.array([env_tasks.index(tasks[i]) for i in live])[pair]
     obs, _ = vec.reset(seed=seed, options={"task": task_ids})
-    groups = {}
-    for k, i in enumerate(live):
-        groups.setdefault(trees[i], []).append(k)
-    group_of_pair = np.zeros(len(live), dtype=np.int64)
-    group_trees = list(groups)
-    for g, tree in enumerate(group_trees):
-        group_of_pair[groups[tree]] = g
-    group_of_env = group_of_pair[pair]
+    group_trees = list(dict.fromkeys(trees[i] for i in live))  # compose each distinct tree once a step
+    group_of_env = np.array([group_trees.index(trees[i]) for i in live])[pair]
 
     running = np.ones(vec.num_envs, dtype=bool)
     won = np.zeros(vec.num_envs, dtype=bool)
@@ -70,12 +64,10 @@ def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[
 def basis_success(q_values: QFunction, episodes: int, seed: int, counter: StepCounter,
                   purpose: str = "eval") -> dict[str, float]:
     """Success of each basis WVF alone on its own task ("pick up a red object", ...)."""
-    from cerlla.domain.attributes import ATTRIBUTES, TYPES
+    from cerlla.domain.attributes import ATTRIBUTES
     from cerlla.domain.expression import Var
-    from cerlla.domain.tasks import task_by_instruction
 
-    tasks = [task_by_instruction(f"pick up a {a}" if a in TYPES else f"pick up a {a} object")
-             for a in ATTRIBUTES]
+    tasks = [next(t for t in TASKS if t.expression == a) for a in ATTRIBUTES]
     rates = rollout_success(q_values, tasks, [Var(a) for a in ATTRIBUTES], episodes, seed, counter, purpose)
     return dict(zip(ATTRIBUTES, rates.tolist()))
 

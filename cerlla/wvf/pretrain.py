@@ -46,7 +46,7 @@ from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
 from cerlla.wvf.checkpoint import CheckpointError, atomic_save, random_symbol_map, read_safetensors, save_wvf
-from cerlla.wvf.compose import goal_vector, greedy_actions
+from cerlla.wvf.compose import goal_vector, greedy_actions, select
 from cerlla.wvf.evaluate import basis_success
 from cerlla.wvf.network import MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
 
@@ -215,8 +215,8 @@ class Pretrainer:
     def act(self) -> np.ndarray:
         with torch.no_grad():
             q = self.online(torch.from_numpy(self.frames))                         # (B, 2, 18, 7)
-        has = BASIS_GOALS[torch.from_numpy(self.behaviour_task)][..., None]       # (B, 18, 1)
-        greedy = greedy_actions(torch.where(has, q[:, MAX_TASK], q[:, MIN_TASK])).numpy()
+        goals = BASIS_GOALS[torch.from_numpy(self.behaviour_task)]                # (B, 18)
+        greedy = greedy_actions(select(q[:, MIN_TASK], q[:, MAX_TASK], goals)).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon()
         return np.where(explore, self.rng.integers(0, NUM_ACTIONS, len(greedy)), greedy)
 
@@ -249,7 +249,8 @@ class Pretrainer:
         q = self.online(frames)                                              # (B, 2, 18, 7)
         q_taken = q.gather(-1, action.view(-1, 1, 1, 1).expand(-1, 2, NUM_OBJECTS, 1)).squeeze(-1)
         weight = torch.ones_like(y)
-        weight[picked >= 0] += (c.hit_weight - 1) * F.one_hot(picked[picked >= 0], NUM_OBJECTS)[:, None, :]
+        ended = picked >= 0
+        weight[ended] += (c.hit_weight - 1) * F.one_hot(picked[ended], NUM_OBJECTS)[:, None, :]
         loss = (F.smooth_l1_loss(q_taken, y, reduction="none") * weight).sum() / weight.sum()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
