@@ -220,10 +220,41 @@ GROUPS: dict[str, tuple[str, dict[str, tuple[type, Callable]]]] = {
 }
 
 
+def run_learn(cfg) -> None:
+    from cerlla.parser.learn import Learner
+
+    summary = Learner(cfg, progress=lambda m: print(m, file=sys.stderr if cfg.json else sys.stdout,
+                                                    flush=True)).run()
+    print(json.dumps(summary) if cfg.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
+
+
+@dataclass
+class ParseConfig:
+    """Parse instructions with a learning run's parser; goals come from the WVF's hidden map."""
+
+    instructions: list[str] = arg(None, "one or more instructions", positional=True)
+    run: str = arg("runs/learn", "the run directory of `cerlla learn`")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals}")
+
+
+def run_parse(cfg: ParseConfig) -> None:
+    from cerlla.parser.learn import load_run_parser
+
+    parser, wvf = load_run_parser(cfg.run)
+    rows = parser.parse(cfg.instructions, wvf)
+    if cfg.json:
+        print(json.dumps(rows))
+        return
+    for row in rows:
+        print(f"{row['instruction']!r} -> {row['expression']}  goals: {', '.join(row['goals']) or '(none: invalid)'}")
+
+
 def _commands() -> dict[str, tuple[type, Callable]]:
+    from cerlla.parser.learn import LearnConfig
     from cerlla.wvf.pretrain import PretrainConfig
 
-    return {**COMMANDS, "pretrain": (PretrainConfig, run_pretrain)}
+    return {**COMMANDS, "pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
+            "parse": (ParseConfig, run_parse)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -251,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         args.run(cfg)
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
-    except (KeyError, ValueError, RuntimeError) as err:
+    except (KeyError, ValueError, RuntimeError, FileNotFoundError) as err:
         print(f"cerlla {args.command}: error: {err.args[0] if err.args else err}", file=sys.stderr)
         return 2
     return 0

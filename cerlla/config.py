@@ -24,9 +24,11 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
         if f.default is not MISSING and f.default is not None and kind is not bool:
             help_text += f" (default: {f.default})"
         if meta.get("positional"):
-            parser.add_argument(f.name, help=help_text)
-        elif kind is bool:
-            parser.add_argument("--" + f.name.replace("_", "-"), action="store_true", help=help_text)
+            many = typing.get_origin(kind) is list
+            parser.add_argument(f.name, nargs="+" if many else None, help=help_text)
+        elif kind is bool:  # on by default: --name / --no-name
+            action = argparse.BooleanOptionalAction if f.default else "store_true"
+            parser.add_argument("--" + f.name.replace("_", "-"), action=action, default=f.default, help=help_text)
         else:
             parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=f.default,
                                 choices=meta.get("choices"), help=help_text)

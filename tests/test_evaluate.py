@@ -41,3 +41,19 @@ def test_symbols_go_through_the_map():
     rates = rollout_success(exact, [task], [parse("Symbol_0 & ~Symbol_1")], episodes=4, seed=2,
                             counter=StepCounter(), symbol_map=smap)
     assert rates[0] >= 0.75
+
+
+def test_trained_wvfs_composed_reach_only_goal_objects():
+    """The shipped (small, trained) WVFs, composed by ground truth: nearly every episode
+    ends by picking a right object, across tasks with and, or and not."""
+    from cerlla.domain.tasks import task_by_instruction
+    from cerlla.wvf.checkpoint import load_wvf
+
+    wvf = load_wvf()
+    tasks = [task_by_instruction(i) for i in ("pick up a red key", "pick up a box that is not yellow",
+                                              "pick up an object that is not grey or not a box",
+                                              "pick up an object that is not blue")]
+    counter = StepCounter()
+    rates = rollout_success(wvf.q_values, tasks, [t.tree for t in tasks], 50, seed=3, counter=counter)
+    assert rates.min() >= 0.9, dict(zip([t.instruction for t in tasks], rates))
+    assert counter["eval"] < 4 * 50 * 20   # short, direct episodes: well under 20 steps each on average

@@ -170,7 +170,7 @@ def test_short_pretraining_learns_measurably(tmp_path):
     """A small run fits the exact targets of pickup transitions (the hit for the picked
     object, the penalty for the 17 others, both tasks) far better than where it started."""
     cfg = tiny(tmp_path, 4_000)
-    cfg.steps_per_update, cfg.channels = 4, 8
+    cfg.steps_per_update, cfg.channels, cfg.hidden, cfg.lr = 4, 16, 64, 1e-3
     cfg.penalty = -10.0  # a wide gap between start (-1) and the penalty entries, so learning shows plainly
     trainer = Pretrainer(cfg)
     for _ in range(100):
@@ -199,3 +199,59 @@ def test_shipped_checkpoint_loads_with_its_provenance():
     card = (default_wvf_dir() / "CARD.md").read_text()
     assert f"{wvf.pretrain_steps:,}" in card and f"--seed {wvf.seed}" in card
     assert sorted(wvf.symbol_map.values()) == sorted(ATTRIBUTES)
+
+
+def test_identity_labels_come_from_what_a_step_changed():
+    from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE
+    from cerlla.env.vector import FORWARD, LEFT, PICKUP, TOGGLE
+    from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND
+    from cerlla.wvf.pretrain import identity_labels
+
+    before = np.zeros((4, 7, 7), np.uint8)
+    before[:, 2, 2] = AGENT_CODE          # agent at (x=2, y=2) facing right
+    before[:, 2, 3] = OBJECT_CODE + 4     # object 4 in front
+    after = before.copy()
+    after[0, 2, 2] = AGENT_CODE + 3                                # turned left: now facing up
+    after[1, 2, 3] = EMPTY                                         # picked object 4
+    after[2, 2, 3] = EMPTY                                         # toggled a box open
+    after[3, 2, 2], after[3, 3, 2] = EMPTY, AGENT_CODE + 1         # moved (as if facing down)
+    s, s_next = identity_labels(before, after, np.array([LEFT, PICKUP, TOGGLE, FORWARD]), np.array([-1, 4, -1, -1]),
+                                np.array([0, 0, 0, 1]), np.array([3, 0, 0, 1]))
+    assert s.shape == s_next.shape == (4, 5, 5)
+    assert s[0, 1, 1] == AGENT_KIND + 0 and s_next[0, 1, 1] == AGENT_KIND + 3 and (s[0] >= 0).sum() == 1
+    assert s[1, 1, 2] == 4 and s_next[1, 1, 2] == EMPTY_KIND and (s[1] >= 0).sum() == 1
+    assert (s[2] < 0).all() and (s[3] < 0).all() and (s_next[2:] < 0).all()   # toggles and moves teach nothing
+
+
+def test_replay_looks_ahead_within_an_episode_only(tmp_path):
+    cfg = tiny(tmp_path, 0)
+    trainer = Pretrainer(cfg)
+    for _ in range(60):
+        trainer.collect()
+    replay = trainer.replay
+    batch = replay.sample(np.random.default_rng(0), 256, 0.0, lookahead=3)
+    assert batch["ahead_valid"].any() and not batch["ahead_valid"].all()
+    # a valid look-ahead is the state 3 of the slot's steps later, in the same episode
+    counts = replay.added - 1 - (replay.cursor - 1 - np.arange(replay.size)) % replay.capacity
+    for row in np.flatnonzero(batch["ahead_valid"])[:20]:
+        match = np.flatnonzero((replay.arrays["obs"][: replay.size] == batch["obs"][row]).all(axis=(1, 2))
+                               & (replay.arrays["action"][: replay.size] == batch["action"][row]))
+        assert any(np.array_equal(replay.arrays["obs"][(counts[m] + 3 * cfg.num_envs) % replay.capacity],
+                                  batch["obs_ahead"][row]) for m in match)
+
+
+def test_k_step_return_lower_bounds_every_goal():
+    net = WVFNetwork(channels=4, hidden=8)
+    frames = torch.randint(0, 255, (2, 56, 56, 3), dtype=torch.uint8)
+    ahead = torch.randint(0, 255, (2, 56, 56, 3), dtype=torch.uint8)
+    bounded = td_targets(net, net, frames, torch.tensor([-1, -1]), gamma=0.9, penalty=-7.0,
+                         ahead_frames=ahead, ahead_valid=torch.tensor([True, False]), lookahead=3)
+    with torch.no_grad():
+        plain_now = td_targets(net, net, frames, torch.tensor([-1, -1]), gamma=0.9, penalty=-7.0)
+        far = net(ahead[:1]).amax(dim=-1)[0]
+    k_step = -0.1 * (1 - 0.9 ** 3) / 0.1 + 0.9 ** 3 * far
+    expected = torch.maximum(plain_now[0], k_step)
+    expected[0] = expected[0].clamp(-7.0, -0.1)
+    expected[1] = expected[1].clamp(-7.0, 1.9)
+    assert torch.allclose(bounded[0], expected)
+    assert torch.equal(bounded[1], plain_now[1])

@@ -57,6 +57,14 @@ def atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str
             os.remove(tmp)
 
 
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a text file so that a crash leaves the old file or the new, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     """Tensors and metadata of a safetensors file, or a :class:`CheckpointError` saying why not."""
     from safetensors import safe_open

@@ -9,6 +9,8 @@ import torch
 
 from cerlla.domain.expression import Expr
 from cerlla.domain.tasks import TASKS, Task
+from cerlla.env.layout import sample_layouts
+from cerlla.env.pickup import goal_table
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
 from cerlla.wvf.compose import compose, greedy_actions
@@ -77,3 +79,42 @@ def oracle_success(q_values: QFunction, episodes: int, seed: int, counter: StepC
     """The oracle agent: each task's ground-truth expression, composed."""
     rates = rollout_success(q_values, tasks, [t.tree for t in tasks], episodes, seed, counter, purpose)
     return {t.instruction: r for t, r in zip(tasks, rates.tolist())}
+
+
+def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, threshold: float, seed: int,
+             counter: StepCounter, symbol_map: dict[str, str] | None = None, stop_early: bool = True,
+             wave: int = 20, purpose: str = "validate") -> tuple[bool, int, int]:
+    """Does the composed WVF of ``tree`` succeed in at least ``threshold`` of ``episodes`` episodes of ``task``?
+
+    Episode ``i`` always starts from the ``i``-th layout drawn from ``seed``
+    and the policy is greedy, so every episode's outcome is fixed in advance.
+    With ``stop_early`` the episodes run in waves of ``wave`` and stop as soon
+    as the verdict is decided either way (enough wins, or too many losses);
+    the verdict is the one all ``episodes`` would give, for fewer steps.
+    Without it, all episodes run at once, as the paper did.
+
+    Returns ``(passed, wins, episodes played)``.
+    """
+    need = int(np.ceil(threshold * episodes - 1e-9))
+    task_id = TASKS.index(task)
+    layouts = sample_layouts(np.random.default_rng(seed), np.full(episodes, task_id), goal_table(TASKS))
+    wave = wave if stop_early else episodes
+    vec = PickUpVectorEnv(wave)
+    wins = losses = 0
+    for start in range(0, episodes, wave):
+        count = min(wave, episodes - start)
+        index = np.minimum(np.arange(start, start + wave), episodes - 1)   # pad a short last wave
+        obs, _ = vec.reset(options={"layouts": layouts[index]})
+        running = np.arange(wave) < count
+        while running.any():
+            q_min, q_max = q_values(obs["image"])
+            actions = greedy_actions(compose(tree, q_min, q_max, symbol_map)).numpy()
+            obs, _, terminated, truncated, info = vec.step(actions)
+            counter.add(purpose, int(running.sum()))
+            ended = running & (terminated | truncated)
+            wins += int(info["success"][ended].sum())
+            losses += int((~info["success"][ended]).sum())
+            running &= ~ended
+            if stop_early and (wins >= need or losses > episodes - need):
+                return wins >= need, wins, wins + losses
+    return wins >= need, wins, wins + losses

@@ -7,55 +7,102 @@ import torch
 from torch import nn
 
 from cerlla.domain.attributes import NUM_OBJECTS
+from cerlla.env.layout import GRID_SIZE
 from cerlla.env.render import TILE_SIZE
 
 NUM_ACTIONS = 7
 MIN_TASK, MAX_TASK = 0, 1
 """Index of the min and max task on the network's task axis."""
+INNER = slice(1, GRID_SIZE - 1)
+"""Rows and columns of the room inside its walls: the only cells objects and the agent occupy."""
+NUM_CELLS = (GRID_SIZE - 2) ** 2
 
 
-class ResidualBlock(nn.Module):
-    """``x + relu(conv(x))``: a 3x3 convolution over grid cells, dilated to see far."""
+NUM_KINDS = NUM_OBJECTS + 5
+"""Classes of the identity head: the 18 object kinds, :data:`EMPTY_KIND`, then the agent
+facing each of the 4 Minigrid directions (from :data:`AGENT_KIND`)."""
+EMPTY_KIND, AGENT_KIND = NUM_OBJECTS, NUM_OBJECTS + 1
+SIDE = GRID_SIZE - 2
+"""Cells per side inside the walls."""
+OFFSETS = (2 * SIDE - 1) ** 2
+"""Offsets between two cells inside the walls: 9 x 9 (-4..4 on each axis)."""
 
-    def __init__(self, channels: int, dilation: int):
-        super().__init__()
-        self.conv = nn.Conv2d(channels, channels, kernel_size=3, padding=dilation, dilation=dilation)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + torch.relu(self.conv(x))
+def _offset_tables() -> tuple[torch.Tensor, torch.Tensor]:
+    """``SHIFT (25, 25, 81)``: one-hot of the offset of cell c from cell p, in the agent's
+    frame once ``ROTATE (4, 81, 81)`` for its direction is applied (forward, then right)."""
+    dir_to_vec = [(1, 0), (0, 1), (-1, 0), (0, -1)]
+    span = 2 * SIDE - 1
+    shift = torch.zeros(SIDE * SIDE, SIDE * SIDE, OFFSETS)
+    for p in range(SIDE * SIDE):
+        for c in range(SIDE * SIDE):
+            dx, dy = c % SIDE - p % SIDE, c // SIDE - p // SIDE
+            shift[p, c, (dy + SIDE - 1) * span + dx + SIDE - 1] = 1
+    rotate = torch.zeros(4, OFFSETS, OFFSETS)
+    for d in range(4):
+        (fx, fy), (rx, ry) = dir_to_vec[d], dir_to_vec[(d + 1) % 4]
+        for o in range(OFFSETS):
+            dx, dy = o % span - (SIDE - 1), o // span - (SIDE - 1)
+            ahead, right = dx * fx + dy * fy, dx * rx + dy * ry
+            rotate[d, o, (ahead + SIDE - 1) * span + right + SIDE - 1] = 1
+    return shift, rotate
+
+
+SHIFT, ROTATE = _offset_tables()
 
 
 class WVFNetwork(nn.Module):
     """``Q(s, task, g, a)`` for the min and max tasks over 18 goals and 7 actions.
 
-    BabyAI's ``pixels_endpool_res`` shape without the language: a ``pixels``
-    convolution (kernel = stride = the 8-pixel tile, one feature vector per grid
-    cell), residual 3x3 convolutions with dilations 1, 2, 4, 1 (a receptive
-    field of 17 cells, the whole room from any cell), a max pool over cells
-    (``endpool``), then an MLP head.  The convolutions are the same at every
-    cell, so what is learned about "a key two cells ahead" holds anywhere in
-    the room; the pool reads it from wherever the agent is.
+    A goal is an object kind, and what the value of reaching it depends on is
+    *where* such objects are, seen from the agent.  So the network factorises
+    the goal through location, in the agent's frame:
+
+    - ``pixels``: a convolution with kernel = stride = the 8-pixel tile, one
+      feature vector per grid cell (BabyAI's ``pixels`` layer);
+    - ``identity``: a 1x1 convolution and a softmax per cell inside the walls
+      over the 18 object kinds, "empty" and "agent facing d" (``(B, 23, 5, 5)``,
+      trained with labels the agent reads off its own observations, see
+      :func:`cerlla.wvf.pretrain.identity_labels`).  Its agent classes locate
+      the agent and its direction (soft), which turn the room into the
+      agent's frame: every cell's offset from the agent (ahead, right) as a
+      soft one-hot over 9 x 9 offsets, and the egocentric occupancy map (which
+      offsets hold an object), ``(B, 81)``;
+    - ``cell_values``: an MLP, the same for every cell ``c``, from c's offset
+      and the occupancy map: ``V_c(task, a)``, the action values *if the goal
+      were the object at c*, ``(B, 2, 7, 25)``; ``absent_values``, from the
+      occupancy map: ``V_absent(task, a)``, the values when no goal object is
+      in the room;
+    - ``Q(s, task, g, a) = cover_g * max_{c holds a g} V_c(task, a) + (1 - cover_g) * V_absent(task, a)``,
+      where ``cover_g = min(1, sum_c p(g at c))`` says whether a g is in the
+      room and the cells holding a g are those whose most likely kind is g;
+      the max over them picks the nearest of several objects of kind g.
+
+    In the agent's frame the common case (the way to an object is clear) is a
+    table over 81 offsets, the same wherever the agent stands and whichever way
+    it faces, and one cell-value map serves all 18 goals: a hit on any object
+    teaches the value of reaching any object at that offset.
 
     Input ``(B, 56, 56, 3) uint8`` frames; output ``(B, 2, 18, 7) float32``
     (task axis: :data:`MIN_TASK`, :data:`MAX_TASK`).
     """
 
-    DILATIONS = (1, 2, 4, 1)
-
-    def __init__(self, channels: int = 64, hidden: int = 256):
+    def __init__(self, channels: int = 32, hidden: int = 256):
         super().__init__()
         self.config = {"channels": channels, "hidden": hidden}
         self.pixels = nn.Conv2d(3, channels, kernel_size=TILE_SIZE, stride=TILE_SIZE)
-        self.blocks = nn.Sequential(*(ResidualBlock(channels, d) for d in self.DILATIONS))
-        self.head = nn.Sequential(
-            nn.Linear(channels, hidden), nn.ReLU(),
-            nn.Linear(hidden, 2 * NUM_OBJECTS * NUM_ACTIONS),
-        )
+        self.identity = nn.Conv2d(channels, NUM_KINDS, kernel_size=1)
+        self.cell_values = nn.Sequential(nn.Linear(2 * OFFSETS, hidden), nn.ReLU(),
+                                         nn.Linear(hidden, hidden), nn.ReLU(),
+                                         nn.Linear(hidden, 2 * NUM_ACTIONS))
+        self.absent_values = nn.Sequential(nn.Linear(OFFSETS, hidden), nn.ReLU(),
+                                           nn.Linear(hidden, 2 * NUM_ACTIONS))
 
     def init_values(self, value: float) -> None:
         """Start every output at ``value`` (e.g. the return of never finishing)."""
         with torch.no_grad():
-            self.head[-1].bias.fill_(value)
+            self.cell_values[-1].bias.fill_(value)
+            self.absent_values[-1].bias.fill_(value)
 
     @torch.no_grad()
     def q_values(self, frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -64,6 +111,33 @@ class WVFNetwork(nn.Module):
         return q[:, MIN_TASK], q[:, MAX_TASK]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        x = torch.relu(self.pixels(frames.permute(0, 3, 1, 2).float().div_(255.0)))
-        x = self.blocks(x).amax(dim=(2, 3))
-        return self.head(x).view(-1, 2, NUM_OBJECTS, NUM_ACTIONS)
+        return self.forward_with_identity(frames)[0]
+
+    def identity_logits(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(B, 56, 56, 3) uint8`` -> the identity logits ``(B, 23, 5, 5)`` of the cells inside the walls."""
+        image = frames.permute(0, 3, 1, 2).float().div_(255.0)
+        return self.identity(torch.relu(self.pixels(image))[:, :, INNER, INNER])
+
+    def forward_with_identity(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q ``(B, 2, 18, 7)`` and the identity logits ``(B, 23, 5, 5)``."""
+        identity = self.identity_logits(frames)
+        kinds = identity.softmax(dim=1).flatten(2)                                        # (B, 23, 25)
+        cover = kinds[:, :NUM_OBJECTS].sum(dim=2).clamp(max=1.0)[:, None, :, None]      # (B, 1, 18, 1)
+        occupied = kinds[:, :NUM_OBJECTS].sum(dim=1)                                      # (B, 25)
+        agent = kinds[:, AGENT_KIND:]                                                     # (B, 4, 25)
+        where = agent.sum(dim=1)
+        where = where / where.sum(dim=1, keepdim=True).clamp(min=1e-6)                    # (B, 25)
+        facing = agent.sum(dim=2)
+        facing = facing / facing.sum(dim=1, keepdim=True).clamp(min=1e-6)                 # (B, 4)
+        to_ego = torch.einsum("bd,dij->bij", facing, ROTATE)                              # (B, 81, 81)
+        offset = torch.bmm(torch.einsum("bp,pco->bco", where, SHIFT), to_ego)             # (B, 25, 81)
+        scene = torch.einsum("bc,bco->bo", occupied, offset)                              # (B, 81)
+        inputs = torch.cat([offset, scene[:, None].expand(-1, NUM_CELLS, -1)], dim=2)     # (B, 25, 162)
+        v_cells = self.cell_values(inputs).view(-1, NUM_CELLS, 2, NUM_ACTIONS).permute(0, 2, 3, 1)  # (B, 2, 7, 25)
+        v_absent = self.absent_values(scene).view(-1, 2, NUM_ACTIONS)                     # (B, 2, 7)
+        kind = identity.argmax(dim=1).flatten(1)[:, None, None].expand(-1, 2, NUM_ACTIONS, -1)  # (B, 2, 7, 25)
+        best = torch.full(kind.shape[:3] + (NUM_KINDS,), -torch.inf).scatter_reduce(
+            3, kind, v_cells, reduce="amax")                                              # (B, 2, 7, 23)
+        best = best[..., :NUM_OBJECTS].transpose(2, 3)                                     # (B, 2, 18, 7)
+        selected = torch.where(best.isinf(), v_absent[:, :, None], best)
+        return cover * selected + (1 - cover) * v_absent[:, :, None], identity

@@ -43,12 +43,14 @@ from cerlla.config import arg
 from cerlla.domain.attributes import ATTRIBUTES, NUM_OBJECTS, attribute_mask
 from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
 from cerlla.env.render import FrameCodec
+from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
+from cerlla.env.vector import LEFT, RIGHT
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
 from cerlla.wvf.checkpoint import CheckpointError, atomic_save, random_symbol_map, read_safetensors, save_wvf
 from cerlla.wvf.compose import goal_vector, greedy_actions, select
 from cerlla.wvf.evaluate import basis_success
-from cerlla.wvf.network import MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
+from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND, INNER, MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
 
 BASIS_GOALS = torch.stack([goal_vector(attribute_mask(a)) for a in ATTRIBUTES])
 """``(9, 18) bool``: the goals of each basis task."""
@@ -61,11 +63,11 @@ LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "basis_mean",
 class PretrainConfig:
     """Pretrain the min and max task world value functions (DQN, all-goal targets)."""
 
-    steps: int = arg(300_000, "environment steps of experience")
+    steps: int = arg(100_000, "environment steps of experience")
     seed: int = arg(0, "random seed (also draws the hidden symbol-to-attribute map)")
     out: str = arg("runs/wvf", "run directory: checkpoints, log.csv, curve.png")
     num_envs: int = arg(64, "rooms stepped together")
-    steps_per_update: int = arg(16, "environment steps per gradient update")
+    steps_per_update: int = arg(8, "environment steps per gradient update")
     batch_size: int = arg(256, "transitions per gradient update")
     lr: float = arg(5e-4, "Adam learning rate")
     gamma: float = arg(0.9, "discount")
@@ -74,16 +76,19 @@ class PretrainConfig:
     buffer_size: int = arg(200_000, "replay capacity, transitions")
     pickup_fraction: float = arg(0.25, "share of each batch drawn from pickup transitions")
     hit_weight: float = arg(8.0, "loss weight of the picked goal's entries, against the 17 penalty entries beside them")
+    identity_weight: float = arg(1.0, "weight of the object-identity loss on the cells a step changed")
+    lookahead: int = arg(8, "k of the k-step lower bound on every goal's target (0: off)")
+    augment: bool = arg(True, "show each sampled transition under a random one of the room's 8 symmetries")
     epsilon_start: float = arg(1.0, "initial exploration rate")
     epsilon_end: float = arg(0.05, "final exploration rate")
-    epsilon_decay_steps: int = arg(300_000, "environment steps over which epsilon decays linearly")
+    epsilon_decay_steps: int = arg(100_000, "environment steps over which epsilon decays linearly")
     target_tau: float = arg(0.01, "Polyak rate of the target network per update")
     learning_starts: int = arg(5_000, "environment steps before the first update")
-    eval_every: int = arg(50_000, "environment steps between basis evaluations (their steps are counted apart)")
+    eval_every: int = arg(25_000, "environment steps between basis evaluations (their steps are counted apart)")
     eval_episodes: int = arg(100, "episodes per basis task at each evaluation")
-    checkpoint_every: int = arg(50_000, "environment steps between checkpoints")
+    checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
     channels: int = arg(32, "convolution channels")
-    hidden: int = arg(256, "hidden units of the head")
+    hidden: int = arg(256, "hidden units of the value MLPs")
     resume: bool = arg(False, "continue the run in --out from its last checkpoint")
 
 
@@ -92,22 +97,28 @@ class Replay:
 
     ``end_goal`` and ``steps_to_end`` are filled in when the transition's
     episode ends in a pickup: the object picked and the steps after this one.
+    ``episode`` identifies the episode (the count ``added`` when it began), so
+    that the state ``k`` steps later in the same episode can be looked up:
+    transitions of env slot ``e`` sit ``num_envs`` counts apart.
     """
 
-    def __init__(self, capacity: int):
-        self.capacity, self.size, self.added = capacity, 0, 0
+    def __init__(self, capacity: int, num_envs: int):
+        self.capacity, self.num_envs, self.size, self.added = capacity, num_envs, 0, 0
         self.arrays = {"obs": np.zeros((capacity, 7, 7), np.uint8), "next_obs": np.zeros((capacity, 7, 7), np.uint8),
                        "action": np.zeros(capacity, np.int64), "picked": np.full(capacity, -1, np.int64),
-                       "end_goal": np.full(capacity, -1, np.int64), "steps_to_end": np.zeros(capacity, np.int64)}
+                       "end_goal": np.full(capacity, -1, np.int64), "steps_to_end": np.zeros(capacity, np.int64),
+                       "episode": np.zeros(capacity, np.int64), "direction": np.zeros(capacity, np.int64),
+                       "next_direction": np.zeros(capacity, np.int64)}
 
     @property
     def cursor(self) -> int:
         return self.added % self.capacity
 
-    def add(self, obs, next_obs, action, picked) -> None:
+    def add(self, obs, next_obs, action, picked, episode, direction, next_direction) -> None:
         n = len(action)
         idx = (self.cursor + np.arange(n)) % self.capacity
-        for name, value in (("obs", obs), ("next_obs", next_obs), ("action", action), ("picked", picked)):
+        for name, value in (("obs", obs), ("next_obs", next_obs), ("action", action), ("picked", picked),
+                            ("episode", episode), ("direction", direction), ("next_direction", next_direction)):
             self.arrays[name][idx] = value
         self.arrays["end_goal"][idx] = -1
         self.added += n
@@ -121,13 +132,34 @@ class Replay:
         self.arrays["end_goal"][idx] = picked
         self.arrays["steps_to_end"][idx] = np.arange(len(counts))[::-1]
 
-    def sample(self, rng: np.random.Generator, batch: int, pickup_fraction: float) -> dict[str, np.ndarray]:
+    def sample(self, rng: np.random.Generator, batch: int, pickup_fraction: float,
+               augment: bool = False, lookahead: int = 0) -> dict[str, np.ndarray]:
+        """``batch`` transitions, ``pickup_fraction`` of them pickups; with ``augment`` each
+        under a random room symmetry (:mod:`cerlla.env.symmetry`).  With ``lookahead`` k,
+        also ``obs_ahead``, the state k steps after ``obs``, and ``ahead_valid``: whether
+        that state is stored and the episode had not ended before it."""
         valid = self.arrays["picked"][: self.size] >= 0
         pickups = np.flatnonzero(valid)
         n_pick = min(int(batch * pickup_fraction), len(pickups))
         idx = np.concatenate([rng.choice(pickups, n_pick) if n_pick else np.zeros(0, np.int64),
                               rng.integers(0, self.size, batch - n_pick)])
-        return {k: v[idx] for k, v in self.arrays.items()}
+        out = {k: v[idx] for k, v in self.arrays.items()}
+        if lookahead:
+            count = self.added - 1 - (self.cursor - 1 - idx) % self.capacity
+            ahead = (idx + lookahead * self.num_envs) % self.capacity
+            out["ahead_valid"] = ((count + lookahead * self.num_envs < self.added)
+                                  & (self.arrays["episode"][ahead] == out["episode"]))
+            out["obs_ahead"] = self.arrays["obs"][ahead]
+        if augment:
+            symmetry = rng.integers(0, NUM_SYMMETRIES, batch)
+            for k in np.unique(symmetry):
+                rows = symmetry == k
+                for name in ("obs", "next_obs", "obs_ahead")[: 3 if lookahead else 2]:
+                    out[name][rows] = transform_codes(out[name][rows], k)
+                out["action"][rows] = transform_actions(out["action"][rows], k)
+                for name in ("direction", "next_direction"):
+                    out[name][rows] = transform_directions(out[name][rows], k)
+        return out
 
 
 def value_range(gamma: float, penalty: float) -> tuple[float, torch.Tensor]:
@@ -150,19 +182,54 @@ def achieved_returns(steps_to_end: torch.Tensor, gamma: float) -> torch.Tensor:
     return (path[:, None] + discount[:, None] * end).float()
 
 
+def identity_labels(obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, picked: np.ndarray,
+                    direction: np.ndarray, next_direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Identity labels for the cells of ``s`` and ``s'`` that a transition changed, from observation alone.
+
+    Objects do not move, so after a turn the one changed cell is the agent's
+    (facing the observed ``direction``, before and after); after a pickup it
+    held the picked object (which the agent observes) and is empty after.
+    Other steps are left unlabelled (a move changes two cells, a toggle may
+    open a box).  Args: ``(B, 7, 7)`` cell codes of ``s`` and ``s'`` (compared
+    tile by tile: equal codes are equal pixels), ``(B,)`` actions, picked
+    objects (-1 none) and observed directions of ``s`` and ``s'``.
+    Returns two ``(B, 5, 5) int64`` label maps inside the walls: a class of
+    the identity head, or -100 (no label; the cross-entropy ignores it).
+    """
+    changed = (obs != next_obs)[:, INNER, INNER]
+    turned = ((action == LEFT) | (action == RIGHT))[:, None, None]
+    pickup = (picked >= 0)[:, None, None]
+    before = np.where(pickup, picked[:, None, None], np.where(turned, AGENT_KIND + direction[:, None, None], -100))
+    after = np.where(pickup, EMPTY_KIND, np.where(turned, AGENT_KIND + next_direction[:, None, None], -100))
+    labelled = changed & (pickup | turned)
+    return np.where(labelled, before, -100).astype(np.int64), np.where(labelled, after, -100).astype(np.int64)
+
+
 def td_targets(online: WVFNetwork, target: WVFNetwork, next_frames: torch.Tensor, picked: torch.Tensor,
                gamma: float, penalty: float, end_goal: torch.Tensor | None = None,
-               steps_to_end: torch.Tensor | None = None) -> torch.Tensor:
+               steps_to_end: torch.Tensor | None = None, ahead_frames: torch.Tensor | None = None,
+               ahead_valid: torch.Tensor | None = None, lookahead: int = 0) -> torch.Tensor:
     """All-goal targets ``(B, 2, 18)`` of both tasks for a batch of transitions.
 
     With ``end_goal`` (the object the episode ended by picking, -1 if unknown) and
     ``steps_to_end``, the achieved return lower-bounds the target of that goal.
+    With ``ahead_frames``, the states ``lookahead`` steps on (where ``ahead_valid``),
+    the k-step return ``-0.1 (1 - gamma^k) / (1 - gamma) + gamma^k max_a Q(s_k, g, a)``
+    lower-bounds every goal's target: in a deterministic room those steps and
+    then the best continuation are achievable (He et al.'s optimality tightening).
     """
+    lower, upper = value_range(gamma, penalty)
     with torch.no_grad():
         best = online(next_frames).argmax(dim=-1, keepdim=True)            # (B, 2, 18, 1)
         bootstrap = target(next_frames).gather(-1, best).squeeze(-1)        # (B, 2, 18)
-        lower, upper = value_range(gamma, penalty)
-        y = torch.minimum((STEP_REWARD + gamma * bootstrap).clamp(min=lower), upper)
+        y = STEP_REWARD + gamma * bootstrap
+        if ahead_frames is not None and bool(ahead_valid.any()):
+            rows = torch.nonzero(ahead_valid).squeeze(-1)
+            far = target(ahead_frames[rows]).amax(dim=-1)                     # (n, 2, 18)
+            discount = gamma ** lookahead
+            k_step = STEP_REWARD * (1 - discount) / (1 - gamma) + discount * far
+            y[rows] = torch.maximum(y[rows], k_step)
+        y = torch.minimum(y.clamp(min=lower), upper)
         ended = picked >= 0
         hit = F.one_hot(picked.clamp(min=0), NUM_OBJECTS).bool()             # (B, 18)
         y_end = torch.full_like(y, penalty)
@@ -190,11 +257,11 @@ class Pretrainer:
         self.target = WVFNetwork(cfg.channels, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
-        self.replay = Replay(cfg.buffer_size)
+        self.replay = Replay(cfg.buffer_size, cfg.num_envs)
         self.codec = FrameCodec()
         self.env = PickUpVectorEnv(cfg.num_envs)
         obs, _ = self.env.reset(seed=cfg.seed)
-        self.frames = obs["image"]
+        self.frames, self.direction = obs["image"], obs["direction"]
         self.behaviour_task = self.rng.integers(0, len(ATTRIBUTES), cfg.num_envs)
         self.episode_start = np.zeros(cfg.num_envs, dtype=np.int64)
         """Replay count ``added`` when each slot's episode began."""
@@ -225,33 +292,45 @@ class Pretrainer:
         actions = self.act()
         obs, _, terminated, truncated, info = self.env.step(actions)
         ended = terminated | truncated
-        next_frames = obs["image"].copy()
+        next_frames, next_direction = obs["image"].copy(), obs["direction"].copy()
         if ended.any():
             next_frames[ended] = info["final_obs"]["image"][ended]
+            next_direction[ended] = info["final_obs"]["direction"][ended]
             self.behaviour_task[ended] = self.rng.integers(0, len(ATTRIBUTES), int(ended.sum()))
-        self.replay.add(self.codec.encode(self.frames), self.codec.encode(next_frames), actions, info["picked"])
+        self.replay.add(self.codec.encode(self.frames), self.codec.encode(next_frames), actions, info["picked"],
+                        self.episode_start, self.direction, next_direction)
         for env in np.flatnonzero(ended):
             if terminated[env]:
                 self.replay.mark_episode(int(self.episode_start[env]), int(env), len(actions), int(info["picked"][env]))
             self.episode_start[env] = self.replay.added
-        self.frames = obs["image"]
+        self.frames, self.direction = obs["image"], obs["direction"]
         self.counter.add("train", len(actions))
 
     def update(self) -> float:
         c = self.cfg
-        batch = self.replay.sample(self.rng, c.batch_size, c.pickup_fraction)
+        batch = self.replay.sample(self.rng, c.batch_size, c.pickup_fraction, c.augment, c.lookahead)
         frames = torch.from_numpy(self.codec.decode(batch["obs"]))
         next_frames = torch.from_numpy(self.codec.decode(batch["next_obs"]))
         picked = torch.from_numpy(batch["picked"])
+        ahead = {}
+        if c.lookahead:
+            ahead = {"ahead_frames": torch.from_numpy(self.codec.decode(batch["obs_ahead"])),
+                     "ahead_valid": torch.from_numpy(batch["ahead_valid"]), "lookahead": c.lookahead}
         y = td_targets(self.online, self.target, next_frames, picked, c.gamma, c.penalty,
-                       torch.from_numpy(batch["end_goal"]), torch.from_numpy(batch["steps_to_end"]))
+                       torch.from_numpy(batch["end_goal"]), torch.from_numpy(batch["steps_to_end"]), **ahead)
         action = torch.from_numpy(batch["action"])
-        q = self.online(frames)                                              # (B, 2, 18, 7)
+        q, identity = self.online.forward_with_identity(frames)             # (B, 2, 18, 7), (B, 23, 5, 5)
         q_taken = q.gather(-1, action.view(-1, 1, 1, 1).expand(-1, 2, NUM_OBJECTS, 1)).squeeze(-1)
         weight = torch.ones_like(y)
         ended = picked >= 0
         weight[ended] += (c.hit_weight - 1) * F.one_hot(picked[ended], NUM_OBJECTS)[:, None, :]
         loss = (F.smooth_l1_loss(q_taken, y, reduction="none") * weight).sum() / weight.sum()
+        before, after = identity_labels(batch["obs"], batch["next_obs"], batch["action"], batch["picked"],
+                                        batch["direction"], batch["next_direction"])
+        if (before >= 0).any():
+            logits = torch.cat([identity, self.online.identity_logits(next_frames)])
+            labels = torch.from_numpy(np.concatenate([before, after]))
+            loss = loss + c.identity_weight * F.cross_entropy(logits, labels, ignore_index=-100)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
@@ -286,6 +365,7 @@ class Pretrainer:
         tensors["behaviour_task"] = torch.from_numpy(self.behaviour_task.copy())
         tensors["episode_start"] = torch.from_numpy(self.episode_start.copy())
         tensors["frames"] = torch.from_numpy(self.frames.copy())
+        tensors["direction"] = torch.from_numpy(self.direction.copy())
         tensors["torch_rng"] = torch.get_rng_state()
         meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": json.dumps(opt["param_groups"]),
                 "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
@@ -325,6 +405,7 @@ class Pretrainer:
         self.behaviour_task = tensors["behaviour_task"].numpy().copy()
         self.episode_start = tensors["episode_start"].numpy().copy()
         self.frames = tensors["frames"].numpy().copy()
+        self.direction = tensors["direction"].numpy().copy()
         torch.set_rng_state(tensors["torch_rng"])
         self.rng.bit_generator.state = json.loads(meta["rng"])
         self.counter = StepCounter(json.loads(meta["counter"]))

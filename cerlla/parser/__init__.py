@@ -1,0 +1,1 @@
+"""The semantic parser: language models that map instructions to WVF expressions."""

@@ -1,0 +1,362 @@
+"""The CERLLA learning loop: a parser that learns to write WVF expressions from rollouts alone.
+
+Each learning episode draws a task from the training set, asks the parser for
+a beam of candidate expressions at temperature 1, composes each into a WVF
+and runs it; a candidate that succeeds in at least 92 of 100 episodes becomes
+a verified example (the shorter expression wins for an instruction).  Every
+environment step counts (``validate`` in the step counter); the periodic
+temperature-0 evaluation on all tasks of the set is counted apart (``eval``).
+
+Protocols:
+
+- ``paper``: Table 3's prompt with BM25-retrieved examples, every candidate
+  rolled out 100 times.
+- ``cerlla`` (the default, local model): the model is fine-tuned on the
+  verified examples, decoding is grammar-constrained, and no step is wasted:
+  candidates whose goal set equals one already tried for the task are dropped
+  (the goal set comes from the WVF's hidden map, which the parser never
+  sees), candidates no shorter than the stored example are skipped,
+  candidates run shortest first until one passes, and each stops as soon as
+  its verdict is decided.  Each addition has its own ``--no-...`` switch.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from cerlla.config import arg
+from cerlla.domain.expression import ExpressionError, evaluate, length, parse
+from cerlla.domain.tasks import TASKS, Task
+from cerlla.parser.store import Example, ExampleStore
+from cerlla.steps import StepCounter
+
+STORE_FILE = "examples.jsonl"
+STATE_FILE = "state.json"
+LOG_FILE = "log.csv"
+PARSER_DIR = "parser"
+"""The fine-tuned model's weights, written when a cerlla-protocol run ends."""
+LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "wall_s")
+
+
+@dataclass
+class LearnConfig:
+    """Learn a semantic parser for the tasks from environment rollouts alone (CERLLA)."""
+
+    llm: str = arg("local", "language model: 'local' (SmolLM2-135M, offline) or 'openai:MODEL'")
+    protocol: str = arg("cerlla", "'cerlla' (fine-tuning and step savers) or 'paper' (in-context, as published)",
+                        choices=("cerlla", "paper"))
+    tasks: str = arg("all", "train on all 162 tasks, or on a seeded half (evaluated on both halves)",
+                     choices=("all", "half"))
+    task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to train on instead (quick checks)")
+    steps: int = arg(150_000, "budget of environment steps for validation rollouts")
+    seed: int = arg(0, "random seed (task draws, sampling, layouts, the half split)")
+    out: str = arg("runs/learn", "run directory: examples.jsonl, log.csv, curve.png, the parser's weights")
+    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    base_url: Optional[str] = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
+    beam: int = arg(10, "candidates sampled per learning episode")
+    temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
+    rollouts: int = arg(100, "validation episodes per candidate")
+    threshold: float = arg(0.92, "success rate that makes a candidate a verified example")
+    eval_every: int = arg(25_000, "learning steps between temperature-0 evaluations on all tasks of the set")
+    eval_episodes: int = arg(100, "episodes per task at each evaluation")
+    finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
+    finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
+    focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")
+    constrained: bool = arg(True, "cerlla: grammar-constrained decoding")
+    prefixes: bool = arg(True, "cerlla: each sample's top-level prefixes are candidates too")
+    dedupe: bool = arg(True, "cerlla: drop candidates whose goal set was already tried for the task")
+    sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
+    json: bool = arg(False, "print a JSON summary as the last line")
+    resume: bool = arg(False, "continue the run in --out")
+
+    def effective(self) -> "LearnConfig":
+        """The paper protocol turns every cerlla addition off."""
+        if self.protocol == "paper":
+            return LearnConfig(**{**asdict(self), "finetune": False, "constrained": False, "prefixes": False, "focus_unsolved": False,
+                                  "dedupe": False, "sequential": False})
+        return self
+
+
+def split_tasks(mode: str, seed: int) -> tuple[list[Task], list[Task]]:
+    """``(train, held_out)``: all tasks and none, or a seeded random 81/81 split."""
+    if mode == "all":
+        return list(TASKS), []
+    order = np.random.default_rng(seed).permutation(len(TASKS))
+    half = len(TASKS) // 2
+    return [TASKS[i] for i in sorted(order[:half])], [TASKS[i] for i in sorted(order[half:])]
+
+
+def parse_or_none(text: str):
+    try:
+        return parse(text)
+    except ExpressionError:
+        return None
+
+
+class Learner:
+    """The loop, its parser, its store and its evaluation (see the module docstring)."""
+
+    def __init__(self, cfg: LearnConfig, progress=print, llm=None):
+        """``llm``: an already loaded language model to use instead of loading ``cfg.llm``."""
+        from cerlla.parser.llm import make_model
+        from cerlla.parser.parsers import FinetunedParser, InContextParser
+        from cerlla.wvf.checkpoint import load_wvf
+
+        self.cfg = cfg.effective()
+        self.out = Path(cfg.out)
+        self.progress = progress
+        self.wvf = load_wvf(cfg.wvf)
+        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed)
+        if cfg.task_ids:
+            self.train_tasks, self.held_out = [TASKS[int(i)] for i in cfg.task_ids.split(",")], []
+        self.out.mkdir(parents=True, exist_ok=True)
+        if not cfg.resume:
+            for name in (STORE_FILE, STATE_FILE, LOG_FILE):
+                (self.out / name).unlink(missing_ok=True)
+        self.store = ExampleStore(self.out / STORE_FILE)
+        self.llm = llm or make_model(cfg.llm, cfg.base_url, progress)
+        if self.cfg.finetune:
+            self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
+                                          constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
+                                          seed=cfg.seed)
+        else:
+            self.parser = InContextParser(self.llm, self.store, constrained=self.cfg.constrained)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.counter = StepCounter()
+        self.episodes, self.wall_s = 0, 0.0
+        self.tried: dict[str, set[int]] = {}
+        """Goal sets already rolled out per instruction (dedupe)."""
+        self.last_eval: dict = {}
+        if cfg.resume and (self.out / STATE_FILE).exists():
+            state = json.loads((self.out / STATE_FILE).read_text())
+            self.counter = StepCounter(state["counter"])
+            self.episodes, self.wall_s = state["episodes"], state["wall_s"]
+            self.rng.bit_generator.state = state["rng"]
+            self.tried = {k: set(v) for k, v in state["tried"].items()}
+            self.last_eval = state["last_eval"]
+            if self.cfg.finetune and len(self.store):
+                self.parser.fit(steps=self.cfg.finetune_steps * len(self.store))   # catch up on the store
+            progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
+
+    # ------------------------------------------------------------ one learning episode
+
+    def candidates(self, task: Task) -> list[str]:
+        """The beam, filtered and ordered as the protocol says."""
+        texts = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature)
+        if not self.cfg.dedupe and not self.cfg.sequential:
+            return texts
+        stored = self.store.examples.get(task.instruction)
+        tried = self.tried.setdefault(task.instruction, set())
+        keep = []
+        for text in texts:
+            tree = parse_or_none(text)
+            if tree is None:
+                continue
+            if self.cfg.sequential and stored is not None and length(tree) >= stored.length:
+                continue                                   # could not replace the stored example
+            if self.cfg.dedupe:
+                goals = evaluate(tree, self.wvf.symbol_map)
+                if goals in tried:
+                    continue
+                tried.add(goals)
+            keep.append(text)
+        if self.cfg.sequential:
+            keep.sort(key=lambda t: length(parse(t)))
+        return keep
+
+    def learning_episode(self) -> Optional[Example]:
+        from cerlla.wvf.evaluate import validate
+
+        pool = self.train_tasks
+        if self.cfg.focus_unsolved:
+            pool = [t for t in self.train_tasks if t.instruction not in self.store] or self.train_tasks
+        task = pool[self.rng.integers(len(pool))]
+        verified = None
+        for text in self.candidates(task):
+            tree = parse_or_none(text)
+            if tree is None:
+                continue                                   # a failed candidate, no steps
+            passed, wins, played = validate(
+                self.wvf.q_values, task, tree, self.cfg.rollouts, self.cfg.threshold,
+                seed=int(self.rng.integers(2**31)), counter=self.counter, symbol_map=self.wvf.symbol_map,
+                stop_early=self.cfg.sequential)
+            if passed:
+                example = Example(task.instruction, text, wins / played, self.counter["validate"])
+                if self.store.add(example):
+                    verified = example
+                if self.cfg.sequential:
+                    break
+        self.episodes += 1
+        return verified
+
+    # ------------------------------------------------------------ evaluation
+
+    def evaluate(self) -> dict:
+        """T=0 parse of every task of each set, ``eval_episodes`` episodes each; the oracle on the same layouts."""
+        from cerlla.wvf.evaluate import rollout_success
+
+        result = {}
+        for name, tasks in (("train", self.train_tasks), ("held_out", self.held_out)):
+            if not tasks:
+                continue
+            parses = self.parser.greedy([t.instruction for t in tasks])
+            trees = [parse_or_none(p) for p in parses]
+            seed = 50_000 + self.episodes
+            rates = rollout_success(self.wvf.q_values, tasks, trees, self.cfg.eval_episodes, seed,
+                                    self.counter, "eval", self.wvf.symbol_map)
+            oracle = rollout_success(self.wvf.q_values, tasks, [t.tree for t in tasks], self.cfg.eval_episodes,
+                                     seed, self.counter, "eval_oracle")
+            result[name] = {"eval_mean": float(rates.mean()), "oracle_mean": float(oracle.mean()),
+                            "parses": dict(zip([t.instruction for t in tasks], parses)),
+                            "success": dict(zip([t.instruction for t in tasks], rates.tolist()))}
+        self.last_eval = result
+        return result
+
+    # ------------------------------------------------------------ the run
+
+    def save(self) -> None:
+        from cerlla.wvf.checkpoint import atomic_write_text
+
+        state = {"config": asdict(self.cfg), "counter": self.counter.to_dict(), "episodes": self.episodes,
+                 "wall_s": self.wall_s, "rng": self.rng.bit_generator.state,
+                 "tried": {k: sorted(v) for k, v in self.tried.items()}, "last_eval": self.last_eval}
+        atomic_write_text(self.out / STATE_FILE, json.dumps(state))
+
+    def log(self, row: dict) -> None:
+        import csv
+
+        path = self.out / LOG_FILE
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def eval_and_log(self) -> None:
+        result = self.evaluate()
+        train = result["train"]
+        row = {"env_steps": self.counter["validate"], "learning_episodes": self.episodes,
+               "solved": len(self.store), "eval_mean": round(train["eval_mean"], 4),
+               "oracle_mean": round(train["oracle_mean"], 4), "wall_s": round(self.wall_s, 1)}
+        self.log(row)
+        held = result.get("held_out")
+        extra = f"  held-out {held['eval_mean']:.1%} (oracle {held['oracle_mean']:.1%})" if held else ""
+        self.progress(f"eval at {row['env_steps']:,} steps: T=0 success {train['eval_mean']:.1%} "
+                      f"(oracle {train['oracle_mean']:.1%}), {row['solved']} tasks solved{extra}")
+        plot_learning(self.out / LOG_FILE, self.out / "curve.png")
+
+    def run(self) -> dict:
+        c = self.cfg
+        start = time.perf_counter()
+        steps0 = self.counter["validate"]
+        next_eval = (self.counter["validate"] // c.eval_every + 1) * c.eval_every
+        if not (self.out / LOG_FILE).exists():
+            self.eval_and_log()
+        while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
+            example = self.learning_episode()
+            if example is not None and c.finetune:
+                loss = self.parser.fit((example.instruction, example.expression))
+                self.progress(f"  fine-tuned on {len(self.store)} examples, loss {loss:.3f}")
+            elapsed = time.perf_counter() - start
+            steps = self.counter["validate"]
+            sps = (steps - steps0) / max(elapsed, 1e-9)
+            eta = (c.steps - steps) / max(sps, 1e-9)
+            if example is not None or self.episodes % 10 == 0:
+                last = f"new: {example.instruction!r} -> {example.expression}" if example else ""
+                self.progress(f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved "
+                              f"{len(self.store)}/{len(self.train_tasks)}  {sps:,.0f} steps/s  "
+                              f"ETA {eta / 60:.1f} min  {last}")
+            if steps >= next_eval:
+                next_eval += c.eval_every
+                self.wall_s += time.perf_counter() - start
+                start, steps0 = time.perf_counter(), steps
+                self.eval_and_log()
+                self.save()
+        self.wall_s += time.perf_counter() - start
+        self.eval_and_log()
+        self.save()
+        if c.finetune:
+            self.parser.llm.model.save_pretrained(self.out / PARSER_DIR)
+            self.parser.llm.tokenizer.save_pretrained(self.out / PARSER_DIR)
+        train = self.last_eval["train"]
+        summary = {"env_steps": self.counter["validate"], "solved": len(self.store),
+                   "eval_mean": round(train["eval_mean"], 4), "oracle_mean": round(train["oracle_mean"], 4)}
+        if "held_out" in self.last_eval:
+            summary["held_out_eval_mean"] = round(self.last_eval["held_out"]["eval_mean"], 4)
+            summary["held_out_oracle_mean"] = round(self.last_eval["held_out"]["oracle_mean"], 4)
+        summary["wall_s"] = round(self.wall_s, 1)
+        return summary
+
+
+class RunParser:
+    """A finished (or interrupted) run's parser, for ``cerlla parse``."""
+
+    def __init__(self, parser):
+        self.parser = parser
+
+    def parse(self, instructions: list[str], wvf) -> list[dict]:
+        """``[{"instruction", "expression", "goals"}]``: the T=0 parse and, from the hidden map,
+        the goals it selects (``[]`` when the parse is not a valid expression)."""
+        from cerlla.domain.attributes import goals_of_mask
+
+        rows = []
+        for instruction, expression in zip(instructions, self.parser.greedy(instructions)):
+            tree = parse_or_none(expression)
+            goals = goals_of_mask(evaluate(tree, wvf.symbol_map)) if tree is not None else []
+            rows.append({"instruction": instruction, "expression": expression, "goals": [list(g) for g in goals]})
+        return rows
+
+
+def load_run_parser(run_dir: str | Path):
+    """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
+    else its language model with its example store in the prompt."""
+    from cerlla.parser.llm import LocalModel, make_model
+    from cerlla.parser.parsers import FinetunedParser, InContextParser
+    from cerlla.wvf.checkpoint import load_wvf
+
+    run = Path(run_dir)
+    if not (run / STATE_FILE).exists():
+        raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
+    cfg = LearnConfig(**json.loads((run / STATE_FILE).read_text())["config"])
+    store = ExampleStore(run / STORE_FILE)
+    if cfg.finetune:
+        if not (run / PARSER_DIR).exists():
+            raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written when the run ends)")
+        parser = FinetunedParser(LocalModel(path=run / PARSER_DIR), store, constrained=cfg.constrained)
+    else:
+        parser = InContextParser(make_model(cfg.llm, cfg.base_url), store, constrained=cfg.constrained)
+    return RunParser(parser), load_wvf(cfg.wvf)
+
+
+def plot_learning(log_path: Path, png_path: Path) -> None:
+    """T=0 success and the oracle's against validation steps, with tasks solved, as PNG."""
+    import csv
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(log_path.open()))
+    if not rows:
+        return
+    x = [int(r["env_steps"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(x, [float(r["eval_mean"]) for r in rows], marker="o", label="CERLLA (T=0 parse)")
+    ax.plot(x, [float(r["oracle_mean"]) for r in rows], linestyle="--", label="oracle")
+    ax.set_xlabel("environment steps (validation rollouts)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1.02)
+    twin = ax.twinx()
+    twin.plot(x, [int(r["solved"]) for r in rows], color="grey", alpha=0.5, label="tasks solved")
+    twin.set_ylabel("tasks with a verified example")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,94 @@
+"""The parser's parts that need no language model: prompt, store, retrieval, candidates, validation."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cerlla.domain.expression import parse
+from cerlla.domain.tasks import TASKS, task_by_instruction
+from cerlla.parser.learn import split_tasks
+from cerlla.parser.parsers import top_level_prefixes
+from cerlla.parser.prompt import SYSTEM_PROMPT, paper_messages
+from cerlla.parser.store import Example, ExampleStore
+from cerlla.steps import StepCounter
+from cerlla.wvf.checkpoint import load_wvf
+from cerlla.wvf.evaluate import validate
+
+
+def test_prompt_is_table_3():
+    assert SYSTEM_PROMPT.startswith("We are going to map sentences to Boolean expressions. The Boolean expression "
+                                    "variable Symbols are numbered 0 to 8, e.g. Symbol_0, Symbol_1... The operators "
+                                    "are and : &, or : |, not : ~.")
+    assert SYSTEM_PROMPT.endswith("Respond only with the list of Boolean expressions. Never say anything else.")
+    examples = [(f"pick up thing {i}", f"Symbol_{i % 9}") for i in range(12)]
+    messages = paper_messages("pick up a red object that is not a ball", examples)
+    assert messages[0] == {"role": "system", "content": SYSTEM_PROMPT}
+    assert [m["role"] for m in messages[1:]] == ["user", "assistant"] * 10 + ["user"]
+    assert messages[-1]["content"] == "pick up a red object that is not a ball"
+    assert messages[-3:-1] == [{"role": "user", "content": "pick up thing 0"},
+                               {"role": "assistant", "content": "Symbol_0"}]  # the nearest sits last
+
+
+def test_store_keeps_the_shorter_expression_and_persists(tmp_path):
+    path = tmp_path / "examples.jsonl"
+    store = ExampleStore(path)
+    assert store.add(Example("pick up a red key", "Symbol_1 & Symbol_2 & Symbol_2", 0.95, 10))
+    assert store.add(Example("pick up a red key", "Symbol_1 & Symbol_2", 0.93, 20))
+    assert not store.add(Example("pick up a red key", "Symbol_2 & Symbol_1", 0.99, 30))  # not shorter
+    assert not store.add(Example("pick up a red key", "Symbol_1 & Symbol_2 & ~~Symbol_2", 1.0, 40))
+    assert store.examples["pick up a red key"].expression == "Symbol_1 & Symbol_2"
+    again = ExampleStore(path)
+    assert again.pairs() == store.pairs()
+    assert len(path.read_text().splitlines()) == 2
+
+
+def test_bm25_retrieves_the_nearest_instructions():
+    store = ExampleStore()
+    for i, t in enumerate(TASKS[::7]):
+        store.add(Example(t.instruction, f"Symbol_{i % 9}", 1.0, 0))
+    target = TASKS[::7][3].instruction
+    assert store.retrieve(target, k=1)[0][0] == target
+    near = store.retrieve("pick up a red key", k=3)
+    assert len(near) == 3 and all("red" in i or "key" in i for i, _ in near)
+    assert len(store.retrieve("pick up a red key", k=100)) == len(store)
+
+
+def test_top_level_prefixes():
+    assert top_level_prefixes("Symbol_1 & (Symbol_2 | Symbol_3) | ~Symbol_4") == [
+        "Symbol_1", "Symbol_1 & (Symbol_2 | Symbol_3)", "Symbol_1 & (Symbol_2 | Symbol_3) | ~Symbol_4"]
+    assert top_level_prefixes("~(Symbol_0 & Symbol_1)") == ["~(Symbol_0 & Symbol_1)"]
+
+
+def test_half_split_is_seeded_and_disjoint():
+    train, held = split_tasks("half", 3)
+    assert len(train) == len(held) == 81
+    assert not {t.instruction for t in train} & {t.instruction for t in held}
+    assert split_tasks("half", 3) == (train, held) and split_tasks("half", 4) != (train, held)
+
+
+@pytest.fixture(scope="module")
+def wvf():
+    return load_wvf()
+
+
+def test_sequential_validation_gives_the_full_verdict_for_fewer_steps(wvf):
+    """On the shipped WVFs: the verdict of early stopping equals that of all 100 episodes,
+    at thresholds on both sides of each expression's true success rate."""
+    inverse = {a: s for s, a in wvf.symbol_map.items()}
+    task = task_by_instruction("pick up a red object that is not a key")
+    right = parse(f"{inverse['red']} & ~{inverse['key']}")
+    wrong = parse(f"{inverse['red']}")
+    for tree in (right, wrong):
+        full = StepCounter()
+        _, wins, played = validate(wvf.q_values, task, tree, 100, 0.0, 5, full, wvf.symbol_map, stop_early=False)
+        assert played == 100
+        for threshold in (wins / 100, wins / 100 + 0.01, 0.92):
+            quick, slow = StepCounter(), StepCounter()
+            fast_verdict = validate(wvf.q_values, task, tree, 100, threshold, 5, quick, wvf.symbol_map, stop_early=True)[0]
+            full_verdict = validate(wvf.q_values, task, tree, 100, threshold, 5, slow, wvf.symbol_map, stop_early=False)[0]
+            assert fast_verdict == full_verdict == (wins >= np.ceil(threshold * 100 - 1e-9))
+            assert quick["validate"] <= slow["validate"] == full["validate"]
+    quick = StepCounter()
+    validate(wvf.q_values, task, wrong, 100, 0.92, 5, quick, wvf.symbol_map)
+    assert quick["validate"] < full["validate"] / 2
