@@ -264,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     def add(subparsers, name, config_cls, run):
         p = subparsers.add_parser(name, help=config_cls.__doc__.splitlines()[0], description=config_cls.__doc__)
         add_config(p, config_cls)
-        p.set_defaults(config_cls=config_cls, run=run)
+        p.set_defaults(_config_cls=config_cls, _run=run)
 
     for name, (config_cls, run) in _commands().items():
         add(sub, name, config_cls, run)
@@ -277,9 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = config_from_args(args.config_cls, args)
+    cfg = config_from_args(args._config_cls, args)
     try:
-        args.run(cfg)
+        args._run(cfg)
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
     except (KeyError, ValueError, RuntimeError, FileNotFoundError) as err:

@@ -65,3 +65,14 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 def test_bench_env_json():
     out = json.loads(cerlla("bench", "env", "--json", "--seconds", "0.2", "--num-envs", "8").stdout)
     assert set(out) == {"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"} and out["num_envs"] == 8
+
+
+def test_parse_names_a_directory_that_is_not_a_run(tmp_path):
+    proc = cerlla("parse", "pick up a red ball", "--run", str(tmp_path), check=False)
+    assert proc.returncode == 2
+    assert "not a learning run" in proc.stderr and str(tmp_path) in proc.stderr
+
+
+def test_learn_rejects_an_unknown_model(tmp_path):
+    proc = cerlla("learn", "--llm", "nonsense", "--out", str(tmp_path), check=False)
+    assert proc.returncode == 2 and "unknown --llm 'nonsense'" in proc.stderr
