@@ -34,3 +34,17 @@ def test_constrained_decoding_yields_only_valid_expressions(local):
     assert not is_valid_prefix("Symbol_1 & & Symbol_2") and not is_valid_prefix("pick Symbol_1")
     greedy = local.greedy_batch(["Sentence: pick up a key\nExpression:"] * 2, max_new_tokens=16, constrained=True)
     assert greedy[0] == greedy[1] and is_valid_prefix(greedy[0])
+
+
+def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
+    """Two single-attribute tasks, learned from rollouts alone by the local model; then parsed."""
+    from cerlla.parser.learn import LearnConfig, Learner, load_run_parser
+
+    cfg = LearnConfig(task_ids="150,144", steps=30_000, seed=0, out=str(tmp_path), eval_every=10**9,
+                      eval_episodes=20)
+    summary = Learner(cfg, progress=lambda m: None, llm=local).run()
+    assert summary["solved"] == 2 and summary["env_steps"] < 30_000, summary
+    assert summary["eval_mean"] >= summary["oracle_mean"] - 0.05, summary
+    parser, wvf = load_run_parser(tmp_path)
+    goals = parser.parse(["pick up a red object"], wvf)[0]["goals"]
+    assert sorted(goals) == [["red", "ball"], ["red", "box"], ["red", "key"]]

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+import torch
 
 from cerlla.config import arg
 from cerlla.domain.expression import ExpressionError, evaluate, length, parse
@@ -128,6 +129,7 @@ class Learner:
         else:
             self.parser = InContextParser(self.llm, self.store, constrained=self.cfg.constrained)
         self.rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(cfg.seed)                         # the language model's sampling
         self.counter = StepCounter()
         self.episodes, self.wall_s = 0, 0.0
         self.tried: dict[str, set[int]] = {}
@@ -147,10 +149,21 @@ class Learner:
     # ------------------------------------------------------------ one learning episode
 
     def candidates(self, task: Task) -> list[str]:
-        """The beam, filtered and ordered as the protocol says."""
-        texts = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature)
+        """The beam, filtered and ordered as the protocol says.  With ``dedupe``, a beam that
+        brings nothing new is drawn again hotter (x1.5, then x2): a fine-tuned model tends to
+        repeat the expressions it was trained on."""
         if not self.cfg.dedupe and not self.cfg.sequential:
-            return texts
+            return self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature)
+        for heat in (1.0, 1.5, 2.0) if self.cfg.dedupe else (1.0,):
+            keep = self.filtered(task, self.parser.propose(task.instruction, self.cfg.beam,
+                                                           self.cfg.temperature * heat))
+            if keep:
+                break
+        return keep
+
+    def filtered(self, task: Task, texts: list[str]) -> list[str]:
+        """Valid candidates that could still change the store, new goal sets only (``dedupe``),
+        shortest first (``sequential``)."""
         stored = self.store.examples.get(task.instruction)
         tried = self.tried.setdefault(task.instruction, set())
         keep = []
@@ -194,6 +207,16 @@ class Learner:
                     break
         self.episodes += 1
         return verified
+
+    def refit(self, example: Example, max_rounds: int = 4) -> tuple[float, int]:
+        """Fine-tune on the store with ``example`` in every batch until the greedy parse
+        reproduces every stored expression (or ``max_rounds``); ``(last loss, rounds)``."""
+        pairs = self.store.pairs()
+        for rounds in range(1, max_rounds + 1):
+            loss = self.parser.fit((example.instruction, example.expression))
+            if self.parser.greedy([i for i, _ in pairs]) == [e for _, e in pairs]:
+                break
+        return loss, rounds
 
     # ------------------------------------------------------------ evaluation
 
@@ -262,8 +285,8 @@ class Learner:
         while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
             example = self.learning_episode()
             if example is not None and c.finetune:
-                loss = self.parser.fit((example.instruction, example.expression))
-                self.progress(f"  fine-tuned on {len(self.store)} examples, loss {loss:.3f}")
+                loss, rounds = self.refit(example)
+                self.progress(f"  fine-tuned on {len(self.store)} examples ({rounds} rounds), loss {loss:.3f}")
             elapsed = time.perf_counter() - start
             steps = self.counter["validate"]
             sps = (steps - steps0) / max(elapsed, 1e-9)
