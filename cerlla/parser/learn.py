@@ -252,15 +252,9 @@ class Learner:
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:
-        import csv
+        from cerlla.wvf.checkpoint import append_csv_row
 
-        path = self.out / LOG_FILE
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        append_csv_row(self.out / LOG_FILE, LOG_FIELDS, row)
 
     def eval_and_log(self) -> None:
         result = self.evaluate()

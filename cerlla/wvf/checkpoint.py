@@ -65,6 +65,18 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def append_csv_row(path: Path, fields: tuple[str, ...], row: dict) -> None:
+    """Append ``row`` to the CSV log at ``path``, writing the header first if the file is new."""
+    import csv
+
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
 def read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     """Tensors and metadata of a safetensors file, or a :class:`CheckpointError` saying why not."""
     from safetensors import safe_open

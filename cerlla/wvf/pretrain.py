@@ -47,7 +47,7 @@ from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_cod
 from cerlla.env.vector import LEFT, RIGHT
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
-from cerlla.wvf.checkpoint import CheckpointError, atomic_save, random_symbol_map, read_safetensors, save_wvf
+from cerlla.wvf.checkpoint import CheckpointError, append_csv_row, atomic_save, random_symbol_map, read_safetensors, save_wvf
 from cerlla.wvf.compose import goal_vector, greedy_actions, select
 from cerlla.wvf.evaluate import basis_success
 from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND, INNER, MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
@@ -415,13 +415,7 @@ class Pretrainer:
     # ------------------------------------------------------------ the run
 
     def log(self, row: dict) -> None:
-        path = self.out / LOG_FILE
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        append_csv_row(self.out / LOG_FILE, LOG_FIELDS, row)
 
     def run(self, progress=print) -> dict:
         c = self.cfg
