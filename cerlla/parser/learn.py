@@ -17,13 +17,24 @@ Protocols:
   (the goal set comes from the WVF's hidden map, which the parser never
   sees), candidates no shorter than the stored example are skipped,
   candidates run shortest first until one passes, and each stops as soon as
-  its verdict is decided.  Each addition has its own ``--no-...`` switch.
+  its verdict is decided.  On top of those: a curriculum (unsolved tasks with
+  the fewest words and attempts first), the model's temperature-0 parse as
+  the first candidate, each symbol that no verified example uses yet among an
+  unsolved task's candidates (the grammar's shortest expressions: they find
+  what a symbol means far sooner than samples from a model that does not know
+  yet), and ranking by success: every candidate for a task
+  faces the same fixed validation episodes, and one replaces the stored
+  example only with more wins (or as many and shorter), so a narrow
+  expression that happens to pass a broad task ("purple" for "not grey")
+  gives way to the right one.  Each addition has its own ``--no-...`` switch.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
@@ -32,7 +43,7 @@ import numpy as np
 import torch
 
 from cerlla.config import arg
-from cerlla.domain.expression import ExpressionError, evaluate, length, parse
+from cerlla.domain.expression import SYMBOLS, ExpressionError, evaluate, length, operands_of, parse
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
@@ -73,6 +84,12 @@ class LearnConfig:
     prefixes: bool = arg(True, "cerlla: each sample's top-level prefixes are candidates too")
     dedupe: bool = arg(True, "cerlla: drop candidates whose goal set was already tried for the task")
     sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
+    curriculum: bool = arg(True, "cerlla: draw the unsolved tasks with the fewest words plus attempts first")
+    greedy_first: bool = arg(True, "cerlla: the model's temperature-0 parse is the beam's first candidate")
+    atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
+                            "uses yet (the grammar's shortest expressions)")
+    rank: bool = arg(True, "cerlla: same validation episodes for every candidate of a task; keep the most wins, "
+                           "then the shortest")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
 
@@ -80,7 +97,8 @@ class LearnConfig:
         """The paper protocol turns every cerlla addition off."""
         if self.protocol == "paper":
             return LearnConfig(**{**asdict(self), "finetune": False, "constrained": False, "prefixes": False, "focus_unsolved": False,
-                                  "dedupe": False, "sequential": False})
+                                  "dedupe": False, "sequential": False, "curriculum": False,
+                                  "greedy_first": False, "atoms": False, "rank": False})
         return self
 
 
@@ -120,7 +138,7 @@ class Learner:
         if not cfg.resume:
             for name in (STORE_FILE, STATE_FILE, LOG_FILE):
                 (self.out / name).unlink(missing_ok=True)
-        self.store = ExampleStore(self.out / STORE_FILE)
+        self.store = ExampleStore(self.out / STORE_FILE, prefer="success" if self.cfg.rank else "shorter")
         self.llm = llm or make_model(cfg.llm, cfg.base_url, progress)
         if self.cfg.finetune:
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
@@ -134,6 +152,10 @@ class Learner:
         self.episodes, self.wall_s = 0, 0.0
         self.tried: dict[str, set[int]] = {}
         """Goal sets already rolled out per instruction (dedupe)."""
+        self.attempts: dict[str, int] = {}
+        """Learning episodes spent on each instruction (curriculum)."""
+        self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
+        """Wall time of the loop's three parts (evaluation apart)."""
         self.last_eval: dict = {}
         if cfg.resume and (self.out / STATE_FILE).exists():
             state = json.loads((self.out / STATE_FILE).read_text())
@@ -141,10 +163,42 @@ class Learner:
             self.episodes, self.wall_s = state["episodes"], state["wall_s"]
             self.rng.bit_generator.state = state["rng"]
             self.tried = {k: set(v) for k, v in state["tried"].items()}
+            self.attempts, self.seconds = state["attempts"], state["seconds"]
             self.last_eval = state["last_eval"]
-            if self.cfg.finetune and len(self.store):
-                self.parser.fit(steps=self.cfg.finetune_steps * len(self.store))   # catch up on the store
+            if self.cfg.finetune:
+                self.restore_parser()
             progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
+
+    def save_parser(self) -> None:
+        """The fine-tuned weights to ``out/parser/`` (swapped in whole, so a kill leaves a loadable copy)."""
+        final, tmp, old = (self.out / PARSER_DIR, self.out / f"{PARSER_DIR}.tmp", self.out / f"{PARSER_DIR}.old")
+        shutil.rmtree(tmp, ignore_errors=True)
+        self.parser.llm.model.save_pretrained(tmp)
+        self.parser.llm.tokenizer.save_pretrained(tmp)
+        if final.exists():
+            final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+
+    def restore_parser(self) -> None:
+        """On resume: the last saved fine-tuned weights (the optimizer's moments restart), then
+        fine-tuning until the greedy parse reproduces the store, which may have grown since."""
+        from transformers import AutoModelForCausalLM
+
+        saved = self.out / PARSER_DIR
+        if saved.exists():
+            weights = AutoModelForCausalLM.from_pretrained(saved, dtype=torch.float32).state_dict()
+            self.parser.llm.model.load_state_dict(weights)
+        if len(self.store):
+            self.refit(None, max_rounds=8)
+
+    @contextmanager
+    def timed(self, part: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[part] += time.perf_counter() - start
 
     # ------------------------------------------------------------ one learning episode
 
@@ -152,18 +206,24 @@ class Learner:
         """The beam, filtered and ordered as the protocol says.  With ``dedupe``, a beam that
         brings nothing new is drawn again hotter (x1.5, then x2): a fine-tuned model tends to
         repeat the expressions it was trained on."""
+        first = self.parser.greedy([task.instruction]) if self.cfg.greedy_first else []
+        atoms = []
+        if self.cfg.atoms and task.instruction not in self.store:
+            used = {v for e in self.store.examples.values() for v in operands_of(parse(e.expression))}
+            atoms = [symbol for symbol in SYMBOLS if symbol not in used]
         if not self.cfg.dedupe and not self.cfg.sequential:
-            return self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature)
+            return first + self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature) + atoms
+        keep = self.filtered(task, first)
         for heat in (1.0, 1.5, 2.0) if self.cfg.dedupe else (1.0,):
-            keep = self.filtered(task, self.parser.propose(task.instruction, self.cfg.beam,
-                                                           self.cfg.temperature * heat))
+            keep += self.filtered(task, self.parser.propose(task.instruction, self.cfg.beam,
+                                                            self.cfg.temperature * heat) + atoms)
             if keep:
                 break
         return keep
 
     def filtered(self, task: Task, texts: list[str]) -> list[str]:
-        """Valid candidates that could still change the store, new goal sets only (``dedupe``),
-        shortest first (``sequential``)."""
+        """Valid candidates that could still change the store (even with every episode won),
+        new goal sets only (``dedupe``), shortest first (``sequential``)."""
         stored = self.store.examples.get(task.instruction)
         tried = self.tried.setdefault(task.instruction, set())
         keep = []
@@ -171,7 +231,7 @@ class Learner:
             tree = parse_or_none(text)
             if tree is None:
                 continue
-            if self.cfg.sequential and stored is not None and length(tree) >= stored.length:
+            if self.cfg.sequential and not self.store.better(Example(task.instruction, text, 1.0, 0), stored):
                 continue                                   # could not replace the stored example
             if self.cfg.dedupe:
                 goals = evaluate(tree, self.wvf.symbol_map)
@@ -180,40 +240,70 @@ class Learner:
                 tried.add(goals)
             keep.append(text)
         if self.cfg.sequential:
-            keep.sort(key=lambda t: length(parse(t)))
+            keep.sort(key=lambda t: length(parse(t)))     # stable: a lone greedy parse stays as it is
         return keep
 
+    def draw_task(self) -> Task:
+        """The next learning episode's task: uniform over the training set, or over its unsolved
+        tasks (``focus_unsolved``), or among those with the fewest words plus attempts (``curriculum``)."""
+        pool = self.train_tasks
+        if self.cfg.focus_unsolved or self.cfg.curriculum:
+            pool = [t for t in self.train_tasks if t.instruction not in self.store] or self.train_tasks
+        if self.cfg.curriculum:
+            rank = [len(t.instruction.split()) + self.attempts.get(t.instruction, 0) for t in pool]
+            pool = [t for t, r in zip(pool, rank) if r == min(rank)]
+        return pool[self.rng.integers(len(pool))]
+
+    def validation_seed(self, task: Task) -> int:
+        """Layout seed of a candidate's validation: fixed per task with ``rank`` (all candidates
+        of a task face the same episodes), else fresh."""
+        if self.cfg.rank:
+            return int(np.random.SeedSequence([self.cfg.seed, TASKS.index(task)]).generate_state(1)[0])
+        return int(self.rng.integers(2**31))
+
     def learning_episode(self) -> Optional[Example]:
+        """Draw a task, try its candidates; the example it verified and stored, if any."""
         from cerlla.wvf.evaluate import validate
 
-        pool = self.train_tasks
-        if self.cfg.focus_unsolved:
-            pool = [t for t in self.train_tasks if t.instruction not in self.store] or self.train_tasks
-        task = pool[self.rng.integers(len(pool))]
+        c = self.cfg
+        task = self.draw_task()
+        self.attempts[task.instruction] = self.attempts.get(task.instruction, 0) + 1
+        base_need = int(np.ceil(c.threshold * c.rollouts - 1e-9))
         verified = None
-        for text in self.candidates(task):
+        with self.timed("sampling"):
+            candidates = self.candidates(task)
+        for text in candidates:
             tree = parse_or_none(text)
             if tree is None:
                 continue                                   # a failed candidate, no steps
-            passed, wins, played = validate(
-                self.wvf.q_values, task, tree, self.cfg.rollouts, self.cfg.threshold,
-                seed=int(self.rng.integers(2**31)), counter=self.counter, symbol_map=self.wvf.symbol_map,
-                stop_early=self.cfg.sequential)
+            need = base_need
+            best = self.store.examples.get(task.instruction)
+            if c.rank and best is not None:                # must beat the best so far on the same episodes
+                best_wins = int(round(best.success * c.rollouts))
+                need = max(need, best_wins + (length(tree) >= best.length))
+                if need > c.rollouts:
+                    continue                               # cannot beat it any more
+            with self.timed("rollouts"):
+                passed, wins, played = validate(
+                    self.wvf.q_values, task, tree, c.rollouts, c.threshold, seed=self.validation_seed(task),
+                    counter=self.counter, symbol_map=self.wvf.symbol_map, stop_early=c.sequential,
+                    need=need, play_out_passes=c.rank)
             if passed:
                 example = Example(task.instruction, text, wins / played, self.counter["validate"])
                 if self.store.add(example):
                     verified = example
-                if self.cfg.sequential:
+                if c.sequential:
                     break
         self.episodes += 1
         return verified
 
-    def refit(self, example: Example, max_rounds: int = 4) -> tuple[float, int]:
-        """Fine-tune on the store with ``example`` in every batch until the greedy parse
-        reproduces every stored expression (or ``max_rounds``); ``(last loss, rounds)``."""
+    def refit(self, example: Optional[Example], max_rounds: int = 4) -> tuple[float, int]:
+        """Fine-tune on the store (with ``example``, if given, in every batch) until the greedy
+        parse reproduces every stored expression (or ``max_rounds``); ``(last loss, rounds)``."""
         pairs = self.store.pairs()
+        newest = (example.instruction, example.expression) if example is not None else None
         for rounds in range(1, max_rounds + 1):
-            loss = self.parser.fit((example.instruction, example.expression))
+            loss = self.parser.fit(newest)
             if self.parser.greedy([i for i, _ in pairs]) == [e for _, e in pairs]:
                 break
         return loss, rounds
@@ -248,7 +338,9 @@ class Learner:
 
         state = {"config": asdict(self.cfg), "counter": self.counter.to_dict(), "episodes": self.episodes,
                  "wall_s": self.wall_s, "rng": self.rng.bit_generator.state,
-                 "tried": {k: sorted(v) for k, v in self.tried.items()}, "last_eval": self.last_eval}
+                 "tried": {k: sorted(v) for k, v in self.tried.items()}, "attempts": self.attempts,
+                 "seconds": self.seconds,
+                 "last_eval": self.last_eval}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:
@@ -270,38 +362,48 @@ class Learner:
         plot_learning(self.out / LOG_FILE, self.out / "curve.png")
 
     def run(self) -> dict:
+        """Learning episodes until every training task is solved or the step budget is spent,
+        with an evaluation every ``eval_every`` steps; the summary (see the CLI's ``--json``).
+        ``wall_s`` counts everything: sampling, rollouts, fine-tuning and evaluations."""
         c = self.cfg
-        start = time.perf_counter()
-        steps0 = self.counter["validate"]
-        next_eval = (self.counter["validate"] // c.eval_every + 1) * c.eval_every
+        mark = time.perf_counter()
+        wall0, steps0 = self.wall_s, self.counter["validate"]
+        next_eval = (steps0 // c.eval_every + 1) * c.eval_every
+
+        def tick():
+            nonlocal mark
+            now = time.perf_counter()
+            self.wall_s, mark = self.wall_s + now - mark, now
+
         if not (self.out / LOG_FILE).exists():
             self.eval_and_log()
         while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
             example = self.learning_episode()
             if example is not None and c.finetune:
-                loss, rounds = self.refit(example)
+                with self.timed("fine-tuning"):
+                    loss, rounds = self.refit(example)
                 self.progress(f"  fine-tuned on {len(self.store)} examples ({rounds} rounds), loss {loss:.3f}")
-            elapsed = time.perf_counter() - start
+            tick()
             steps = self.counter["validate"]
-            sps = (steps - steps0) / max(elapsed, 1e-9)
-            eta = (c.steps - steps) / max(sps, 1e-9)
+            sps = (steps - steps0) / max(self.wall_s - wall0, 1e-9)
             if example is not None or self.episodes % 10 == 0:
                 last = f"new: {example.instruction!r} -> {example.expression}" if example else ""
+                parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
                 self.progress(f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved "
                               f"{len(self.store)}/{len(self.train_tasks)}  {sps:,.0f} steps/s  "
-                              f"ETA {eta / 60:.1f} min  {last}")
+                              f"ETA {(c.steps - steps) / max(sps, 1e-9) / 60:.1f} min  ({parts})  {last}")
             if steps >= next_eval:
                 next_eval += c.eval_every
-                self.wall_s += time.perf_counter() - start
-                start, steps0 = time.perf_counter(), steps
                 self.eval_and_log()
-                self.save()
-        self.wall_s += time.perf_counter() - start
+                if c.finetune:
+                    self.save_parser()
+                tick()
+            self.save()
         self.eval_and_log()
-        self.save()
         if c.finetune:
-            self.parser.llm.model.save_pretrained(self.out / PARSER_DIR)
-            self.parser.llm.tokenizer.save_pretrained(self.out / PARSER_DIR)
+            self.save_parser()
+        tick()
+        self.save()
         train = self.last_eval["train"]
         summary = {"env_steps": self.counter["validate"], "solved": len(self.store),
                    "eval_mean": round(train["eval_mean"], 4), "oracle_mean": round(train["oracle_mean"], 4)}
@@ -309,6 +411,7 @@ class Learner:
             summary["held_out_eval_mean"] = round(self.last_eval["held_out"]["eval_mean"], 4)
             summary["held_out_oracle_mean"] = round(self.last_eval["held_out"]["oracle_mean"], 4)
         summary["wall_s"] = round(self.wall_s, 1)
+        summary["seconds"] = {k: round(v, 1) for k, v in self.seconds.items()}
         return summary
 
 

@@ -83,29 +83,42 @@ def oracle_success(q_values: QFunction, episodes: int, seed: int, counter: StepC
 
 def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, threshold: float, seed: int,
              counter: StepCounter, symbol_map: dict[str, str] | None = None, stop_early: bool = True,
-             wave: int = 20, purpose: str = "validate") -> tuple[bool, int, int]:
+             wave: int = 20, purpose: str = "validate", need: int | None = None,
+             play_out_passes: bool = False) -> tuple[bool, int, int]:
     """Does the composed WVF of ``tree`` succeed in at least ``threshold`` of ``episodes`` episodes of ``task``?
 
     Episode ``i`` always starts from the ``i``-th layout drawn from ``seed``
     and the policy is greedy, so every episode's outcome is fixed in advance.
-    With ``stop_early`` the episodes run in waves of ``wave`` and stop as soon
-    as the verdict is decided either way (enough wins, or too many losses);
-    the verdict is the one all ``episodes`` would give, for fewer steps.
-    Without it, all episodes run at once, as the paper did.
+    With ``stop_early`` the episodes run in waves no larger than the losses
+    still allowed plus one (at most ``wave``), and stop as soon as the verdict
+    is decided either way (enough wins, or too many losses): the verdict is the
+    one all ``episodes`` would give, and a candidate that loses everything
+    costs just the episodes that reject it.  Without it, all episodes run at
+    once, as the paper did.
+
+    Args:
+        need: the wins that pass (default ``ceil(threshold * episodes)``); a
+            higher bar lets a candidate be rejected as soon as it cannot beat
+            the best one so far on the same episodes.
+        play_out_passes: stop early only on a failing verdict, so that a
+            passing candidate's ``wins`` is its exact count over all episodes.
 
     Returns ``(passed, wins, episodes played)``.
     """
-    need = int(np.ceil(threshold * episodes - 1e-9))
+    if need is None:
+        need = int(np.ceil(threshold * episodes - 1e-9))
+    if need > episodes:
+        return False, 0, 0                                  # a bar no run can reach
     task_id = TASKS.index(task)
     layouts = sample_layouts(np.random.default_rng(seed), np.full(episodes, task_id), goal_table(TASKS))
-    wave = wave if stop_early else episodes
-    vec = PickUpVectorEnv(wave)
-    wins = losses = 0
-    for start in range(0, episodes, wave):
-        count = min(wave, episodes - start)
-        index = np.minimum(np.arange(start, start + wave), episodes - 1)   # pad a short last wave
+    vec = PickUpVectorEnv(wave if stop_early else episodes)
+    wins = losses = played = 0
+    while played < episodes:
+        size = min(wave, episodes - need - losses + 1, episodes - played) if stop_early else episodes
+        index = np.arange(played, played + vec.num_envs).clip(max=episodes - 1)   # pad a short wave
         obs, _ = vec.reset(options={"layouts": layouts[index]})
-        running = np.arange(wave) < count
+        running = np.arange(vec.num_envs) < size
+        played += size
         while running.any():
             q_min, q_max = q_values(obs["image"])
             actions = greedy_actions(compose(tree, q_min, q_max, symbol_map)).numpy()
@@ -115,6 +128,7 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
             wins += int(info["success"][ended].sum())
             losses += int((~info["success"][ended]).sum())
             running &= ~ended
-            if stop_early and (wins >= need or losses > episodes - need):
+            decided = losses > episodes - need or (wins >= need and not play_out_passes)
+            if stop_early and decided:
                 return wins >= need, wins, wins + losses
     return wins >= need, wins, wins + losses
