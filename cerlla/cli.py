@@ -246,15 +246,47 @@ def run_parse(cfg: ParseConfig) -> None:
         print(json.dumps(rows))
         return
     for row in rows:
-        print(f"{row['instruction']!r} -> {row['expression']}  goals: {', '.join(row['goals']) or '(none: invalid)'}")
+        print(f"{row['instruction']!r} -> {row['expression']}  goals: {', '.join(' '.join(g) for g in row['goals']) or '(none)'}")
+
+
+# ---------------------------------------------------------------- baselines
+
+def run_train_baseline(cfg) -> None:
+    from cerlla.baseline.train import BaselineTrainer
+
+    print(json.dumps(BaselineTrainer(cfg).run(progress=lambda line: print(line, flush=True))))
+
+
+# ---------------------------------------------------------------- experiments
+
+def run_experiment(cfg) -> None:
+    from cerlla.experiments import run_experiment as run
+
+    print(json.dumps(run(cfg, progress=lambda line: print(line, file=sys.stderr, flush=True))))
+
+
+@dataclass
+class PlotConfig:
+    """Draw an experiment's figures (PNG) and summaries (JSON, CSV) from its saved logs."""
+
+    out: str = arg(None, "the experiment directory of `cerlla experiment`", positional=True)
+
+
+def run_plot(cfg: PlotConfig) -> None:
+    from cerlla.experiments import plot_experiment
+
+    print(json.dumps(plot_experiment(cfg.out)))
 
 
 def _commands() -> dict[str, tuple[type, Callable]]:
+    from cerlla.baseline.train import BaselineConfig
+    from cerlla.experiments import ExperimentConfig
     from cerlla.parser.learn import LearnConfig
     from cerlla.wvf.pretrain import PretrainConfig
 
     return {**COMMANDS, "pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
-            "parse": (ParseConfig, run_parse)}
+            "parse": (ParseConfig, run_parse), "train-baseline": (BaselineConfig, run_train_baseline),
+            "experiment": (ExperimentConfig, run_experiment), "plot": (PlotConfig, run_plot)}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -25,7 +25,7 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
             help_text += f" (default: {f.default})"
         if meta.get("positional"):
             many = typing.get_origin(kind) is list
-            parser.add_argument(f.name, nargs="+" if many else None, help=help_text)
+            parser.add_argument(f.name, nargs="+" if many else None, choices=meta.get("choices"), help=help_text)
         elif kind is bool:  # on by default: --name / --no-name
             action = argparse.BooleanOptionalAction if f.default else "store_true"
             parser.add_argument("--" + f.name.replace("_", "-"), action=action, default=f.default, help=help_text)

@@ -48,3 +48,27 @@ def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     parser, wvf = load_run_parser(tmp_path)
     goals = parser.parse(["pick up a red object"], wvf)[0]["goals"]
     assert sorted(goals) == [["red", "ball"], ["red", "box"], ["red", "key"]]
+
+
+def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path, local):
+    """Interrupted (as by Ctrl-C) right after its first verified example, the run resumes
+    with that example, its step count and its parser, and goes on to solve the rest."""
+    from cerlla.parser.learn import STATE_FILE, LearnConfig, Learner
+
+    def interrupt_at_first_example(line):
+        if "new:" in line:
+            raise KeyboardInterrupt
+
+    cfg = LearnConfig(task_ids="150,144", steps=30_000, seed=1, out=str(tmp_path), eval_every=10**9,
+                      eval_episodes=10, greedy_first=False)
+    first = Learner(cfg, progress=interrupt_at_first_example, llm=local)
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    assert len(first.store) == 1 and (tmp_path / STATE_FILE).exists()
+    steps_then = first.counter["validate"]
+    cfg.resume = True
+    resumed = Learner(cfg, progress=lambda m: None, llm=local)
+    assert resumed.store.pairs() == first.store.pairs()
+    assert resumed.counter["validate"] == steps_then
+    summary = resumed.run()
+    assert summary["solved"] == 2 and summary["env_steps"] > steps_then

@@ -43,18 +43,6 @@ def test_store_keeps_the_shorter_expression_and_persists(tmp_path):
     assert len(path.read_text().splitlines()) == 2
 
 
-def test_store_ranked_by_success_keeps_more_wins_then_the_shorter():
-    store = ExampleStore(prefer="success")
-    assert store.add(Example("pick up a red key", "Symbol_1", 0.94, 10))
-    assert store.add(Example("pick up a red key", "Symbol_1 & Symbol_2", 0.98, 20))      # more wins, longer
-    assert not store.add(Example("pick up a red key", "Symbol_3", 0.97, 30))             # fewer wins, shorter
-    assert not store.add(Example("pick up a red key", "Symbol_2 & Symbol_1", 0.98, 40))  # as many, as long
-    assert store.add(Example("pick up a red key", "Symbol_4", 0.98, 50))                 # as many, shorter
-    assert store.examples["pick up a red key"].expression == "Symbol_4"
-    with pytest.raises(ValueError, match="prefer"):
-        ExampleStore(prefer="longer")
-
-
 def test_bm25_retrieves_the_nearest_instructions():
     store = ExampleStore()
     for i, t in enumerate(TASKS[::7]):
@@ -104,23 +92,6 @@ def test_sequential_validation_gives_the_full_verdict_for_fewer_steps(wvf):
     quick = StepCounter()
     validate(wvf.q_values, task, wrong, 100, 0.92, 5, quick, wvf.symbol_map)
     assert quick["validate"] < full["validate"] / 2
-
-
-def test_a_raised_bar_rejects_early_and_played_out_passes_count_every_episode(wvf):
-    """``need`` above the threshold's bar rejects a candidate as soon as it cannot reach it;
-    ``play_out_passes`` plays a passing candidate to the end, so its wins are exact."""
-    inverse = {a: s for s, a in wvf.symbol_map.items()}
-    task = task_by_instruction("pick up an object that is not grey")
-    right = parse(f"~{inverse['grey']}")
-    full = StepCounter()
-    _, wins, played = validate(wvf.q_values, task, right, 100, 0.92, 7, full, wvf.symbol_map, stop_early=False)
-    assert wins >= 92
-    passed, out_wins, out_played = validate(wvf.q_values, task, right, 100, 0.92, 7, StepCounter(),
-                                            wvf.symbol_map, play_out_passes=True)
-    assert passed and (out_wins, out_played) == (wins, 100)
-    counter = StepCounter()
-    beaten, _, _ = validate(wvf.q_values, task, right, 100, 0.92, 7, counter, wvf.symbol_map, need=wins + 1)
-    assert not beaten and counter["validate"] < full["validate"]
 
 
 def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path):

@@ -22,11 +22,10 @@ Protocols:
   the first candidate, each symbol that no verified example uses yet among an
   unsolved task's candidates (the grammar's shortest expressions: they find
   what a symbol means far sooner than samples from a model that does not know
-  yet), and ranking by success: every candidate for a task
-  faces the same fixed validation episodes, and one replaces the stored
-  example only with more wins (or as many and shorter), so a narrow
-  expression that happens to pass a broad task ("purple" for "not grey")
-  gives way to the right one.  Each addition has its own ``--no-...`` switch.
+  yet), and the expressions of the two BM25-nearest verified examples joined
+  by & and | with and without ~ (how "a red key" relates to "a red object" and
+  "a key", before the model has learnt to say so).  Each addition has its own
+  ``--no-...`` switch.
 """
 
 from __future__ import annotations
@@ -53,7 +52,8 @@ STATE_FILE = "state.json"
 LOG_FILE = "log.csv"
 PARSER_DIR = "parser"
 """The fine-tuned model's weights, written when a cerlla-protocol run ends."""
-LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "wall_s")
+LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
+              "held_out_oracle_mean", "wall_s")
 
 
 @dataclass
@@ -79,6 +79,7 @@ class LearnConfig:
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
     finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
+    finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
     focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")
     constrained: bool = arg(True, "cerlla: grammar-constrained decoding")
     prefixes: bool = arg(True, "cerlla: each sample's top-level prefixes are candidates too")
@@ -86,10 +87,10 @@ class LearnConfig:
     sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
     curriculum: bool = arg(True, "cerlla: draw the unsolved tasks with the fewest words plus attempts first")
     greedy_first: bool = arg(True, "cerlla: the model's temperature-0 parse is the beam's first candidate")
+    recombine: bool = arg(True, "cerlla: an unsolved task's beam also joins the expressions of its two BM25-nearest "
+                                "verified examples with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
-    rank: bool = arg(True, "cerlla: same validation episodes for every candidate of a task; keep the most wins, "
-                           "then the shortest")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
 
@@ -98,7 +99,7 @@ class LearnConfig:
         if self.protocol == "paper":
             return LearnConfig(**{**asdict(self), "finetune": False, "constrained": False, "prefixes": False, "focus_unsolved": False,
                                   "dedupe": False, "sequential": False, "curriculum": False,
-                                  "greedy_first": False, "atoms": False, "rank": False})
+                                  "greedy_first": False, "atoms": False, "recombine": False})
         return self
 
 
@@ -109,6 +110,18 @@ def split_tasks(mode: str, seed: int) -> tuple[list[Task], list[Task]]:
     order = np.random.default_rng(seed).permutation(len(TASKS))
     half = len(TASKS) // 2
     return [TASKS[i] for i in sorted(order[:half])], [TASKS[i] for i in sorted(order[half:])]
+
+
+def recombinations(expressions: list[str]) -> list[str]:
+    """Two expressions ``a`` and ``b`` joined as ``a & b``, ``a | b`` and with either negated
+    (``~a``, ``~b`` alone too); fewer than two give nothing."""
+    if len(expressions) < 2:
+        return []
+    a, b = (f"({e})" if len(e.split()) > 1 else e for e in expressions[:2])
+    out = [f"~{a}", f"~{b}"]
+    for x, y in ((a, b), (f"~{a}", b), (a, f"~{b}"), (f"~{a}", f"~{b}")):
+        out += [f"{x} & {y}", f"{x} | {y}"]
+    return out
 
 
 def parse_or_none(text: str):
@@ -138,12 +151,12 @@ class Learner:
         if not cfg.resume:
             for name in (STORE_FILE, STATE_FILE, LOG_FILE):
                 (self.out / name).unlink(missing_ok=True)
-        self.store = ExampleStore(self.out / STORE_FILE, prefer="success" if self.cfg.rank else "shorter")
+        self.store = ExampleStore(self.out / STORE_FILE)
         self.llm = llm or make_model(cfg.llm, cfg.base_url, progress)
         if self.cfg.finetune:
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
                                           constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
-                                          seed=cfg.seed)
+                                          seed=cfg.seed, layers=self.cfg.finetune_layers)
         else:
             self.parser = InContextParser(self.llm, self.store, constrained=self.cfg.constrained)
         self.rng = np.random.default_rng(cfg.seed)
@@ -211,6 +224,8 @@ class Learner:
         if self.cfg.atoms and task.instruction not in self.store:
             used = {v for e in self.store.examples.values() for v in operands_of(parse(e.expression))}
             atoms = [symbol for symbol in SYMBOLS if symbol not in used]
+        if self.cfg.recombine and task.instruction not in self.store:
+            atoms += recombinations([e for _, e in self.store.retrieve(task.instruction, k=2)])
         if not self.cfg.dedupe and not self.cfg.sequential:
             return first + self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature) + atoms
         keep = self.filtered(task, first)
@@ -222,8 +237,7 @@ class Learner:
         return keep
 
     def filtered(self, task: Task, texts: list[str]) -> list[str]:
-        """Valid candidates that could still change the store (even with every episode won),
-        new goal sets only (``dedupe``), shortest first (``sequential``)."""
+        """Valid candidates that could still change the store, new goal sets only (``dedupe``), shortest first (``sequential``)."""
         stored = self.store.examples.get(task.instruction)
         tried = self.tried.setdefault(task.instruction, set())
         keep = []
@@ -231,7 +245,7 @@ class Learner:
             tree = parse_or_none(text)
             if tree is None:
                 continue
-            if self.cfg.sequential and not self.store.better(Example(task.instruction, text, 1.0, 0), stored):
+            if self.cfg.sequential and stored is not None and length(tree) >= stored.length:
                 continue                                   # could not replace the stored example
             if self.cfg.dedupe:
                 goals = evaluate(tree, self.wvf.symbol_map)
@@ -254,13 +268,6 @@ class Learner:
             pool = [t for t, r in zip(pool, rank) if r == min(rank)]
         return pool[self.rng.integers(len(pool))]
 
-    def validation_seed(self, task: Task) -> int:
-        """Layout seed of a candidate's validation: fixed per task with ``rank`` (all candidates
-        of a task face the same episodes), else fresh."""
-        if self.cfg.rank:
-            return int(np.random.SeedSequence([self.cfg.seed, TASKS.index(task)]).generate_state(1)[0])
-        return int(self.rng.integers(2**31))
-
     def learning_episode(self) -> Optional[Example]:
         """Draw a task, try its candidates; the example it verified and stored, if any."""
         from cerlla.wvf.evaluate import validate
@@ -268,7 +275,6 @@ class Learner:
         c = self.cfg
         task = self.draw_task()
         self.attempts[task.instruction] = self.attempts.get(task.instruction, 0) + 1
-        base_need = int(np.ceil(c.threshold * c.rollouts - 1e-9))
         verified = None
         with self.timed("sampling"):
             candidates = self.candidates(task)
@@ -276,18 +282,10 @@ class Learner:
             tree = parse_or_none(text)
             if tree is None:
                 continue                                   # a failed candidate, no steps
-            need = base_need
-            best = self.store.examples.get(task.instruction)
-            if c.rank and best is not None:                # must beat the best so far on the same episodes
-                best_wins = int(round(best.success * c.rollouts))
-                need = max(need, best_wins + (length(tree) >= best.length))
-                if need > c.rollouts:
-                    continue                               # cannot beat it any more
             with self.timed("rollouts"):
                 passed, wins, played = validate(
-                    self.wvf.q_values, task, tree, c.rollouts, c.threshold, seed=self.validation_seed(task),
-                    counter=self.counter, symbol_map=self.wvf.symbol_map, stop_early=c.sequential,
-                    need=need, play_out_passes=c.rank)
+                    self.wvf.q_values, task, tree, c.rollouts, c.threshold, seed=int(self.rng.integers(2**31)),
+                    counter=self.counter, symbol_map=self.wvf.symbol_map, stop_early=c.sequential)
             if passed:
                 example = Example(task.instruction, text, wins / played, self.counter["validate"])
                 if self.store.add(example):
@@ -354,8 +352,10 @@ class Learner:
         row = {"env_steps": self.counter["validate"], "learning_episodes": self.episodes,
                "solved": len(self.store), "eval_mean": round(train["eval_mean"], 4),
                "oracle_mean": round(train["oracle_mean"], 4), "wall_s": round(self.wall_s, 1)}
-        self.log(row)
         held = result.get("held_out")
+        if held:
+            row.update(held_out_eval_mean=round(held["eval_mean"], 4), held_out_oracle_mean=round(held["oracle_mean"], 4))
+        self.log(row)
         extra = f"  held-out {held['eval_mean']:.1%} (oracle {held['oracle_mean']:.1%})" if held else ""
         self.progress(f"eval at {row['env_steps']:,} steps: T=0 success {train['eval_mean']:.1%} "
                       f"(oracle {train['oracle_mean']:.1%}), {row['solved']} tasks solved{extra}")
@@ -379,6 +379,7 @@ class Learner:
             self.eval_and_log()
         while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
             example = self.learning_episode()
+            self.save()                                    # the steps behind what the store holds now
             if example is not None and c.finetune:
                 with self.timed("fine-tuning"):
                     loss, rounds = self.refit(example)

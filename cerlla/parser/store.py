@@ -2,11 +2,9 @@
 
 An example is an instruction and an expression whose composed WVF passed
 validation in the environment.  One expression per instruction: a new one
-replaces the stored one only if it is shorter (``prefer="shorter"``, the
-paper's length regularisation; ``length`` counts operands and operators), or,
-with ``prefer="success"``, only if it succeeded more often on the same
-validation episodes, or as often and is shorter.  The store is an append-only
-JSONL file, so a killed run loses nothing it had verified.
+replaces the stored one only if it is shorter (the paper's length
+regularisation; ``length`` counts operands and operators).  The store is an
+append-only JSONL file, so a killed run loses nothing it had verified.
 """
 
 from __future__ import annotations
@@ -35,11 +33,8 @@ class Example:
 class ExampleStore:
     """Verified ``instruction -> expression`` examples; optionally backed by a JSONL file."""
 
-    def __init__(self, path: str | Path | None = None, prefer: str = "shorter"):
-        if prefer not in ("shorter", "success"):
-            raise ValueError(f"prefer must be 'shorter' or 'success', not {prefer!r}")
+    def __init__(self, path: str | Path | None = None):
         self.path = Path(path) if path else None
-        self.prefer = prefer
         self.examples: dict[str, Example] = {}
         self._index = None
         if self.path and self.path.exists():
@@ -53,23 +48,16 @@ class ExampleStore:
     def __contains__(self, instruction: str) -> bool:
         return instruction in self.examples
 
-    def better(self, example: Example, old: Example | None) -> bool:
-        """Would ``example`` replace ``old`` (the stored example of its instruction, if any)?"""
-        if old is None:
-            return True
-        if self.prefer == "success" and example.success != old.success:
-            return example.success > old.success
-        return example.length < old.length
-
     def _keep(self, example: Example) -> bool:
-        if not self.better(example, self.examples.get(example.instruction)):
+        old = self.examples.get(example.instruction)
+        if old is not None and old.length <= example.length:
             return False
         self.examples[example.instruction] = example
         self._index = None
         return True
 
     def add(self, example: Example) -> bool:
-        """Store ``example`` if it is :meth:`better` than the instruction's stored one; True if kept."""
+        """Store ``example`` unless the instruction already has one at most as long; True if kept."""
         kept = self._keep(example)
         if kept and self.path:
             with self.path.open("a") as f:

@@ -57,6 +57,25 @@ def atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str
             os.remove(tmp)
 
 
+def optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str = "adam.") -> tuple[dict[str, torch.Tensor], str]:
+    """An optimizer's state as flat tensors ``{prefix}{param}.{name}`` and its param groups as JSON."""
+    opt = optimizer.state_dict()
+    tensors = {f"{prefix}{idx}.{k}": v.reshape(-1) if k == "step" else v
+               for idx, state in opt["state"].items() for k, v in state.items()}
+    return tensors, json.dumps(opt["param_groups"])
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], param_groups: str,
+                   prefix: str = "adam.") -> None:
+    """Inverse of :func:`optimizer_tensors` (``tensors`` may hold other keys too)."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith(prefix):
+            idx, name = key[len(prefix):].split(".", 1)
+            state.setdefault(int(idx), {})[name] = value.reshape(()) if name == "step" else value
+    optimizer.load_state_dict({"state": state, "param_groups": json.loads(param_groups)})
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write a text file so that a crash leaves the old file or the new, never half."""
     path.parent.mkdir(parents=True, exist_ok=True)

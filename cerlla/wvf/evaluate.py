@@ -19,47 +19,65 @@ QFunction = Callable[[np.ndarray], tuple[torch.Tensor, torch.Tensor]]
 """``(B, 56, 56, 3) uint8`` frames -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
 
 
-def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[Expr | None],
-                    episodes: int, seed: int, counter: StepCounter, purpose: str = "eval",
-                    symbol_map: dict[str, str] | None = None) -> np.ndarray:
-    """Success rate of each (task, expression) pair, all episodes at once.
+Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""``(frames (n, 56, 56, 3) uint8, pair (n,) int)`` -> ``(n,) int64``: the greedy action
+of each env, given the index of the (task, agent) pair it plays."""
 
-    Pair ``i`` runs ``episodes`` episodes of ``tasks[i]`` acting greedily on the
-    composed WVF of ``trees[i]``; ``None`` (an expression that did not parse)
-    fails every episode without a step.  Each env slot plays exactly one
-    episode; every step taken is added to ``counter`` under ``purpose``.
+
+def run_pairs(policy: Policy, tasks: Sequence[Task], episodes: int, seed: int, counter: StepCounter,
+              purpose: str = "eval") -> np.ndarray:
+    """Success rate of each pair ``i``: ``episodes`` episodes of ``tasks[i]``, all at once.
+
+    Each env slot plays exactly one episode, acting by ``policy``; every step
+    taken is added to ``counter`` under ``purpose``.  Layouts depend only on
+    ``seed`` and the tasks, so agents run with the same seed face the same episodes.
 
     Returns ``(len(tasks),) float``: success rates in [0, 1].
     """
-    live = [i for i, tree in enumerate(trees) if tree is not None]
-    success = np.zeros(len(tasks))
-    if not live:
-        return success
-    env_tasks = list(dict.fromkeys(tasks[i] for i in live))
-    vec = PickUpVectorEnv(len(live) * episodes, tasks=env_tasks)
-    pair = np.repeat(np.arange(len(live)), episodes)
-    task_ids = np.array([env_tasks.index(tasks[i]) for i in live])[pair]
-    obs, _ = vec.reset(seed=seed, options={"task": task_ids})
-    group_trees = list(dict.fromkeys(trees[i] for i in live))  # compose each distinct tree once a step
-    group_of_env = np.array([group_trees.index(trees[i]) for i in live])[pair]
-
+    if not tasks:
+        return np.zeros(0)
+    env_tasks = list(dict.fromkeys(tasks))
+    vec = PickUpVectorEnv(len(tasks) * episodes, tasks=env_tasks)
+    pair = np.repeat(np.arange(len(tasks)), episodes)
+    obs, _ = vec.reset(seed=seed, options={"task": np.array([env_tasks.index(t) for t in tasks])[pair]})
     running = np.ones(vec.num_envs, dtype=bool)
     won = np.zeros(vec.num_envs, dtype=bool)
     actions = np.zeros(vec.num_envs, dtype=np.int64)
     while running.any():
         active = np.flatnonzero(running)
-        q_min, q_max = q_values(obs["image"][active])
-        for g in np.unique(group_of_env[active]):
-            rows = np.flatnonzero(group_of_env[active] == g)
-            q = compose(group_trees[g], q_min[rows], q_max[rows], symbol_map)
-            actions[active[rows]] = greedy_actions(q).numpy()
+        actions[active] = policy(obs["image"][active], pair[active])
         obs, _, terminated, truncated, info = vec.step(actions)
         counter.add(purpose, len(active))
         ended = running & (terminated | truncated)
         won[ended] = info["success"][ended]
         running &= ~ended
-    per_pair = won.reshape(len(live), episodes).mean(axis=1)
-    success[live] = per_pair
+    return won.reshape(len(tasks), episodes).mean(axis=1)
+
+
+def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[Expr | None],
+                    episodes: int, seed: int, counter: StepCounter, purpose: str = "eval",
+                    symbol_map: dict[str, str] | None = None) -> np.ndarray:
+    """Success rate of each (task, expression) pair (see :func:`run_pairs`).
+
+    Pair ``i`` acts greedily on the composed WVF of ``trees[i]``; ``None`` (an
+    expression that did not parse) fails every episode without a step.
+
+    Returns ``(len(tasks),) float``: success rates in [0, 1].
+    """
+    live = [i for i, tree in enumerate(trees) if tree is not None]
+    group_trees = list(dict.fromkeys(trees[i] for i in live))  # compose each distinct tree once a step
+    group_of_pair = np.array([group_trees.index(trees[i]) for i in live], dtype=np.int64)
+
+    def policy(frames: np.ndarray, pair: np.ndarray) -> np.ndarray:
+        q_min, q_max = q_values(frames)
+        actions = np.zeros(len(frames), dtype=np.int64)
+        for g in np.unique(group_of_pair[pair]):
+            rows = np.flatnonzero(group_of_pair[pair] == g)
+            actions[rows] = greedy_actions(compose(group_trees[g], q_min[rows], q_max[rows], symbol_map)).numpy()
+        return actions
+
+    success = np.zeros(len(tasks))
+    success[live] = run_pairs(policy, [tasks[i] for i in live], episodes, seed, counter, purpose)
     return success
 
 
@@ -83,8 +101,7 @@ def oracle_success(q_values: QFunction, episodes: int, seed: int, counter: StepC
 
 def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, threshold: float, seed: int,
              counter: StepCounter, symbol_map: dict[str, str] | None = None, stop_early: bool = True,
-             wave: int = 20, purpose: str = "validate", need: int | None = None,
-             play_out_passes: bool = False) -> tuple[bool, int, int]:
+             wave: int = 20, purpose: str = "validate") -> tuple[bool, int, int]:
     """Does the composed WVF of ``tree`` succeed in at least ``threshold`` of ``episodes`` episodes of ``task``?
 
     Episode ``i`` always starts from the ``i``-th layout drawn from ``seed``
@@ -96,19 +113,9 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     costs just the episodes that reject it.  Without it, all episodes run at
     once, as the paper did.
 
-    Args:
-        need: the wins that pass (default ``ceil(threshold * episodes)``); a
-            higher bar lets a candidate be rejected as soon as it cannot beat
-            the best one so far on the same episodes.
-        play_out_passes: stop early only on a failing verdict, so that a
-            passing candidate's ``wins`` is its exact count over all episodes.
-
     Returns ``(passed, wins, episodes played)``.
     """
-    if need is None:
-        need = int(np.ceil(threshold * episodes - 1e-9))
-    if need > episodes:
-        return False, 0, 0                                  # a bar no run can reach
+    need = int(np.ceil(threshold * episodes - 1e-9))
     task_id = TASKS.index(task)
     layouts = sample_layouts(np.random.default_rng(seed), np.full(episodes, task_id), goal_table(TASKS))
     vec = PickUpVectorEnv(wave if stop_early else episodes)
@@ -128,7 +135,6 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
             wins += int(info["success"][ended].sum())
             losses += int((~info["success"][ended]).sum())
             running &= ~ended
-            decided = losses > episodes - need or (wins >= need and not play_out_passes)
-            if stop_early and decided:
+            if stop_early and (wins >= need or losses > episodes - need):
                 return wins >= need, wins, wins + losses
     return wins >= need, wins, wins + losses

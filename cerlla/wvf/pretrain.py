@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import csv
 import json
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -47,7 +46,9 @@ from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_cod
 from cerlla.env.vector import LEFT, RIGHT
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
-from cerlla.wvf.checkpoint import CheckpointError, append_csv_row, atomic_save, random_symbol_map, read_safetensors, save_wvf
+from cerlla.training import OffPolicyTrainer
+from cerlla.wvf.checkpoint import (CheckpointError, atomic_save, load_optimizer, optimizer_tensors,
+                                   random_symbol_map, read_safetensors, save_wvf)
 from cerlla.wvf.compose import goal_vector, greedy_actions, select
 from cerlla.wvf.evaluate import basis_success
 from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND, INNER, MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
@@ -244,8 +245,11 @@ def td_targets(online: WVFNetwork, target: WVFNetwork, next_frames: torch.Tensor
         return y
 
 
-class Pretrainer:
-    """The training loop, its state, and its checkpoints (for exact resume)."""
+class Pretrainer(OffPolicyTrainer):
+    """The training loop (:class:`~cerlla.training.OffPolicyTrainer`), its state, and its
+    checkpoints (for exact resume)."""
+
+    state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
 
     def __init__(self, cfg: PretrainConfig):
         self.cfg = cfg
@@ -273,11 +277,6 @@ class Pretrainer:
         self.last_eval: dict[str, float] = {}
 
     # ------------------------------------------------------------ acting and learning
-
-    def epsilon(self) -> float:
-        c = self.cfg
-        frac = min(1.0, self.counter["train"] / max(1, c.epsilon_decay_steps))
-        return c.epsilon_start + frac * (c.epsilon_end - c.epsilon_start)
 
     def act(self) -> np.ndarray:
         with torch.no_grad():
@@ -355,9 +354,8 @@ class Pretrainer:
         """Write the training state, then the WVF (each atomically)."""
         tensors = {f"online.{k}": v for k, v in self.online.state_dict().items()}
         tensors.update({f"target.{k}": v for k, v in self.target.state_dict().items()})
-        opt = self.optimizer.state_dict()
-        for idx, state in opt["state"].items():
-            tensors.update({f"adam.{idx}.{k}": v.reshape(-1) if k == "step" else v for k, v in state.items()})
+        adam, param_groups = optimizer_tensors(self.optimizer)
+        tensors.update(adam)
         tensors.update({f"replay.{k}": torch.from_numpy(v[: self.replay.size].copy())
                         for k, v in self.replay.arrays.items()})
         env_arrays, env_extra = self.env.state_dict()
@@ -367,7 +365,7 @@ class Pretrainer:
         tensors["frames"] = torch.from_numpy(self.frames.copy())
         tensors["direction"] = torch.from_numpy(self.direction.copy())
         tensors["torch_rng"] = torch.get_rng_state()
-        meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": json.dumps(opt["param_groups"]),
+        meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": param_groups,
                 "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
                 "updates": str(self.updates), "wall_s": repr(self.wall_s),
                 "rng": json.dumps(self.rng.bit_generator.state), "env": json.dumps(env_extra),
@@ -390,12 +388,7 @@ class Pretrainer:
 
         self.online.load_state_dict(group("online."))
         self.target.load_state_dict(group("target."))
-        adam = group("adam.")
-        state = {}
-        for key, value in adam.items():
-            idx, name = key.split(".", 1)
-            state.setdefault(int(idx), {})[name] = value.reshape(()) if name == "step" else value
-        self.optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+        load_optimizer(self.optimizer, tensors, meta["param_groups"])
         replay = group("replay.")
         self.replay.size = len(replay["action"])
         for k, v in replay.items():
@@ -414,53 +407,16 @@ class Pretrainer:
 
     # ------------------------------------------------------------ the run
 
-    def log(self, row: dict) -> None:
-        append_csv_row(self.out / LOG_FILE, LOG_FIELDS, row)
+    def evaluation_row(self) -> tuple[dict, str]:
+        rates = self.evaluate()
+        row = {"basis_mean": round(float(np.mean(list(rates.values()))), 4),
+               "basis_min": round(float(min(rates.values())), 4)}
+        return row, f"basis mean {row['basis_mean']:.1%} min {row['basis_min']:.1%}"
 
-    def run(self, progress=print) -> dict:
-        c = self.cfg
-        self.out.mkdir(parents=True, exist_ok=True)
-        if c.resume and (self.out / STATE_FILE).exists():
-            self.load()
-            progress(f"resumed {self.out} at {self.counter['train']:,} steps")
-        elif (self.out / LOG_FILE).exists():
-            (self.out / LOG_FILE).unlink()
-        start, start_steps, losses = time.perf_counter(), self.counter["train"], []
-        next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
-        next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every
-        debt = 0
-        while self.counter["train"] < c.steps:
-            self.collect()
-            debt += c.num_envs
-            if self.counter["train"] >= c.learning_starts:
-                while debt >= c.steps_per_update:
-                    losses.append(self.update())
-                    debt -= c.steps_per_update
-            else:
-                debt = 0
-            steps = self.counter["train"]
-            if steps >= next_eval or steps >= c.steps:
-                next_eval += c.eval_every
-                rates = self.evaluate()
-                elapsed = time.perf_counter() - start
-                sps = (steps - start_steps) / max(elapsed, 1e-9)
-                eta = (c.steps - steps) / max(sps, 1e-9)
-                loss = float(np.mean(losses)) if losses else float("nan")
-                losses = []
-                row = {"env_steps": steps, "updates": self.updates, "wall_s": round(self.wall_s + elapsed, 1),
-                       "loss": round(loss, 5), "epsilon": round(self.epsilon(), 3),
-                       "basis_mean": round(float(np.mean(list(rates.values()))), 4),
-                       "basis_min": round(float(min(rates.values())), 4)}
-                self.log(row)
-                progress(f"steps {steps:,}/{c.steps:,}  {sps:,.0f} steps/s  updates {self.updates:,}  "
-                         f"loss {loss:.4f}  eps {row['epsilon']:.2f}  basis mean {row['basis_mean']:.1%} "
-                         f"min {row['basis_min']:.1%}  ETA {eta / 60:.1f} min")
-            if steps >= next_ckpt or steps >= c.steps:
-                next_ckpt += c.checkpoint_every
-                self.wall_s += time.perf_counter() - start
-                start, start_steps = time.perf_counter(), steps
-                self.save()
-                plot_log(self.out / LOG_FILE, self.out / "curve.png")
+    def plot(self) -> None:
+        plot_log(self.out / LOG_FILE, self.out / "curve.png")
+
+    def summary(self) -> dict:
         return {"env_steps": self.counter["train"], "eval_steps": self.counter["eval"],
                 "updates": self.updates, "wall_s": round(self.wall_s, 1), "basis": self.last_eval}
 

@@ -1,0 +1,80 @@
+"""The BabyAI agent's network (``pixels_endpool_res``), as an instruction-conditioned Q-function.
+
+After ``babyai/model.py`` (Chevalier-Boisvert et al., 2019): the ``pixels``
+convolution (kernel 8, stride 8: one cell per 8-pixel tile of the 56x56
+frame), two 3x3 convolutions with batch norm, two FiLM blocks conditioned on
+the instruction embedding with residual connections (``res``), a global max
+pool (``endpool``), then the head: BabyAI's actor shape (128 -> 64, tanh ->
+actions), here giving one action value per action (DQN, as the paper trains
+its baselines).  No memory: the room is fully observed.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cerlla.wvf.network import NUM_ACTIONS
+
+IMAGE_DIM = 128
+"""BabyAI's ``image_dim``: the channels of every convolution (``res`` needs them equal)."""
+
+
+class FiLM(nn.Module):
+    """BabyAI's FiLM block: conv-BN-ReLU, conv, then ``x * W(y) + b(y)``, BN, ReLU."""
+
+    def __init__(self, instruction_dim: int, channels: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.bn2 = nn.BatchNorm2d(channels)
+        self.weight = nn.Linear(instruction_dim, channels)
+        self.bias = nn.Linear(instruction_dim, channels)
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``x (B, C, H, W)``, ``y (B, instruction_dim)`` -> ``(B, C, H, W)``."""
+        x = self.conv2(F.relu(self.bn1(self.conv1(x))))
+        return F.relu(self.bn2(x * self.weight(y)[:, :, None, None] + self.bias(y)[:, :, None, None]))
+
+
+def initialize_linear(module: nn.Module) -> None:
+    """BabyAI's initialisation of linear layers: unit-norm rows of a normal draw, zero bias."""
+    if isinstance(module, nn.Linear):
+        module.weight.data.normal_(0, 1)
+        module.weight.data *= 1 / module.weight.data.pow(2).sum(1, keepdim=True).sqrt()
+        if module.bias is not None:
+            module.bias.data.zero_()
+
+
+class BabyAIQNetwork(nn.Module):
+    """``Q(s, instruction, a)`` for all 7 actions.
+
+    Args:
+        encoder: maps ``(B,)`` task indices to ``(B, encoder.dim)`` instruction embeddings.
+        channels: of every convolution (BabyAI: 128).
+        film_blocks: FiLM blocks (BabyAI's ``num_module``, 2).
+    """
+
+    def __init__(self, encoder: nn.Module, channels: int = IMAGE_DIM, film_blocks: int = 2):
+        super().__init__()
+        self.encoder = encoder
+        c = channels
+        self.image_conv = nn.Sequential(
+            nn.Conv2d(3, c, kernel_size=8, stride=8),
+            nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(),
+            nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU())
+        self.film = nn.ModuleList(FiLM(encoder.dim, c) for _ in range(film_blocks))
+        self.head = nn.Sequential(nn.Linear(c, 64), nn.Tanh(), nn.Linear(64, NUM_ACTIONS))
+        self.film.apply(initialize_linear)
+        self.head.apply(initialize_linear)
+
+    def forward(self, frames: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        """``(B, 56, 56, 3) uint8`` frames and ``(B,) int64`` task indices -> ``(B, 7)`` action values."""
+        x = self.image_conv(frames.permute(0, 3, 1, 2).float() / 255.0)       # (B, C, 7, 7)
+        y = self.encoder(task)
+        for block in self.film:
+            x = x + block(x, y)                                                 # res
+        x = F.relu(F.adaptive_max_pool2d(x, 1).flatten(1))                      # endpool: (B, C)
+        return self.head(x)

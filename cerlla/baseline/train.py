@@ -1,0 +1,284 @@
+"""Train a baseline agent: one instruction-conditioned DQN for all tasks of the set.
+
+The paper's baselines learn Q(s, instruction, a) end to end from the task
+reward (-0.1 a step, +2 for picking a right object; an episode ends at any
+pickup or after 100 steps).  Here: the BabyAI network
+(:mod:`cerlla.baseline.model`) with a GRU or a frozen mpnet instruction
+encoder, double DQN with a Polyak target, Huber loss, uniform replay of
+frames stored as cell codes, every episode's task drawn uniformly from the
+training set.  Evaluation: greedy success on every task of each set, the
+same episodes (``eval_episodes`` each) for every agent given the same seed.
+Steps are counted as for CERLLA: training steps under ``"train"``,
+evaluation apart.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from cerlla.baseline.encoders import ENCODERS, make_encoder
+from cerlla.baseline.model import BabyAIQNetwork
+from cerlla.config import arg
+from cerlla.domain.tasks import TASKS, Task
+from cerlla.env.render import FrameCodec
+from cerlla.env.vector import PickUpVectorEnv
+from cerlla.parser.learn import split_tasks
+from cerlla.steps import StepCounter
+from cerlla.training import OffPolicyTrainer
+from cerlla.wvf.checkpoint import (CheckpointError, atomic_save, load_optimizer, optimizer_tensors,
+                                   read_safetensors)
+from cerlla.wvf.evaluate import run_pairs
+from cerlla.wvf.network import NUM_ACTIONS
+
+STATE_FILE = "train_state.safetensors"
+LOG_FILE = "log.csv"
+LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "train_mean", "held_out_mean")
+
+
+@dataclass
+class BaselineConfig:
+    """Train a baseline agent (BabyAI network, DQN) on the tasks from the task reward alone."""
+
+    encoder: str = arg("gru", "instruction encoder: 'gru' (Baseline) or 'mpnet' (LM Baseline, frozen)",
+                       choices=ENCODERS)
+    tasks: str = arg("all", "train on all 162 tasks, or on a seeded half (evaluated on both halves)",
+                     choices=("all", "half"))
+    steps: int = arg(200_000, "environment steps of experience")
+    seed: int = arg(0, "random seed (also the half split, as in `cerlla learn`)")
+    out: str = arg("runs/baseline", "run directory: checkpoints, log.csv, curve.png")
+    channels: int = arg(128, "channels of every convolution (BabyAI: 128; 32 makes an update ~10x cheaper on a CPU)")
+    num_envs: int = arg(16, "rooms stepped together")
+    steps_per_update: int = arg(4, "environment steps per gradient update")
+    batch_size: int = arg(64, "transitions per gradient update")
+    lr: float = arg(2.5e-4, "Adam learning rate")
+    gamma: float = arg(0.9, "discount (as the WVFs)")
+    buffer_size: int = arg(100_000, "replay capacity, transitions")
+    epsilon_start: float = arg(1.0, "initial exploration rate")
+    epsilon_end: float = arg(0.05, "final exploration rate")
+    epsilon_decay_steps: int = arg(100_000, "environment steps over which epsilon decays linearly")
+    target_tau: float = arg(0.01, "Polyak rate of the target network per update")
+    learning_starts: int = arg(5_000, "environment steps before the first update")
+    eval_every: int = arg(25_000, "environment steps between evaluations on every task (counted apart)")
+    eval_episodes: int = arg(100, "episodes per task at each evaluation")
+    checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
+    resume: bool = arg(False, "continue the run in --out from its last checkpoint")
+
+
+class TransitionReplay:
+    """Uniform replay of ``(s, task, a, r, s', terminated)``; frames as ``(7, 7)`` cell codes."""
+
+    def __init__(self, capacity: int):
+        self.capacity, self.size, self.added = capacity, 0, 0
+        self.arrays = {"obs": np.zeros((capacity, 7, 7), np.uint8), "next_obs": np.zeros((capacity, 7, 7), np.uint8),
+                       "task": np.zeros(capacity, np.int64), "action": np.zeros(capacity, np.int64),
+                       "reward": np.zeros(capacity, np.float32), "terminated": np.zeros(capacity, bool)}
+
+    def add(self, **batch: np.ndarray) -> None:
+        n = len(batch["action"])
+        index = (self.added + np.arange(n)) % self.capacity
+        for key, value in batch.items():
+            self.arrays[key][index] = value
+        self.added += n
+        self.size = min(self.capacity, self.size + n)
+
+    def sample(self, rng: np.random.Generator, batch: int) -> dict[str, np.ndarray]:
+        index = rng.integers(0, self.size, batch)
+        return {k: v[index] for k, v in self.arrays.items()}
+
+
+class BaselineTrainer(OffPolicyTrainer):
+    """The baseline agent's training loop, state and checkpoints (exact resume)."""
+
+    state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
+
+    def __init__(self, cfg: BaselineConfig):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed)
+        instructions = [t.instruction for t in TASKS]                       # the network indexes all 162
+        table = None
+        if cfg.encoder == "mpnet" and cfg.resume and (self.out / STATE_FILE).exists():
+            table = read_safetensors(self.out / STATE_FILE)[0]["online.encoder.table"]   # no model needed
+        self.online = BabyAIQNetwork(make_encoder(cfg.encoder, instructions, table), cfg.channels)
+        self.target = BabyAIQNetwork(make_encoder(cfg.encoder, instructions, self.online.encoder.table
+                                                  if cfg.encoder == "mpnet" else None), cfg.channels)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.eval()                                  # batch norm: the online net's running statistics
+        self.optimizer = torch.optim.Adam([p for p in self.online.parameters() if p.requires_grad], lr=cfg.lr)
+        self.replay = TransitionReplay(cfg.buffer_size)
+        self.codec = FrameCodec()
+        self.env = PickUpVectorEnv(cfg.num_envs, tasks=self.train_tasks)
+        self.task_index = np.array([TASKS.index(t) for t in self.train_tasks])
+        """Env task index -> index into TASKS (the network's)."""
+        obs, info = self.env.reset(seed=cfg.seed)
+        self.frames, self.task = obs["image"], self.task_index[info["task"]]
+        self.counter = StepCounter()
+        self.updates, self.wall_s = 0, 0.0
+        self.last_eval: dict = {}
+
+    # ------------------------------------------------------------ acting and learning
+
+    def q(self, net: BabyAIQNetwork, frames: np.ndarray | torch.Tensor, task: np.ndarray | torch.Tensor) -> torch.Tensor:
+        return net(torch.as_tensor(frames), torch.as_tensor(task))
+
+    @torch.no_grad()
+    def greedy(self, frames: np.ndarray, task: np.ndarray) -> np.ndarray:
+        self.online.eval()
+        actions = self.q(self.online, frames, task).argmax(-1).numpy()
+        self.online.train()
+        return actions
+
+    def collect(self) -> None:
+        greedy = self.greedy(self.frames, self.task)
+        explore = self.rng.random(len(greedy)) < self.epsilon()
+        actions = np.where(explore, self.rng.integers(0, NUM_ACTIONS, len(greedy)), greedy)
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        next_frames = obs["image"].copy()
+        ended = terminated | truncated
+        if ended.any():
+            next_frames[ended] = info["final_obs"]["image"][ended]
+        self.replay.add(obs=self.codec.encode(self.frames), next_obs=self.codec.encode(next_frames),
+                        task=self.task, action=actions, reward=reward.astype(np.float32), terminated=terminated)
+        self.frames, self.task = obs["image"], self.task_index[self.env.task]
+        self.counter.add("train", len(actions))
+
+    def update(self) -> float:
+        c = self.cfg
+        b = self.replay.sample(self.rng, c.batch_size)
+        frames = torch.from_numpy(self.codec.decode(b["obs"]))
+        next_frames = torch.from_numpy(self.codec.decode(b["next_obs"]))
+        task = torch.from_numpy(b["task"])
+        with torch.no_grad():                                                # double DQN
+            best = self.q(self.online, next_frames, task).argmax(-1, keepdim=True)
+            next_value = self.q(self.target, next_frames, task).gather(-1, best).squeeze(-1)
+            y = torch.from_numpy(b["reward"]) + c.gamma * next_value * torch.from_numpy(~b["terminated"])
+        q = self.q(self.online, frames, task).gather(-1, torch.from_numpy(b["action"])[:, None]).squeeze(-1)
+        loss = F.smooth_l1_loss(q, y)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
+        self.optimizer.step()
+        with torch.no_grad():
+            for p_t, p in zip(self.target.parameters(), self.online.parameters()):
+                p_t.lerp_(p, c.target_tau)
+            for b_t, b_o in zip(self.target.buffers(), self.online.buffers()):   # batch-norm statistics
+                b_t.copy_(b_o)
+        self.updates += 1
+        return loss.item()
+
+    def success(self, tasks: list[Task], seed: int) -> np.ndarray:
+        """``(len(tasks),)`` greedy success of the agent on each task, ``eval_episodes`` each."""
+        index = np.array([TASKS.index(t) for t in tasks])
+        return run_pairs(lambda frames, pair: self.greedy(frames, index[pair]), tasks, self.cfg.eval_episodes,
+                         seed, self.counter, "eval")
+
+    def evaluate(self) -> dict:
+        result = {}
+        for name, tasks in (("train", self.train_tasks), ("held_out", self.held_out)):
+            if tasks:
+                rates = self.success(tasks, seed=50_000 + self.counter["train"])
+                result[name] = {"mean": float(rates.mean()),
+                                "success": dict(zip([t.instruction for t in tasks], rates.tolist()))}
+        self.last_eval = result
+        return result
+
+    def evaluation_row(self) -> tuple[dict, str]:
+        result = self.evaluate()
+        row = {"train_mean": round(result["train"]["mean"], 4),
+               "held_out_mean": round(result["held_out"]["mean"], 4) if "held_out" in result else ""}
+        text = f"success {row['train_mean']:.1%}"
+        if "held_out" in result:
+            text += f" (held-out {row['held_out_mean']:.1%})"
+        return row, text
+
+    # ------------------------------------------------------------ checkpoints
+
+    def save(self) -> None:
+        tensors = {f"online.{k}": v for k, v in self.online.state_dict().items()}
+        tensors.update({f"target.{k}": v for k, v in self.target.state_dict().items()})
+        adam, param_groups = optimizer_tensors(self.optimizer)
+        tensors.update(adam)
+        tensors.update({f"replay.{k}": torch.from_numpy(v[: self.replay.size].copy())
+                        for k, v in self.replay.arrays.items()})
+        env_arrays, env_extra = self.env.state_dict()
+        tensors.update({f"env.{k}": torch.from_numpy(v) for k, v in env_arrays.items()})
+        tensors["frames"] = torch.from_numpy(self.frames.copy())
+        tensors["task"] = torch.from_numpy(self.task.copy())
+        tensors["torch_rng"] = torch.get_rng_state()
+        meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": param_groups,
+                "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
+                "updates": str(self.updates), "wall_s": repr(self.wall_s),
+                "rng": json.dumps(self.rng.bit_generator.state), "env": json.dumps(env_extra),
+                "last_eval": json.dumps(self.last_eval)}
+        atomic_save(tensors, self.out / STATE_FILE, meta)
+
+    def load(self) -> None:
+        tensors, meta = read_safetensors(self.out / STATE_FILE)
+        saved = json.loads(meta["config"])
+        mismatched = {k for k in ("encoder", "tasks", "channels", "num_envs", "buffer_size", "seed") if saved[k] != getattr(self.cfg, k)}
+        if mismatched:
+            raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
+
+        def group(prefix):
+            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+        self.online.load_state_dict(group("online."))
+        self.target.load_state_dict(group("target."))
+        load_optimizer(self.optimizer, tensors, meta["param_groups"])
+        replay = group("replay.")
+        self.replay.size = len(replay["action"])
+        for k, v in replay.items():
+            self.replay.arrays[k][: self.replay.size] = v.numpy()
+        self.replay.added = int(meta["replay_added"])
+        self.env.load_state_dict({k: v.numpy() for k, v in group("env.").items()}, json.loads(meta["env"]))
+        self.frames, self.task = tensors["frames"].numpy().copy(), tensors["task"].numpy().copy()
+        torch.set_rng_state(tensors["torch_rng"])
+        self.rng.bit_generator.state = json.loads(meta["rng"])
+        self.counter = StepCounter(json.loads(meta["counter"]))
+        self.updates, self.wall_s = int(meta["updates"]), float(meta["wall_s"])
+        self.last_eval = json.loads(meta["last_eval"])
+
+    # ------------------------------------------------------------ the run
+
+    def plot(self) -> None:
+        plot_baseline(self.out / LOG_FILE, self.out / "curve.png", self.cfg.encoder)
+
+    def summary(self) -> dict:
+        out = {"env_steps": self.counter["train"], "updates": self.updates, "wall_s": round(self.wall_s, 1),
+               "train_mean": round(self.last_eval["train"]["mean"], 4)}
+        if "held_out" in self.last_eval:
+            out["held_out_mean"] = round(self.last_eval["held_out"]["mean"], 4)
+        return out
+
+
+def plot_baseline(log_path: Path, png_path: Path, encoder: str) -> None:
+    """Success (training tasks, and held-out ones if any) against training steps, as PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(log_path.open())) if log_path.exists() else []
+    if not rows:
+        return
+    x = [int(r["env_steps"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(x, [float(r["train_mean"]) for r in rows], marker="o", label=f"{encoder} baseline, training tasks")
+    if rows[0]["held_out_mean"]:
+        ax.plot(x, [float(r["held_out_mean"]) for r in rows], marker="s", label=f"{encoder} baseline, held-out")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)

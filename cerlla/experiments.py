@@ -1,0 +1,249 @@
+"""The paper's experiments: several trials of several agents, run as processes; the figures.
+
+``cerlla experiment simultaneous`` (Figure 3): every agent trains on all 162
+tasks.  ``cerlla experiment heldout`` (Figure 4): each trial's seed draws its
+own 81/81 split (the same split for every agent of that trial); agents train
+on the first half and are evaluated on both.  Each trial of each agent is one
+``cerlla learn`` or ``cerlla train-baseline`` process writing its own run
+directory ``OUT/AGENT/trial-SEED`` (log, checkpoints, stdout), so trials run
+in parallel, resume after an interruption (``--resume`` resumes every
+unfinished trial; finished ones, with their ``summary.json``, are skipped),
+and ``cerlla plot OUT`` needs only the saved logs.
+
+Agents: ``cerlla`` (the learning loop on the shipped WVFs; its curve starts
+at the WVFs' pretraining steps, as the paper's Figure 3 does), ``oracle``
+(the ground-truth expressions composed; evaluated inside the cerlla runs on
+the same episodes, drawn dashed), ``baseline`` (BabyAI network, GRU encoder),
+``lm-baseline`` (BabyAI network, frozen mpnet encoder).  Every agent is
+evaluated on all tasks of each set at each evaluation point, 100 episodes
+each (the paper, for lack of compute, sampled one task every 5k steps).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cerlla.config import arg
+
+AGENTS = ("cerlla", "oracle", "baseline", "lm-baseline")
+KINDS = ("simultaneous", "heldout")
+SUMMARY_FILE = "summary.json"
+T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+"""Two-sided 95% critical values of Student's t for 1..30 degrees of freedom (1.96 beyond)."""
+
+
+@dataclass
+class ExperimentConfig:
+    """Run the trials of an experiment (Figure 3: simultaneous; Figure 4: held-out), then plot."""
+
+    kind: str = arg("simultaneous", "'simultaneous' (all 162 tasks) or 'heldout' (a fresh 81/81 split per trial)",
+                    positional=True, choices=KINDS)
+    agents: str = arg(",".join(AGENTS), "comma-separated agents: " + ", ".join(AGENTS))
+    trials: int = arg(3, "trials per agent (seeds 0..N-1)")
+    cerlla_steps: int = arg(150_000, "CERLLA's budget of environment steps after pretraining")
+    baseline_steps: int = arg(200_000, "each baseline's budget of environment steps (paper: 21M)")
+    eval_every: int = arg(25_000, "environment steps between evaluations on all tasks, for every agent")
+    eval_episodes: int = arg(100, "episodes per task at each evaluation")
+    baseline_channels: int = arg(32, "channels of the baselines' convolutions (BabyAI: 128; see the README)")
+    jobs: int = arg(2, "trials run at once (each gets cores / jobs threads)")
+    out: str = arg("runs/experiment", "experiment directory: one run directory per agent and trial, figures")
+    resume: bool = arg(False, "resume unfinished trials, skip finished ones")
+
+
+def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -> list[str]:
+    """The ``cerlla`` command line of one trial."""
+    tasks = "all" if cfg.kind == "simultaneous" else "half"
+    common = ["--tasks", tasks, "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(cfg.eval_every),
+              "--eval-episodes", str(cfg.eval_episodes)] + (["--resume"] if cfg.resume else [])
+    if agent == "cerlla":
+        return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common
+    encoder = {"baseline": "gru", "lm-baseline": "mpnet"}[agent]
+    return ["train-baseline", "--encoder", encoder, "--steps", str(cfg.baseline_steps),
+            "--channels", str(cfg.baseline_channels), "--checkpoint-every", str(cfg.eval_every)] + common
+
+
+def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
+    """Run every unfinished trial (``jobs`` at a time), then :func:`plot_experiment`."""
+    agents = [a.strip() for a in cfg.agents.split(",") if a.strip()]
+    unknown = sorted(set(agents) - set(AGENTS))
+    if unknown:
+        raise ValueError(f"unknown agents {', '.join(unknown)}: choose among {', '.join(AGENTS)}")
+    if "oracle" in agents and "cerlla" not in agents:
+        raise ValueError("the oracle is evaluated inside the cerlla trials: add cerlla to --agents")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "experiment.json").write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials}))
+    queue = []
+    for agent in agents:
+        for seed in range(cfg.trials):
+            run_dir = out / agent / f"trial-{seed}"
+            if agent == "oracle" or (run_dir / SUMMARY_FILE).exists():
+                continue
+            if not cfg.resume and run_dir.exists() and any(run_dir.iterdir()):
+                raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
+            queue.append((agent, seed, run_dir))
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, cfg.jobs)))
+    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+    running: list[tuple[subprocess.Popen, str, int, Path, float]] = []
+    done = 0
+    total = len(queue)
+    while queue or running:
+        while queue and len(running) < cfg.jobs:
+            agent, seed, run_dir = queue.pop(0)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            with (run_dir / "stdout.log").open("a") as log:       # the child keeps its own handle
+                cmd = [sys.executable, "-m", "cerlla.cli", *trial_command(cfg, agent, seed, run_dir)]
+                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            running.append((proc, agent, seed, run_dir, time.perf_counter()))
+            progress(f"started {agent} trial {seed}: cerlla {' '.join(cmd[3:])}")
+        time.sleep(1.0)
+        for item in list(running):
+            proc, agent, seed, run_dir, start = item
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            lines = (run_dir / "stdout.log").read_text().splitlines()
+            result = next((line for line in reversed(lines) if line.startswith("{")), None)
+            if proc.returncode != 0 or result is None:
+                raise RuntimeError(f"{agent} trial {seed} failed (exit {proc.returncode}); see {run_dir / 'stdout.log'}")
+            (run_dir / SUMMARY_FILE).write_text(result)
+            done += 1
+            progress(f"finished {agent} trial {seed} in {time.perf_counter() - start:,.0f} s ({done}/{total}): {result}")
+    return plot_experiment(out)
+
+
+# ---------------------------------------------------------------- curves and figures
+
+def read_log(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def pretrain_steps_of(run_dir: Path) -> int:
+    """The pretraining steps of the WVFs a cerlla run used (its curve starts there)."""
+    from cerlla.wvf.checkpoint import load_wvf
+
+    config = json.loads((run_dir / "state.json").read_text())["config"]
+    return load_wvf(config.get("wvf")).pretrain_steps
+
+
+def agent_curves(run_dir: Path, agent: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Curves of one trial, ``{series: (steps, values)}``: "train" and "held_out" success, and
+    for cerlla also "oracle", "oracle_held_out" and "solved"; steps on the paper's axis."""
+    rows = read_log(run_dir / "log.csv")
+    x = np.array([int(r["env_steps"]) for r in rows], dtype=np.float64)
+    if agent == "cerlla":
+        x = x + pretrain_steps_of(run_dir)
+        columns = {"train": "eval_mean", "held_out": "held_out_eval_mean", "oracle": "oracle_mean",
+                   "oracle_held_out": "held_out_oracle_mean", "solved": "solved"}
+    else:
+        columns = {"train": "train_mean", "held_out": "held_out_mean"}
+    curves = {}
+    for series, column in columns.items():
+        if rows and rows[0].get(column, "") != "":
+            curves[series] = (x, np.array([float(r[column]) for r in rows]))
+    return curves
+
+
+def mean_and_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``values (trials, points)`` -> the mean and the half-width of its 95% t-interval."""
+    n = values.shape[0]
+    mean = values.mean(axis=0)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    t = T_975[n - 2] if n - 1 <= len(T_975) else 1.96
+    return mean, t * values.std(axis=0, ddof=1) / np.sqrt(n)
+
+
+def combine(trials: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    """Trials' curves on one grid (the union of their steps; a trial that ended early holds its
+    last value): ``{"steps", "mean", "low", "high", "trials"}``."""
+    grid = np.unique(np.concatenate([x for x, _ in trials]))
+    values = np.stack([np.interp(grid, x, y) for x, y in trials])
+    mean, half = mean_and_interval(values)
+    return {"steps": grid.tolist(), "mean": mean.tolist(), "low": (mean - half).tolist(),
+            "high": (mean + half).tolist(), "trials": len(trials)}
+
+
+LABELS = {"cerlla": "CERLLA", "baseline": "Baseline (GRU)", "lm-baseline": "LM Baseline (mpnet)"}
+
+
+def plot_experiment(out: str | Path) -> dict:
+    """Figures and summaries of an experiment directory, from its saved logs alone.
+
+    Writes ``success.png`` (train set; Figure 3, or Figure 4's left panel),
+    ``held_out.png`` (held-out experiments), ``solved.png`` (tasks with a
+    verified example, Figure 5), ``summary.json`` and ``summary.csv``
+    (mean and 95% interval of every series at every step).  Returns the summary.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    summary: dict[str, dict] = {}
+    for agent_dir in sorted(p for p in out.iterdir() if p.is_dir()):
+        trials = [agent_curves(d, agent_dir.name) for d in sorted(agent_dir.glob("trial-*")) if (d / "log.csv").exists()]
+        if not trials:
+            continue
+        for series in trials[0]:
+            name = series if agent_dir.name == "cerlla" and series.startswith("oracle") else f"{agent_dir.name}/{series}"
+            summary[name.replace("cerlla/oracle", "oracle")] = combine([t[series] for t in trials if series in t])
+    if not summary:
+        raise FileNotFoundError(f"no trial logs under {out} (expected AGENT/trial-N/log.csv)")
+    with (out / "summary.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["series", "steps", "mean", "low", "high", "trials"])
+        for name, s in summary.items():
+            for row in zip(s["steps"], s["mean"], s["low"], s["high"]):
+                writer.writerow([name, int(row[0]), *(round(v, 4) for v in row[1:]), s["trials"]])
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+
+    for split, oracle, png, title in (("train", "oracle", "success.png", "training tasks"),
+                                      ("held_out", "oracle_held_out", "held_out.png", "held-out tasks")):
+        series = [n for n in summary if n.endswith(f"/{split}")]
+        if not series:
+            continue
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for name in series:
+            s = summary[name]
+            agent = name.split("/")[0]
+            line, = ax.plot(s["steps"], s["mean"], label=f"{LABELS.get(agent, agent)} ({s['trials']} trials)")
+            ax.fill_between(s["steps"], s["low"], s["high"], color=line.get_color(), alpha=0.2)
+        if oracle in summary:
+            ax.axhline(float(np.mean(summary[oracle]["mean"])), ls="--", c="k", label="oracle")
+        ax.set_xlabel("environment steps (CERLLA: WVF pretraining + learning)")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(0, 1.02)
+        ax.set_title(f"success on the {title}, mean and 95% interval")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+        fig.tight_layout()
+        fig.savefig(out / png, dpi=100)
+        plt.close(fig)
+    if "cerlla/solved" in summary:
+        s = summary["cerlla/solved"]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(s["steps"], s["mean"], label=f"CERLLA ({s['trials']} trials)")
+        ax.fill_between(s["steps"], s["low"], s["high"], alpha=0.2)
+        ax.set_xlabel("environment steps (WVF pretraining + learning)")
+        ax.set_ylabel("tasks with a verified example")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+        fig.tight_layout()
+        fig.savefig(out / "solved.png", dpi=100)
+        plt.close(fig)
+    return {name: {"steps": s["steps"][-1], "mean": round(s["mean"][-1], 4),
+                   "low": round(s["low"][-1], 4), "high": round(s["high"][-1], 4), "trials": s["trials"]}
+            for name, s in summary.items()}

@@ -1,0 +1,92 @@
+"""The baseline agents: encoders, the BabyAI network, training end to end, resume."""
+
+import numpy as np
+import pytest
+import torch
+
+from cerlla.baseline.encoders import MPNET_DIM, GRUEncoder, MPNetEncoder, make_encoder, vocabulary
+from cerlla.baseline.model import BabyAIQNetwork
+from cerlla.baseline.train import LOG_FILE, STATE_FILE, BaselineConfig, BaselineTrainer
+from cerlla.domain.tasks import TASKS
+from cerlla.env.vector import PickUpVectorEnv
+from cerlla.wvf.checkpoint import CheckpointError
+
+INSTRUCTIONS = [t.instruction for t in TASKS]
+
+
+def test_gru_encoder_shapes_and_word_order_matter():
+    encoder = GRUEncoder(INSTRUCTIONS, dim=32)
+    task = torch.tensor([0, 5, 5, 161])
+    out = encoder(task)
+    assert out.shape == (4, 32)
+    assert torch.allclose(out[1], out[2])
+    assert not torch.allclose(out[0], out[3])
+    assert vocabulary(["pick up a key", "pick up a red ball"]) == {"a": 1, "ball": 2, "key": 3, "pick": 4, "red": 5, "up": 6}
+
+
+def test_mpnet_encoder_gives_unit_sentence_embeddings_that_know_similar_sentences():
+    encoder = MPNetEncoder(INSTRUCTIONS)
+    assert encoder.table.shape == (len(TASKS), MPNET_DIM)
+    assert torch.allclose(encoder.table.norm(dim=1), torch.ones(len(TASKS)), atol=1e-5)
+    index = {i: k for k, i in enumerate(INSTRUCTIONS)}
+    red_ball, red_key, not_green = (encoder.table[index[i]] for i in (
+        "pick up a red ball", "pick up a red key", "pick up an object that is not green or not a key"))
+    assert red_ball @ red_key > red_ball @ not_green
+    assert encoder(torch.tensor([3, 3])).shape == (2, MPNET_DIM)
+    again = make_encoder("mpnet", INSTRUCTIONS, encoder.table)           # from a checkpoint: no model load
+    assert torch.equal(again.table, encoder.table)
+    with pytest.raises(ValueError, match="unknown encoder"):
+        make_encoder("bert", INSTRUCTIONS)
+
+
+@pytest.mark.parametrize("encoder", ["gru", "mpnet"])
+def test_babyai_network_gives_one_value_per_action(encoder):
+    net = BabyAIQNetwork(make_encoder(encoder, INSTRUCTIONS), channels=16)
+    obs, info = PickUpVectorEnv(5).reset(seed=0)
+    q = net(torch.from_numpy(obs["image"]), torch.from_numpy(info["task"]))
+    assert q.shape == (5, 7) and torch.isfinite(q).all()
+
+
+def tiny(out, steps, encoder="gru", tasks="all", resume=False):
+    return BaselineConfig(encoder=encoder, tasks=tasks, steps=steps, out=str(out), channels=8, num_envs=8,
+                          steps_per_update=8, batch_size=16, buffer_size=2_000, learning_starts=64,
+                          eval_every=10**9, checkpoint_every=128, eval_episodes=1, resume=resume)
+
+
+def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path):
+    straight = BaselineTrainer(tiny(tmp_path / "a", 256))
+    summary = straight.run(progress=lambda _: None)
+    assert summary["env_steps"] == 256 and 0.0 <= summary["train_mean"] <= 1.0
+    BaselineTrainer(tiny(tmp_path / "b", 128)).run(progress=lambda _: None)
+    resumed = BaselineTrainer(tiny(tmp_path / "b", 256, resume=True))
+    resumed.run(progress=lambda _: None)
+    assert resumed.counter["train"] == 256 and resumed.updates == straight.updates
+    for (name, p), q in zip(straight.online.state_dict().items(), resumed.online.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert (tmp_path / "b" / STATE_FILE).exists() and (tmp_path / "b" / "curve.png").exists()
+    assert len((tmp_path / "b" / LOG_FILE).read_text().splitlines()) == 3         # header, 128, 256
+
+
+def test_held_out_run_trains_on_one_half_and_evaluates_both(tmp_path):
+    trainer = BaselineTrainer(tiny(tmp_path, 128, encoder="mpnet", tasks="half"))
+    trained = {TASKS[i].instruction for i in np.unique(trainer.task)}
+    assert trained <= {t.instruction for t in trainer.train_tasks}
+    summary = trainer.run(progress=lambda _: None)
+    assert set(summary) >= {"train_mean", "held_out_mean"}
+    cfg = tiny(tmp_path, 256, encoder="gru", tasks="half", resume=True)
+    with pytest.raises(CheckpointError, match="encoder"):
+        BaselineTrainer(cfg).run(progress=lambda _: None)
+
+
+def test_a_short_run_learns_measurably(tmp_path):
+    """The TD loss on a fixed replay batch falls with training (the agent fits its targets)."""
+    trainer = BaselineTrainer(tiny(tmp_path, 10**9))
+    for _ in range(40):
+        trainer.collect()
+    rng_state = trainer.rng.bit_generator.state
+    before = [trainer.update() for _ in range(5)]
+    for _ in range(150):
+        trainer.update()
+    trainer.rng.bit_generator.state = rng_state
+    after = [trainer.update() for _ in range(5)]
+    assert np.mean(after) < 0.5 * np.mean(before)

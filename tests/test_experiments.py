@@ -1,0 +1,66 @@
+"""Experiments: trials as processes, resume after a kill, figures from saved logs alone."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from cerlla.experiments import ExperimentConfig, combine, mean_and_interval, plot_experiment, run_experiment
+
+
+def test_95_percent_interval_of_the_mean():
+    values = np.array([[0.5, 1.0], [0.7, 1.0], [0.9, 1.0]])
+    mean, half = mean_and_interval(values)
+    assert np.allclose(mean, [0.7, 1.0])
+    assert np.isclose(half[0], 4.303 * 0.2 / np.sqrt(3)) and half[1] == 0.0
+    assert mean_and_interval(values[:1])[1].tolist() == [0.0, 0.0]
+    joined = combine([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.2, 0.4]))])
+    assert joined["steps"] == [0.0, 5.0, 10.0] and joined["trials"] == 2
+    assert np.allclose(joined["mean"], [0.1, 0.45, 0.7])        # the shorter trial holds its last value
+
+
+def tiny(out, **kw):
+    return ExperimentConfig(**{"kind": "heldout", "agents": "baseline", "trials": 2, "baseline_steps": 256,
+                               "eval_every": 128, "eval_episodes": 1, "baseline_channels": 8, "jobs": 2,
+                               "out": str(out), **kw})
+
+
+def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_path):
+    result = run_experiment(tiny(tmp_path), progress=lambda _: None)
+    assert result["baseline/train"]["trials"] == result["baseline/held_out"]["trials"] == 2
+    for seed in (0, 1):
+        run = tmp_path / "baseline" / f"trial-{seed}"
+        assert json.loads((run / "summary.json").read_text())["env_steps"] == 256
+        (run / "train_state.safetensors").unlink()                  # the figures need the logs only
+    again = plot_experiment(tmp_path)
+    assert again == result
+    for name in ("success.png", "held_out.png", "summary.csv", "summary.json"):
+        assert (tmp_path / name).stat().st_size > 0
+    (tmp_path / "baseline" / "trial-1" / "summary.json").unlink()     # an unfinished trial is not overwritten
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_experiment(tiny(tmp_path), progress=lambda _: None)
+    with pytest.raises(ValueError, match="unknown agents"):
+        run_experiment(tiny(tmp_path, agents="baseline,dqn"), progress=lambda _: None)
+
+
+def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
+    cmd = [sys.executable, "-m", "cerlla.cli", "experiment", "simultaneous", "--agents", "baseline", "--trials", "1",
+           "--baseline-steps", "2048", "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8",
+           "--jobs", "1", "--out", str(tmp_path)]
+    run = tmp_path / "baseline" / "trial-0"
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not (run / "train_state.safetensors").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint was written"
+        time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)                             # the experiment and its trial
+    proc.wait()
+    assert not (run / "summary.json").exists()
+    subprocess.run(cmd + ["--resume"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+    assert "resumed" in (run / "stdout.log").read_text()
+    assert json.loads((run / "summary.json").read_text())["env_steps"] == 2048
