@@ -2,31 +2,42 @@
 
 A subclass collects one batched-environment step at a time (``collect``),
 takes one gradient update per ``steps_per_update`` environment steps once
-``learning_starts`` steps are in (``update``), evaluates every
+``learning_starts`` steps are in (``update``), and evaluates every
 ``eval_every`` steps (``evaluation_row``: the metrics logged and the line
-shown), and writes an atomic checkpoint every ``checkpoint_every`` steps
-(``save``), from which ``load`` resumes exactly.  Steps are counted under
-``"train"``; evaluation steps apart.
+shown).  Every ``checkpoint_every`` steps the loop writes one atomic
+safetensors file with everything needed to continue exactly: the online and
+target networks, the Adam state, the replay, the environment, the random
+generators, the counters and the ``loop_arrays`` (the in-flight state of
+the subclass's loop).  Steps are counted under ``"train"``; evaluation apart.
 """
 
 from __future__ import annotations
 
+import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from cerlla.steps import StepCounter
-from cerlla.wvf.checkpoint import append_csv_row
+from cerlla.wvf.checkpoint import (CheckpointError, append_csv_row, atomic_save, load_optimizer, optimizer_tensors,
+                                   read_safetensors)
 
 
 class OffPolicyTrainer:
-    """Subclasses set ``cfg`` (with the fields the loop reads), ``out``, ``counter``,
-    ``updates``, ``wall_s``, and the class attributes below."""
+    """Subclasses set ``cfg`` (with the fields the loop reads), ``out``, ``online``, ``target``,
+    ``optimizer``, ``replay`` (``arrays``, ``size``, ``added``), ``env``, ``rng``, ``counter``,
+    ``updates``, ``wall_s``, ``last_eval``, and the class attributes below."""
 
     state_file: str = "train_state.safetensors"
     log_file: str = "log.csv"
     log_fields: tuple[str, ...] = ()
+    resume_keys: tuple[str, ...] = ()
+    """Config fields a resumed run must share with the saved one."""
+    loop_arrays: tuple[str, ...] = ()
+    """Attributes (numpy arrays) holding the loop's in-flight state, e.g. the current frames."""
     cfg: object
     out: Path
     counter: StepCounter
@@ -51,10 +62,51 @@ class OffPolicyTrainer:
         raise NotImplementedError
 
     def save(self) -> None:
-        raise NotImplementedError
+        """The training state, atomically (a crash leaves the previous checkpoint)."""
+        tensors = {f"online.{k}": v for k, v in self.online.state_dict().items()}
+        tensors.update({f"target.{k}": v for k, v in self.target.state_dict().items()})
+        adam, param_groups = optimizer_tensors(self.optimizer)
+        tensors.update(adam)
+        tensors.update({f"replay.{k}": torch.from_numpy(v[: self.replay.size].copy())
+                        for k, v in self.replay.arrays.items()})
+        env_arrays, env_extra = self.env.state_dict()
+        tensors.update({f"env.{k}": torch.from_numpy(v) for k, v in env_arrays.items()})
+        tensors.update({f"loop.{name}": torch.from_numpy(getattr(self, name).copy()) for name in self.loop_arrays})
+        tensors["torch_rng"] = torch.get_rng_state()
+        meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": param_groups,
+                "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
+                "updates": str(self.updates), "wall_s": repr(self.wall_s),
+                "rng": json.dumps(self.rng.bit_generator.state), "env": json.dumps(env_extra),
+                "last_eval": json.dumps(self.last_eval)}
+        atomic_save(tensors, self.out / self.state_file, meta)
 
     def load(self) -> None:
-        raise NotImplementedError
+        """Continue from the checkpoint in ``out``; a run with other ``resume_keys`` is refused."""
+        tensors, meta = read_safetensors(self.out / self.state_file)
+        saved = json.loads(meta["config"])
+        mismatched = {k for k in self.resume_keys if saved[k] != getattr(self.cfg, k)}
+        if mismatched:
+            raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
+
+        def group(prefix):
+            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+        self.online.load_state_dict(group("online."))
+        self.target.load_state_dict(group("target."))
+        load_optimizer(self.optimizer, tensors, meta["param_groups"])
+        replay = group("replay.")
+        self.replay.size = len(next(iter(replay.values())))
+        for k, v in replay.items():
+            self.replay.arrays[k][: self.replay.size] = v.numpy()
+        self.replay.added = int(meta["replay_added"])
+        self.env.load_state_dict({k: v.numpy() for k, v in group("env.").items()}, json.loads(meta["env"]))
+        for name, value in group("loop.").items():
+            setattr(self, name, value.numpy().copy())
+        torch.set_rng_state(tensors["torch_rng"])
+        self.rng.bit_generator.state = json.loads(meta["rng"])
+        self.counter = StepCounter(json.loads(meta["counter"]))
+        self.updates, self.wall_s = int(meta["updates"]), float(meta["wall_s"])
+        self.last_eval = json.loads(meta["last_eval"])
 
     def plot(self) -> None:
         """Redraw the run's curve from its log."""

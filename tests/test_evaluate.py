@@ -1,9 +1,7 @@
 """Batched evaluation of composed policies, checked with exact WVFs."""
 
-import numpy as np
-
 from cerlla.domain.expression import parse
-from cerlla.domain.tasks import TASKS, task_by_instruction
+from cerlla.domain.tasks import task_by_instruction
 from cerlla.steps import StepCounter
 from cerlla.wvf.evaluate import rollout_success
 from optimal import optimal_q

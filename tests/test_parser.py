@@ -1,6 +1,5 @@
 """The parser's parts that need no language model: prompt, store, retrieval, candidates, validation."""
 
-import json
 
 import numpy as np
 import pytest

@@ -15,8 +15,7 @@ evaluation apart.
 from __future__ import annotations
 
 import csv
-import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +31,7 @@ from cerlla.env.vector import PickUpVectorEnv
 from cerlla.parser.learn import split_tasks
 from cerlla.steps import StepCounter
 from cerlla.training import OffPolicyTrainer
-from cerlla.wvf.checkpoint import (CheckpointError, atomic_save, load_optimizer, optimizer_tensors,
-                                   read_safetensors)
+from cerlla.wvf.checkpoint import read_safetensors
 from cerlla.wvf.evaluate import run_pairs
 from cerlla.wvf.network import NUM_ACTIONS
 
@@ -97,6 +95,8 @@ class BaselineTrainer(OffPolicyTrainer):
     """The baseline agent's training loop, state and checkpoints (exact resume)."""
 
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
+    resume_keys = ("encoder", "tasks", "channels", "num_envs", "buffer_size", "seed")
+    loop_arrays = ("frames", "task")
 
     def __init__(self, cfg: BaselineConfig):
         self.cfg = cfg
@@ -199,53 +199,6 @@ class BaselineTrainer(OffPolicyTrainer):
         if "held_out" in result:
             text += f" (held-out {row['held_out_mean']:.1%})"
         return row, text
-
-    # ------------------------------------------------------------ checkpoints
-
-    def save(self) -> None:
-        tensors = {f"online.{k}": v for k, v in self.online.state_dict().items()}
-        tensors.update({f"target.{k}": v for k, v in self.target.state_dict().items()})
-        adam, param_groups = optimizer_tensors(self.optimizer)
-        tensors.update(adam)
-        tensors.update({f"replay.{k}": torch.from_numpy(v[: self.replay.size].copy())
-                        for k, v in self.replay.arrays.items()})
-        env_arrays, env_extra = self.env.state_dict()
-        tensors.update({f"env.{k}": torch.from_numpy(v) for k, v in env_arrays.items()})
-        tensors["frames"] = torch.from_numpy(self.frames.copy())
-        tensors["task"] = torch.from_numpy(self.task.copy())
-        tensors["torch_rng"] = torch.get_rng_state()
-        meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": param_groups,
-                "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
-                "updates": str(self.updates), "wall_s": repr(self.wall_s),
-                "rng": json.dumps(self.rng.bit_generator.state), "env": json.dumps(env_extra),
-                "last_eval": json.dumps(self.last_eval)}
-        atomic_save(tensors, self.out / STATE_FILE, meta)
-
-    def load(self) -> None:
-        tensors, meta = read_safetensors(self.out / STATE_FILE)
-        saved = json.loads(meta["config"])
-        mismatched = {k for k in ("encoder", "tasks", "channels", "num_envs", "buffer_size", "seed") if saved[k] != getattr(self.cfg, k)}
-        if mismatched:
-            raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
-
-        def group(prefix):
-            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-
-        self.online.load_state_dict(group("online."))
-        self.target.load_state_dict(group("target."))
-        load_optimizer(self.optimizer, tensors, meta["param_groups"])
-        replay = group("replay.")
-        self.replay.size = len(replay["action"])
-        for k, v in replay.items():
-            self.replay.arrays[k][: self.replay.size] = v.numpy()
-        self.replay.added = int(meta["replay_added"])
-        self.env.load_state_dict({k: v.numpy() for k, v in group("env.").items()}, json.loads(meta["env"]))
-        self.frames, self.task = tensors["frames"].numpy().copy(), tensors["task"].numpy().copy()
-        torch.set_rng_state(tensors["torch_rng"])
-        self.rng.bit_generator.state = json.loads(meta["rng"])
-        self.counter = StepCounter(json.loads(meta["counter"]))
-        self.updates, self.wall_s = int(meta["updates"]), float(meta["wall_s"])
-        self.last_eval = json.loads(meta["last_eval"])
 
     # ------------------------------------------------------------ the run
 

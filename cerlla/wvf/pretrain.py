@@ -30,7 +30,6 @@ whose hit targets are the sparse signal.
 from __future__ import annotations
 
 import csv
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -47,8 +46,7 @@ from cerlla.env.vector import LEFT, RIGHT
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
 from cerlla.training import OffPolicyTrainer
-from cerlla.wvf.checkpoint import (CheckpointError, atomic_save, load_optimizer, optimizer_tensors,
-                                   random_symbol_map, read_safetensors, save_wvf)
+from cerlla.wvf.checkpoint import random_symbol_map, save_wvf
 from cerlla.wvf.compose import goal_vector, greedy_actions, select
 from cerlla.wvf.evaluate import basis_success
 from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND, INNER, MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
@@ -250,6 +248,8 @@ class Pretrainer(OffPolicyTrainer):
     checkpoints (for exact resume)."""
 
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
+    resume_keys = ("num_envs", "channels", "hidden", "buffer_size", "seed")
+    loop_arrays = ("behaviour_task", "episode_start", "frames", "direction")
 
     def __init__(self, cfg: PretrainConfig):
         self.cfg = cfg
@@ -352,58 +352,10 @@ class Pretrainer(OffPolicyTrainer):
 
     def save(self) -> None:
         """Write the training state, then the WVF (each atomically)."""
-        tensors = {f"online.{k}": v for k, v in self.online.state_dict().items()}
-        tensors.update({f"target.{k}": v for k, v in self.target.state_dict().items()})
-        adam, param_groups = optimizer_tensors(self.optimizer)
-        tensors.update(adam)
-        tensors.update({f"replay.{k}": torch.from_numpy(v[: self.replay.size].copy())
-                        for k, v in self.replay.arrays.items()})
-        env_arrays, env_extra = self.env.state_dict()
-        tensors.update({f"env.{k}": torch.from_numpy(v) for k, v in env_arrays.items()})
-        tensors["behaviour_task"] = torch.from_numpy(self.behaviour_task.copy())
-        tensors["episode_start"] = torch.from_numpy(self.episode_start.copy())
-        tensors["frames"] = torch.from_numpy(self.frames.copy())
-        tensors["direction"] = torch.from_numpy(self.direction.copy())
-        tensors["torch_rng"] = torch.get_rng_state()
-        meta = {"config": json.dumps(asdict(self.cfg)), "param_groups": param_groups,
-                "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
-                "updates": str(self.updates), "wall_s": repr(self.wall_s),
-                "rng": json.dumps(self.rng.bit_generator.state), "env": json.dumps(env_extra),
-                "last_eval": json.dumps(self.last_eval)}
-        atomic_save(tensors, self.out / STATE_FILE, meta)
+        super().save()
         save_wvf(self.out, self.online, self.symbol_map, self.counter["train"], self.cfg.seed,
                  extra={"config": asdict(self.cfg), "counter": self.counter.to_dict(),
                         "wall_s": round(self.wall_s, 1), "basis": self.last_eval})
-
-    def load(self) -> None:
-        tensors, meta = read_safetensors(self.out / STATE_FILE)
-        saved = json.loads(meta["config"])
-        mismatched = {k for k in ("num_envs", "channels", "hidden", "buffer_size", "seed")
-                      if saved[k] != getattr(self.cfg, k)}
-        if mismatched:
-            raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
-
-        def group(prefix):
-            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-
-        self.online.load_state_dict(group("online."))
-        self.target.load_state_dict(group("target."))
-        load_optimizer(self.optimizer, tensors, meta["param_groups"])
-        replay = group("replay.")
-        self.replay.size = len(replay["action"])
-        for k, v in replay.items():
-            self.replay.arrays[k][: self.replay.size] = v.numpy()
-        self.replay.added = int(meta["replay_added"])
-        self.env.load_state_dict({k: v.numpy() for k, v in group("env.").items()}, json.loads(meta["env"]))
-        self.behaviour_task = tensors["behaviour_task"].numpy().copy()
-        self.episode_start = tensors["episode_start"].numpy().copy()
-        self.frames = tensors["frames"].numpy().copy()
-        self.direction = tensors["direction"].numpy().copy()
-        torch.set_rng_state(tensors["torch_rng"])
-        self.rng.bit_generator.state = json.loads(meta["rng"])
-        self.counter = StepCounter(json.loads(meta["counter"]))
-        self.updates, self.wall_s = int(meta["updates"]), float(meta["wall_s"])
-        self.last_eval = json.loads(meta["last_eval"])
 
     # ------------------------------------------------------------ the run
 
