@@ -206,6 +206,46 @@ def run_bench_env(cfg: BenchEnvConfig) -> None:
               f"batched twin ({cfg.num_envs} envs): {result['vector_steps_per_s']:,.0f} steps/s ({speedup:.0f}x)")
 
 
+@dataclass
+class BenchParseConfig:
+    """Latency of the local parser: a beam of candidates (constrained sampling) and a greedy parse."""
+
+    beam: int = arg(10, "candidates per beam")
+    repeats: int = arg(10, "instructions timed (each a different task)")
+    run: Optional[str] = arg(None, "a `cerlla learn` run whose fine-tuned parser to time (default: the untouched model)")
+    json: bool = arg(False, "print the result as JSON")
+
+
+def run_bench_parse(cfg: BenchParseConfig) -> None:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from cerlla.domain.tasks import TASKS
+    from cerlla.parser.llm import LocalModel
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import ExampleStore
+
+    llm = LocalModel(progress=lambda m: print(m, file=sys.stderr), path=Path(cfg.run) / "parser" if cfg.run else None)
+    parser = FinetunedParser(llm, ExampleStore())
+    instructions = [TASKS[i].instruction for i in range(0, len(TASKS), max(1, len(TASKS) // cfg.repeats))][: cfg.repeats]
+    parser.propose(instructions[0], cfg.beam, 1.0)                     # compile the grammar, warm up
+    beams, greedy = [], []
+    for instruction in instructions:
+        start = time.perf_counter()
+        parser.propose(instruction, cfg.beam, 1.0)
+        beams.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        parser.greedy([instruction])
+        greedy.append(time.perf_counter() - start)
+    result = {"beam": cfg.beam, "beam_median_s": round(float(np.median(beams)), 3),
+              "beam_max_s": round(max(beams), 3), "greedy_median_s": round(float(np.median(greedy)), 3),
+              "instructions": len(instructions), "threads": torch.get_num_threads()}
+    print(json.dumps(result) if cfg.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+
+
 # ---------------------------------------------------------------- main
 
 COMMANDS: dict[str, tuple[type, Callable]] = {
@@ -216,7 +256,8 @@ COMMANDS: dict[str, tuple[type, Callable]] = {
     "explain": (ExplainConfig, run_explain),
 }
 GROUPS: dict[str, tuple[str, dict[str, tuple[type, Callable]]]] = {
-    "bench": ("benchmarks of speed and sample efficiency", {"env": (BenchEnvConfig, run_bench_env)}),
+    "bench": ("benchmarks of speed and sample efficiency", {"env": (BenchEnvConfig, run_bench_env),
+                                                            "parse": (BenchParseConfig, run_bench_parse)}),
 }
 
 

@@ -29,6 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -57,7 +58,8 @@ class ExperimentConfig:
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     baseline_channels: int = arg(32, "channels of the baselines' convolutions (BabyAI: 128; see the README)")
     jobs: int = arg(2, "trials run at once (each gets cores / jobs threads)")
-    out: str = arg("runs/experiment", "experiment directory: one run directory per agent and trial, figures")
+    out: Optional[str] = arg(None, "experiment directory: one run directory per agent and trial, figures "
+                                   "(default: runs/experiment-KIND)")
     resume: bool = arg(False, "resume unfinished trials, skip finished ones")
 
 
@@ -70,6 +72,7 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
         return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common
     encoder = {"baseline": "gru", "lm-baseline": "mpnet"}[agent]
     return ["train-baseline", "--encoder", encoder, "--steps", str(cfg.baseline_steps),
+            "--epsilon-decay-steps", str(max(1, cfg.baseline_steps // 2)),     # explore over the first half
             "--channels", str(cfg.baseline_channels), "--checkpoint-every", str(cfg.eval_every)] + common
 
 
@@ -81,7 +84,7 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
         raise ValueError(f"unknown agents {', '.join(unknown)}: choose among {', '.join(AGENTS)}")
     if "oracle" in agents and "cerlla" not in agents:
         raise ValueError("the oracle is evaluated inside the cerlla trials: add cerlla to --agents")
-    out = Path(cfg.out)
+    out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials}))
     queue = []

@@ -52,6 +52,8 @@ STATE_FILE = "state.json"
 LOG_FILE = "log.csv"
 PARSER_DIR = "parser"
 """The fine-tuned model's weights, written when a cerlla-protocol run ends."""
+STALLED_EPISODES = 50
+"""Learning episodes in a row without a valid candidate (no step taken) that end a run."""
 LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
               "held_out_oracle_mean", "wall_s")
 
@@ -218,7 +220,10 @@ class Learner:
     def candidates(self, task: Task) -> list[str]:
         """The beam, filtered and ordered as the protocol says.  With ``dedupe``, a beam that
         brings nothing new is drawn again hotter (x1.5, then x2): a fine-tuned model tends to
-        repeat the expressions it was trained on."""
+        repeat the expressions it was trained on.  If even that brings nothing new, the task's
+        tried goal sets are forgotten and the last beam is tried again on fresh episodes: a right
+        expression can fail one validation by chance (89 of 100 for a 96% WVF happens), and
+        a task must never be left with no candidate at all."""
         first = self.parser.greedy([task.instruction]) if self.cfg.greedy_first else []
         atoms = []
         if self.cfg.atoms and task.instruction not in self.store:
@@ -230,11 +235,12 @@ class Learner:
             return first + self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature) + atoms
         keep = self.filtered(task, first)
         for heat in (1.0, 1.5, 2.0) if self.cfg.dedupe else (1.0,):
-            keep += self.filtered(task, self.parser.propose(task.instruction, self.cfg.beam,
-                                                            self.cfg.temperature * heat) + atoms)
+            beam = first + self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature * heat) + atoms
+            keep += self.filtered(task, beam)
             if keep:
-                break
-        return keep
+                return keep
+        self.tried[task.instruction] = set()
+        return self.filtered(task, beam)
 
     def filtered(self, task: Task, texts: list[str]) -> list[str]:
         """Valid candidates that could still change the store, new goal sets only (``dedupe``), shortest first (``sequential``)."""
@@ -377,8 +383,15 @@ class Learner:
 
         if not (self.out / LOG_FILE).exists():
             self.eval_and_log()
+        idle = 0
         while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
+            before = self.counter["validate"]
             example = self.learning_episode()
+            idle = 0 if self.counter["validate"] > before else idle + 1
+            if idle == STALLED_EPISODES:
+                self.progress(f"stopping: {idle} learning episodes in a row brought no valid candidate "
+                              f"(does {c.llm} answer with expressions?)")
+                break
             self.save()                                    # the steps behind what the store holds now
             if example is not None and c.finetune:
                 with self.timed("fine-tuning"):
