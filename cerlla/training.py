@@ -15,15 +15,32 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from cerlla.config import arg
 from cerlla.steps import StepCounter
 from cerlla.wvf.checkpoint import (CheckpointError, append_csv_row, atomic_save, load_optimizer, optimizer_tensors,
                                    read_safetensors)
+
+
+@dataclass
+class LoopConfig:
+    """The loop's own settings, shared by every off-policy trainer's config (which adds
+    ``steps``, ``num_envs``, ``steps_per_update`` and its own)."""
+
+    epsilon_start: float = arg(1.0, "initial exploration rate")
+    epsilon_end: float = arg(0.05, "final exploration rate")
+    epsilon_decay_steps: int = arg(100_000, "environment steps over which epsilon decays linearly")
+    target_tau: float = arg(0.01, "Polyak rate of the target network per update")
+    learning_starts: int = arg(5_000, "environment steps before the first update")
+    eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
+    eval_episodes: int = arg(100, "episodes per task at each evaluation")
+    checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
+    resume: bool = arg(False, "continue the run in --out from its last checkpoint")
 
 
 class OffPolicyTrainer:

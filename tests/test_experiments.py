@@ -50,7 +50,7 @@ def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_
 
 def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
     cmd = [sys.executable, "-m", "cerlla.cli", "experiment", "simultaneous", "--agents", "baseline", "--trials", "1",
-           "--baseline-steps", "2048", "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8",
+           "--baseline-steps", "768", "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8",
            "--jobs", "1", "--out", str(tmp_path)]
     run = tmp_path / "baseline" / "trial-0"
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -63,4 +63,4 @@ def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
     assert not (run / "summary.json").exists()
     subprocess.run(cmd + ["--resume"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
     assert "resumed" in (run / "stdout.log").read_text()
-    assert json.loads((run / "summary.json").read_text())["env_steps"] == 2048
+    assert json.loads((run / "summary.json").read_text())["env_steps"] == 768

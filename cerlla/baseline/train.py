@@ -30,7 +30,7 @@ from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.parser.learn import split_tasks
 from cerlla.steps import StepCounter
-from cerlla.training import OffPolicyTrainer
+from cerlla.training import LoopConfig, OffPolicyTrainer
 from cerlla.wvf.checkpoint import read_safetensors
 from cerlla.wvf.evaluate import run_pairs
 from cerlla.wvf.network import NUM_ACTIONS
@@ -41,7 +41,7 @@ LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "train_mean",
 
 
 @dataclass
-class BaselineConfig:
+class BaselineConfig(LoopConfig):
     """Train a baseline agent (BabyAI network, DQN) on the tasks from the task reward alone."""
 
     encoder: str = arg("gru", "instruction encoder: 'gru' (Baseline) or 'mpnet' (LM Baseline, frozen)",
@@ -58,15 +58,6 @@ class BaselineConfig:
     lr: float = arg(2.5e-4, "Adam learning rate")
     gamma: float = arg(0.9, "discount (as the WVFs)")
     buffer_size: int = arg(100_000, "replay capacity, transitions")
-    epsilon_start: float = arg(1.0, "initial exploration rate")
-    epsilon_end: float = arg(0.05, "final exploration rate")
-    epsilon_decay_steps: int = arg(100_000, "environment steps over which epsilon decays linearly")
-    target_tau: float = arg(0.01, "Polyak rate of the target network per update")
-    learning_starts: int = arg(5_000, "environment steps before the first update")
-    eval_every: int = arg(25_000, "environment steps between evaluations on every task (counted apart)")
-    eval_episodes: int = arg(100, "episodes per task at each evaluation")
-    checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
-    resume: bool = arg(False, "continue the run in --out from its last checkpoint")
 
 
 class TransitionReplay:

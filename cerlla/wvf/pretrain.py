@@ -45,7 +45,7 @@ from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_cod
 from cerlla.env.vector import LEFT, RIGHT
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
-from cerlla.training import OffPolicyTrainer
+from cerlla.training import LoopConfig, OffPolicyTrainer
 from cerlla.wvf.checkpoint import random_symbol_map, save_wvf
 from cerlla.wvf.compose import goal_vector, greedy_actions, select
 from cerlla.wvf.evaluate import basis_success
@@ -59,7 +59,7 @@ LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "basis_mean",
 
 
 @dataclass
-class PretrainConfig:
+class PretrainConfig(LoopConfig):
     """Pretrain the min and max task world value functions (DQN, all-goal targets)."""
 
     steps: int = arg(100_000, "environment steps of experience")
@@ -78,17 +78,8 @@ class PretrainConfig:
     identity_weight: float = arg(1.0, "weight of the object-identity loss on the cells a step changed")
     lookahead: int = arg(8, "k of the k-step lower bound on every goal's target (0: off)")
     augment: bool = arg(True, "show each sampled transition under a random one of the room's 8 symmetries")
-    epsilon_start: float = arg(1.0, "initial exploration rate")
-    epsilon_end: float = arg(0.05, "final exploration rate")
-    epsilon_decay_steps: int = arg(100_000, "environment steps over which epsilon decays linearly")
-    target_tau: float = arg(0.01, "Polyak rate of the target network per update")
-    learning_starts: int = arg(5_000, "environment steps before the first update")
-    eval_every: int = arg(25_000, "environment steps between basis evaluations (their steps are counted apart)")
-    eval_episodes: int = arg(100, "episodes per basis task at each evaluation")
-    checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
     channels: int = arg(32, "convolution channels")
     hidden: int = arg(256, "hidden units of the value MLPs")
-    resume: bool = arg(False, "continue the run in --out from its last checkpoint")
 
 
 class Replay:
