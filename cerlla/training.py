@@ -74,6 +74,21 @@ class OffPolicyTrainer:
         """One gradient step; the loss."""
         raise NotImplementedError
 
+    def apply_gradient(self, loss: torch.Tensor) -> float:
+        """One Adam step on ``loss`` (gradient norm clipped at 10), then the Polyak target update
+        (buffers, e.g. batch-norm statistics, copied); counts the update; the loss's value."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
+        self.optimizer.step()
+        with torch.no_grad():
+            for p_t, p in zip(self.target.parameters(), self.online.parameters()):
+                p_t.lerp_(p, self.cfg.target_tau)
+            for b_t, b in zip(self.target.buffers(), self.online.buffers()):
+                b_t.copy_(b)
+        self.updates += 1
+        return loss.item()
+
     def evaluation_row(self) -> tuple[dict, str]:
         """Evaluate now: ``(metrics for the log, a short text for the progress line)``."""
         raise NotImplementedError

@@ -153,18 +153,7 @@ class BaselineTrainer(OffPolicyTrainer):
             next_value = self.q(self.target, next_frames, task).gather(-1, best).squeeze(-1)
             y = torch.from_numpy(b["reward"]) + c.gamma * next_value * torch.from_numpy(~b["terminated"])
         q = self.q(self.online, frames, task).gather(-1, torch.from_numpy(b["action"])[:, None]).squeeze(-1)
-        loss = F.smooth_l1_loss(q, y)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
-        self.optimizer.step()
-        with torch.no_grad():
-            for p_t, p in zip(self.target.parameters(), self.online.parameters()):
-                p_t.lerp_(p, c.target_tau)
-            for b_t, b_o in zip(self.target.buffers(), self.online.buffers()):   # batch-norm statistics
-                b_t.copy_(b_o)
-        self.updates += 1
-        return loss.item()
+        return self.apply_gradient(F.smooth_l1_loss(q, y))
 
     def success(self, tasks: list[Task], seed: int) -> np.ndarray:
         """``(len(tasks),)`` greedy success of the agent on each task, ``eval_episodes`` each."""

@@ -321,15 +321,7 @@ class Pretrainer(OffPolicyTrainer):
             logits = torch.cat([identity, self.online.identity_logits(next_frames)])
             labels = torch.from_numpy(np.concatenate([before, after]))
             loss = loss + c.identity_weight * F.cross_entropy(logits, labels, ignore_index=-100)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
-        self.optimizer.step()
-        with torch.no_grad():
-            for p_t, p in zip(self.target.parameters(), self.online.parameters()):
-                p_t.lerp_(p, c.target_tau)
-        self.updates += 1
-        return loss.item()
+        return self.apply_gradient(loss)
 
     def evaluate(self) -> dict[str, float]:
         self.online.eval()
