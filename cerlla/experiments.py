@@ -169,14 +169,18 @@ def mean_and_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, t * values.std(axis=0, ddof=1) / np.sqrt(n)
 
 
-def combine(trials: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, float] | None = None) -> dict:
     """Trials' curves on one grid (the union of their steps; a trial that ended early holds its
-    last value): ``{"steps", "mean", "low", "high", "trials"}``."""
+    last value): ``{"steps", "mean", "low", "high", "trials"}``; the interval is cut to
+    ``bounds`` (``(0, 1)`` for success rates)."""
     grid = np.unique(np.concatenate([x for x, _ in trials]))
     values = np.stack([np.interp(grid, x, y) for x, y in trials])
     mean, half = mean_and_interval(values)
-    return {"steps": grid.tolist(), "mean": mean.tolist(), "low": (mean - half).tolist(),
-            "high": (mean + half).tolist(), "trials": len(trials)}
+    low, high = mean - half, mean + half
+    if bounds is not None:
+        low, high = low.clip(*bounds), high.clip(*bounds)
+    return {"steps": grid.tolist(), "mean": mean.tolist(), "low": low.tolist(), "high": high.tolist(),
+            "trials": len(trials)}
 
 
 LABELS = {"cerlla": "CERLLA", "baseline": "Baseline (GRU)", "lm-baseline": "LM Baseline (mpnet)"}
@@ -202,7 +206,8 @@ def plot_experiment(out: str | Path) -> dict:
             continue
         for series in trials[0]:
             name = series if agent_dir.name == "cerlla" and series.startswith("oracle") else f"{agent_dir.name}/{series}"
-            summary[name.replace("cerlla/oracle", "oracle")] = combine([t[series] for t in trials if series in t])
+            summary[name.replace("cerlla/oracle", "oracle")] = combine(
+                [t[series] for t in trials if series in t], None if series == "solved" else (0.0, 1.0))
     if not summary:
         raise FileNotFoundError(f"no trial logs under {out} (expected AGENT/trial-N/log.csv)")
     with (out / "summary.csv").open("w", newline="") as f:

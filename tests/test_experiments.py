@@ -22,6 +22,8 @@ def test_95_percent_interval_of_the_mean():
     joined = combine([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.2, 0.4]))])
     assert joined["steps"] == [0.0, 5.0, 10.0] and joined["trials"] == 2
     assert np.allclose(joined["mean"], [0.1, 0.45, 0.7])        # the shorter trial holds its last value
+    rates = combine([(np.array([0.0]), np.array([0.0])), (np.array([0.0]), np.array([0.1]))], bounds=(0.0, 1.0))
+    assert rates["low"] == [0.0] and 0.05 < rates["high"][0] <= 1.0
 
 
 def tiny(out, **kw):
