@@ -58,6 +58,11 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
               "held_out_oracle_mean", "wall_s")
 
 
+CERLLA_ADDITIONS = ("finetune", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
+                    "curriculum", "greedy_first", "atoms", "recombine")
+"""The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
+
+
 @dataclass
 class LearnConfig:
     """Learn a semantic parser for the tasks from environment rollouts alone (CERLLA)."""
@@ -99,9 +104,7 @@ class LearnConfig:
     def effective(self) -> "LearnConfig":
         """The paper protocol turns every cerlla addition off."""
         if self.protocol == "paper":
-            return LearnConfig(**{**asdict(self), "finetune": False, "constrained": False, "prefixes": False, "focus_unsolved": False,
-                                  "dedupe": False, "sequential": False, "curriculum": False,
-                                  "greedy_first": False, "atoms": False, "recombine": False})
+            return LearnConfig(**{**asdict(self), **dict.fromkeys(CERLLA_ADDITIONS, False)})
         return self
 
 
@@ -246,7 +249,7 @@ class Learner:
         """Valid candidates that could still change the store, new goal sets only (``dedupe``), shortest first (``sequential``)."""
         stored = self.store.examples.get(task.instruction)
         tried = self.tried.setdefault(task.instruction, set())
-        keep = []
+        keep = []                                          # (length, text)
         for text in texts:
             tree = parse_or_none(text)
             if tree is None:
@@ -258,10 +261,10 @@ class Learner:
                 if goals in tried:
                     continue
                 tried.add(goals)
-            keep.append(text)
+            keep.append((length(tree), text))
         if self.cfg.sequential:
-            keep.sort(key=lambda t: length(parse(t)))     # stable: a lone greedy parse stays as it is
-        return keep
+            keep.sort(key=lambda pair: pair[0])           # stable: a lone greedy parse stays as it is
+        return [text for _, text in keep]
 
     def draw_task(self) -> Task:
         """The next learning episode's task: uniform over the training set, or over its unsolved

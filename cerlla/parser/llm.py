@@ -121,12 +121,16 @@ class LocalModel:
         self.model, self.tokenizer = load_smollm2(progress, path)
         self._grammar = None
 
-    def compiled_grammar(self):
+    def logits_processors(self, constrained: bool) -> list:
+        """For one ``generate`` call: a fresh xgrammar processor (it keeps per-call matcher state)
+        over the expression grammar, compiled once; none when unconstrained."""
+        if not constrained:
+            return []
+        import xgrammar as xgr
         if self._grammar is None:
-            import xgrammar as xgr
             info = xgr.TokenizerInfo.from_huggingface(self.tokenizer, vocab_size=self.model.config.vocab_size)
             self._grammar = xgr.GrammarCompiler(info).compile_grammar(EXPRESSION_GRAMMAR)
-        return self._grammar
+        return [xgr.contrib.hf.LogitsProcessor(self._grammar)]
 
     def encode(self, prompt: Prompt) -> torch.Tensor:
         if isinstance(prompt, str):
@@ -139,14 +143,10 @@ class LocalModel:
                  constrained: bool = False) -> list[str]:
         ids = self.encode(prompt)
         greedy = temperature <= 0
-        processors = []
-        if constrained:
-            import xgrammar as xgr
-            processors = [xgr.contrib.hf.LogitsProcessor(self.compiled_grammar())]
         out = self.model.generate(
             ids, attention_mask=torch.ones_like(ids), max_new_tokens=max_new_tokens,
             do_sample=not greedy, temperature=None if greedy else temperature, top_p=None, top_k=None,
-            num_return_sequences=1 if greedy else n, logits_processor=processors,
+            num_return_sequences=1 if greedy else n, logits_processor=self.logits_processors(constrained),
             pad_token_id=self.tokenizer.eos_token_id)
         texts = self.tokenizer.batch_decode(out[:, ids.shape[1]:], skip_special_tokens=True)
         return [t.strip() for t in texts] * (n if greedy else 1)
@@ -161,12 +161,8 @@ class LocalModel:
         out = []
         for start in range(0, len(prompts), batch_size):
             batch = tok(list(prompts[start:start + batch_size]), return_tensors="pt", padding=True)
-            processors = []
-            if constrained:
-                import xgrammar as xgr
-                processors = [xgr.contrib.hf.LogitsProcessor(self.compiled_grammar())]
             ids = self.model.generate(**batch, max_new_tokens=max_new_tokens, do_sample=False, temperature=None,
-                                      top_p=None, top_k=None, logits_processor=processors,
+                                      top_p=None, top_k=None, logits_processor=self.logits_processors(constrained),
                                       pad_token_id=tok.eos_token_id)
             out += [t.strip() for t in tok.batch_decode(ids[:, batch.input_ids.shape[1]:], skip_special_tokens=True)]
         return out
