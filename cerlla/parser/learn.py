@@ -225,8 +225,8 @@ class Learner:
         brings nothing new is drawn again hotter (x1.5, then x2): a fine-tuned model tends to
         repeat the expressions it was trained on.  If even that brings nothing new, the task's
         tried goal sets are forgotten and the last beam is tried again on fresh episodes: a right
-        expression can fail one validation by chance (89 of 100 for a 96% WVF happens), and
-        a task must never be left with no candidate at all."""
+        expression can fail one validation by chance (a basis WVF near 96% can win fewer
+        than 92 of 100 episodes), and a task must never be left with no candidate at all."""
         first = self.parser.greedy([task.instruction]) if self.cfg.greedy_first else []
         atoms = []
         if self.cfg.atoms and task.instruction not in self.store:

@@ -62,8 +62,7 @@ class FinetunedParser:
     Args:
         llm: the local model (trained in place).
         layers: train only the top ``layers`` transformer blocks (0: every weight);
-            the backward pass then stops there: 12 steps take about 5 s on 2 cores
-            with the top 6 of SmolLM2's 30 blocks, against 18 s for all weights.
+            the backward pass then stops there, which makes each step far cheaper.
         lr: AdamW learning rate; ``constrained``: grammar-constrained sampling;
         ``prefixes``: add each sample's top-level prefixes to the beam.
     """
