@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 from cerlla.config import add_config, arg, config_from_args
+from cerlla.env.loop_guard import LOOP_GUARD_HELP
 
 
 # ---------------------------------------------------------------- tasks
@@ -88,6 +89,9 @@ class EvaluateConfig:
     episodes: int = arg(100, "episodes per task")
     seed: int = arg(0, "random seed of the layouts")
     json: bool = arg(False, "print the result as JSON")
+    loop_guard: bool = arg(True, LOOP_GUARD_HELP)
+    exact: bool = arg(False, "evaluate exact WVFs (value iteration on each frame, the checkpoint's discount "
+                             "and penalty) instead of the learned ones: the ceiling of these episodes; slow")
 
 
 def run_evaluate(cfg: EvaluateConfig) -> None:
@@ -100,12 +104,22 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
     from cerlla.wvf.evaluate import basis_success, oracle_success
 
     wvf = load_wvf(cfg.wvf)
+    q_values = wvf.q_values
+    if cfg.exact:
+        from functools import partial
+
+        from cerlla.wvf.exact import optimal_q
+
+        train = json.loads(wvf.meta.get("extra", "{}")).get("config", {})
+        q_values = partial(optimal_q, gamma=train.get("gamma", 0.9), penalty=train.get("penalty", -2.0))
     counter, start = StepCounter(), time.perf_counter()
-    basis = basis_success(wvf.q_values, cfg.episodes, cfg.seed, counter)
-    tasks = oracle_success(wvf.q_values, cfg.episodes, cfg.seed + 1, counter) if cfg.oracle else {}
+    basis = basis_success(q_values, cfg.episodes, cfg.seed, counter, loop_guard=cfg.loop_guard)
+    tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, loop_guard=cfg.loop_guard)
+             if cfg.oracle else {})
     scores = list((tasks or basis).values())
     result = {"basis": basis, "tasks": tasks, "mean": float(np.mean(scores)),
-              "pretrain_steps": wvf.pretrain_steps, "eval_steps": counter["eval"],
+              "pretrain_steps": wvf.pretrain_steps, "eval_steps": counter["eval"], "loop_guard": cfg.loop_guard,
+              "exact": cfg.exact,
               "wall_s": round(time.perf_counter() - start, 1)}
     if cfg.json:
         print(json.dumps(result))
@@ -128,25 +142,31 @@ class RenderConfig:
     wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
     seed: int = arg(0, "random seed of the layout")
     out: str = arg("episode.gif", "where to write the GIF")
+    loop_guard: bool = arg(True, LOOP_GUARD_HELP)
 
 
 def run_render(cfg: RenderConfig) -> None:
+    import numpy as np
+
     from cerlla.domain.attributes import OBJECTS
     from cerlla.domain.expression import parse
     from cerlla.env.pickup import PickUpObjectEnv
     from cerlla.env.render import caption_frame, save_gif
     from cerlla.wvf.checkpoint import load_wvf
-    from cerlla.wvf.compose import compose, greedy_actions
+    from cerlla.env.loop_guard import LoopGuard
+    from cerlla.wvf.compose import action_values, compose
 
     wvf = load_wvf(cfg.wvf)
     tree = parse(cfg.expression)
     env = PickUpObjectEnv(task=cfg.task)
     obs, _ = env.reset(seed=cfg.seed)
+    guard, only = LoopGuard(1, enabled=cfg.loop_guard), np.zeros(1, dtype=np.int64)
     caption = f"{obs['mission']}\n{cfg.expression}"
     frames, outcome = [caption_frame(obs["image"], caption)], "truncated"
     while True:
-        q_min, q_max = wvf.q_values(obs["image"][None])
-        action = int(greedy_actions(compose(tree, q_min, q_max, wvf.symbol_map))[0])
+        view = obs["image"][None]
+        q_min, q_max = wvf.q_values(view)
+        action = int(guard.act(only, view, action_values(compose(tree, q_min, q_max, wvf.symbol_map)))[0])
         obs, _, terminated, truncated, info = env.step(action)
         if terminated:
             outcome = f"picked the {' '.join(OBJECTS[info['picked']])}: {'success' if info['success'] else 'failure'}"

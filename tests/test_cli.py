@@ -45,6 +45,14 @@ def test_evaluate_json_has_every_field(wvf_dir):
     assert 0.0 <= out["mean"] <= 1.0
 
 
+def test_exact_wvfs_solve_the_basis_tasks_where_the_tiny_checkpoint_cannot(wvf_dir):
+    """``--exact`` swaps the checkpoint's networks for value iteration: the ceiling of the episodes."""
+    args = ("evaluate", "--wvf", str(wvf_dir), "--episodes", "3", "--json")
+    exact, learned = (json.loads(cerlla(*args, *extra).stdout) for extra in (("--exact",), ()))
+    assert exact["exact"] and not learned["exact"]
+    assert exact["mean"] >= 0.85 and exact["mean"] > learned["mean"]
+
+
 def test_render_writes_a_gif(wvf_dir, tmp_path):
     gif = tmp_path / "e.gif"
     cerlla("render", "--wvf", str(wvf_dir), "--expression", "Symbol_0 & ~Symbol_1",

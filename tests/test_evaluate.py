@@ -4,7 +4,7 @@ from cerlla.domain.expression import parse
 from cerlla.domain.tasks import task_by_instruction
 from cerlla.steps import StepCounter
 from cerlla.wvf.evaluate import rollout_success
-from optimal import optimal_q
+from cerlla.wvf.exact import optimal_q
 
 
 def exact(frames):

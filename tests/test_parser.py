@@ -88,9 +88,11 @@ def test_sequential_validation_gives_the_full_verdict_for_fewer_steps(wvf):
             full_verdict = validate(wvf.q_values, task, tree, 100, threshold, 5, slow, wvf.symbol_map, stop_early=False)[0]
             assert fast_verdict == full_verdict == (wins >= np.ceil(threshold * 100 - 1e-9))
             assert quick["validate"] <= slow["validate"] == full["validate"]
-    quick = StepCounter()
-    validate(wvf.q_values, task, wrong, 100, 0.92, 5, quick, wvf.symbol_map)
-    assert quick["validate"] < full["validate"] / 2
+    hopeless, quick, full = parse(f"~{inverse['red']}"), StepCounter(), StepCounter()
+    assert validate(wvf.q_values, task, hopeless, 100, 0.92, 5, quick, wvf.symbol_map) == (False, 0, 9)
+    validate(wvf.q_values, task, hopeless, 100, 0.92, 5, full, wvf.symbol_map, stop_early=False)
+    assert quick["validate"] < full["validate"] / 5      # rejected by its first 9 losses
+    assert validate(wvf.q_values, task, right, 100, 1.01, 5, StepCounter(), wvf.symbol_map) == (False, 0, 0)
 
 
 def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path):
@@ -111,3 +113,13 @@ def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path
         if len(t.instruction.split()) <= 5:
             learner.store.add(Example(t.instruction, "Symbol_0", 1.0, 0))
     assert all(len(learner.draw_task().instruction.split()) == 8 for _ in range(20))
+
+
+def test_each_protocol_has_its_threshold_and_an_explicit_one_wins():
+    from cerlla.parser.learn import CERLLA_ADDITIONS, CERLLA_THRESHOLD, PAPER_THRESHOLD, LearnConfig
+
+    assert LearnConfig().effective().threshold == CERLLA_THRESHOLD == 0.96
+    paper = LearnConfig(protocol="paper").effective()
+    assert paper.threshold == PAPER_THRESHOLD == 0.92
+    assert not any(getattr(paper, name) for name in CERLLA_ADDITIONS)
+    assert LearnConfig(protocol="paper", threshold=0.5).effective().threshold == 0.5

@@ -6,7 +6,7 @@ import torch
 
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes
 from cerlla.env.vector import LEFT, RIGHT, PickUpVectorEnv
-from optimal import CODEC, optimal_q
+from cerlla.wvf.exact import CODEC, optimal_q
 
 
 @pytest.fixture(scope="module")

@@ -122,14 +122,15 @@ class BaselineTrainer(OffPolicyTrainer):
         return net(torch.as_tensor(frames), torch.as_tensor(task))
 
     @torch.no_grad()
-    def greedy(self, frames: np.ndarray, task: np.ndarray) -> np.ndarray:
+    def action_values(self, frames: np.ndarray, task: np.ndarray) -> torch.Tensor:
+        """``(n, 56, 56, 3) uint8`` frames, ``(n,)`` task indices -> ``(n, 7)`` online Q values."""
         self.online.eval()
-        actions = self.q(self.online, frames, task).argmax(-1).numpy()
+        values = self.q(self.online, frames, task)
         self.online.train()
-        return actions
+        return values
 
     def collect(self) -> None:
-        greedy = self.greedy(self.frames, self.task)
+        greedy = self.action_values(self.frames, self.task).argmax(-1).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon()
         actions = np.where(explore, self.rng.integers(0, NUM_ACTIONS, len(greedy)), greedy)
         obs, reward, terminated, truncated, info = self.env.step(actions)
@@ -156,9 +157,10 @@ class BaselineTrainer(OffPolicyTrainer):
         return self.apply_gradient(F.smooth_l1_loss(q, y))
 
     def success(self, tasks: list[Task], seed: int) -> np.ndarray:
-        """``(len(tasks),)`` greedy success of the agent on each task, ``eval_episodes`` each."""
+        """``(len(tasks),)`` greedy success of the agent on each task, ``eval_episodes`` each
+        (through the same loop guard as the WVF agents)."""
         index = np.array([TASKS.index(t) for t in tasks])
-        return run_pairs(lambda frames, pair: self.greedy(frames, index[pair]), tasks, self.cfg.eval_episodes,
+        return run_pairs(lambda frames, pair: self.action_values(frames, index[pair]), tasks, self.cfg.eval_episodes,
                          seed, self.counter, "eval")
 
     def evaluate(self) -> dict:

@@ -2,8 +2,8 @@
 
 Each learning episode draws a task from the training set, asks the parser for
 a beam of candidate expressions at temperature 1, composes each into a WVF
-and runs it; a candidate that succeeds in at least 92 of 100 episodes becomes
-a verified example (the shorter expression wins for an instruction).  Every
+and runs it; a candidate that succeeds in at least 92 of 100 episodes (96 in
+the ``cerlla`` protocol) becomes a verified example (the shorter expression wins for an instruction).  Every
 environment step counts (``validate`` in the step counter); the periodic
 temperature-0 evaluation on all tasks of the set is counted apart (``eval``).
 
@@ -34,7 +34,7 @@ import json
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -44,6 +44,7 @@ import torch
 from cerlla.config import arg
 from cerlla.domain.expression import SYMBOLS, ExpressionError, evaluate, length, operands_of, parse
 from cerlla.domain.tasks import TASKS, Task
+from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
 
@@ -52,6 +53,8 @@ STATE_FILE = "state.json"
 LOG_FILE = "log.csv"
 PARSER_DIR = "parser"
 """The fine-tuned model's weights, written when a cerlla-protocol run ends."""
+REFIT_CHECKS = 15
+"""Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
 STALLED_EPISODES = 50
 """Learning episodes in a row without a valid candidate (no step taken) that end a run."""
 LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
@@ -61,6 +64,13 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
 CERLLA_ADDITIONS = ("finetune", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "recombine")
 """The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
+PAPER_THRESHOLD = 0.92
+CERLLA_THRESHOLD = 0.96
+"""Stricter than the paper's 92 of 100: with the loop guard the right expression of every task
+wins at least 97% of its episodes (``cerlla evaluate --oracle --episodes 1000``), while a
+narrower or broader one that mostly works ("a ball" for "a ball or a green object", "a box"
+for "a box that is not red") wins 92-96% and, tried first for being shorter, would pass the
+paper's test about half the time and be kept for good."""
 
 
 @dataclass
@@ -81,7 +91,8 @@ class LearnConfig:
     beam: int = arg(10, "candidates sampled per learning episode")
     temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
     rollouts: int = arg(100, "validation episodes per candidate")
-    threshold: float = arg(0.92, "success rate that makes a candidate a verified example")
+    threshold: Optional[float] = arg(None, "success rate that makes a candidate a verified example "
+                                           f"(default: {PAPER_THRESHOLD} paper, {CERLLA_THRESHOLD} cerlla)")
     eval_every: int = arg(25_000, "learning steps between temperature-0 evaluations on all tasks of the set")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
@@ -98,14 +109,17 @@ class LearnConfig:
                                 "verified examples with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
+    loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
 
     def effective(self) -> "LearnConfig":
-        """The paper protocol turns every cerlla addition off."""
-        if self.protocol == "paper":
-            return LearnConfig(**{**asdict(self), **dict.fromkeys(CERLLA_ADDITIONS, False)})
-        return self
+        """The paper protocol turns every cerlla addition off; the threshold gets its protocol's default."""
+        paper = self.protocol == "paper"
+        changes = dict.fromkeys(CERLLA_ADDITIONS, False) if paper else {}
+        if self.threshold is None:
+            changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
+        return replace(self, **changes)
 
 
 def split_tasks(mode: str, seed: int) -> tuple[list[Task], list[Task]]:
@@ -294,7 +308,8 @@ class Learner:
             with self.timed("rollouts"):
                 passed, wins, played = validate(
                     self.wvf.q_values, task, tree, c.rollouts, c.threshold, seed=int(self.rng.integers(2**31)),
-                    counter=self.counter, symbol_map=self.wvf.symbol_map, stop_early=c.sequential)
+                    counter=self.counter, symbol_map=self.wvf.symbol_map, stop_early=c.sequential,
+                    loop_guard=c.loop_guard)
             if passed:
                 example = Example(task.instruction, text, wins / played, self.counter["validate"])
                 if self.store.add(example):
@@ -306,12 +321,19 @@ class Learner:
 
     def refit(self, example: Optional[Example], max_rounds: int = 4) -> tuple[float, int]:
         """Fine-tune on the store (with ``example``, if given, in every batch) until the greedy
-        parse reproduces every stored expression (or ``max_rounds``); ``(last loss, rounds)``."""
+        parse reproduces the stored expressions of a check set (or ``max_rounds``); ``(last loss,
+        rounds)``.  The check set is ``example`` and up to ``REFIT_CHECKS`` other stored pairs drawn
+        at random, so its cost does not grow with the store (on resume, the whole store)."""
         pairs = self.store.pairs()
         newest = (example.instruction, example.expression) if example is not None else None
+        check = pairs
+        if newest is not None:
+            others = [p for p in pairs if p != newest]
+            pick = self.rng.permutation(len(others))[:REFIT_CHECKS]
+            check = [newest] + [others[i] for i in pick]
         for rounds in range(1, max_rounds + 1):
             loss = self.parser.fit(newest)
-            if self.parser.greedy([i for i, _ in pairs]) == [e for _, e in pairs]:
+            if self.parser.greedy([i for i, _ in check]) == [e for _, e in check]:
                 break
         return loss, rounds
 
@@ -329,9 +351,9 @@ class Learner:
             trees = [parse_or_none(p) for p in parses]
             seed = 50_000 + self.episodes
             rates = rollout_success(self.wvf.q_values, tasks, trees, self.cfg.eval_episodes, seed,
-                                    self.counter, "eval", self.wvf.symbol_map)
+                                    self.counter, "eval", self.wvf.symbol_map, self.cfg.loop_guard)
             oracle = rollout_success(self.wvf.q_values, tasks, [t.tree for t in tasks], self.cfg.eval_episodes,
-                                     seed, self.counter, "eval_oracle")
+                                     seed, self.counter, "eval_oracle", loop_guard=self.cfg.loop_guard)
             result[name] = {"eval_mean": float(rates.mean()), "oracle_mean": float(oracle.mean()),
                             "parses": dict(zip([t.instruction for t in tasks], parses)),
                             "success": dict(zip([t.instruction for t in tasks], rates.tolist()))}

@@ -42,6 +42,11 @@ def compose(tree: Expr, q_min: torch.Tensor, q_max: torch.Tensor,
     return fold(tree, leaf, lambda q: q_max + q_min - q, torch.minimum, torch.maximum)
 
 
+def action_values(q: torch.Tensor) -> torch.Tensor:
+    """``(B, 18, 7)`` -> ``(B, 7)``: ``max_g Q(s, g, a)``, what the greedy policy maximises."""
+    return q.amax(dim=-2)
+
+
 def greedy_actions(q: torch.Tensor) -> torch.Tensor:
     """``(B, 18, 7)`` -> ``(B,)`` actions: ``argmax_a max_g Q(s, g, a)``."""
-    return q.amax(dim=-2).argmax(dim=-1)
+    return action_values(q).argmax(dim=-1)

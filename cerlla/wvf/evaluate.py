@@ -10,27 +10,31 @@ import torch
 from cerlla.domain.expression import Expr
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.layout import sample_layouts
+from cerlla.env.loop_guard import LoopGuard
 from cerlla.env.pickup import goal_table
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
-from cerlla.wvf.compose import compose, greedy_actions
+from cerlla.wvf.compose import action_values, compose
 
 QFunction = Callable[[np.ndarray], tuple[torch.Tensor, torch.Tensor]]
 """``(B, 56, 56, 3) uint8`` frames -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
 
 
-Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""``(frames (n, 56, 56, 3) uint8, pair (n,) int)`` -> ``(n,) int64``: the greedy action
-of each env, given the index of the (task, agent) pair it plays."""
+ActionValues = Callable[[np.ndarray, np.ndarray], torch.Tensor | np.ndarray]
+"""``(frames (n, 56, 56, 3) uint8, pair (n,) int)`` -> ``(n, 7)``: the action values
+of each env, given the index of the (task, agent) pair it plays; the agent acts
+greedily on them."""
 
 
-def run_pairs(policy: Policy, tasks: Sequence[Task], episodes: int, seed: int, counter: StepCounter,
-              purpose: str = "eval") -> np.ndarray:
+def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: int, counter: StepCounter,
+              purpose: str = "eval", loop_guard: bool = True) -> np.ndarray:
     """Success rate of each pair ``i``: ``episodes`` episodes of ``tasks[i]``, all at once.
 
-    Each env slot plays exactly one episode, acting by ``policy``; every step
-    taken is added to ``counter`` under ``purpose``.  Layouts depend only on
-    ``seed`` and the tasks, so agents run with the same seed face the same episodes.
+    Each env slot plays exactly one episode, acting greedily on ``policy``'s
+    values (through a :class:`~cerlla.env.loop_guard.LoopGuard` unless
+    ``loop_guard`` is false); every step taken is added to ``counter`` under
+    ``purpose``.  Layouts depend only on ``seed`` and the tasks, so agents run
+    with the same seed face the same episodes.
 
     Returns ``(len(tasks),) float``: success rates in [0, 1].
     """
@@ -43,9 +47,11 @@ def run_pairs(policy: Policy, tasks: Sequence[Task], episodes: int, seed: int, c
     running = np.ones(vec.num_envs, dtype=bool)
     won = np.zeros(vec.num_envs, dtype=bool)
     actions = np.zeros(vec.num_envs, dtype=np.int64)
+    guard = LoopGuard(vec.num_envs, enabled=loop_guard)
     while running.any():
         active = np.flatnonzero(running)
-        actions[active] = policy(obs["image"][active], pair[active])
+        frames = obs["image"][active]
+        actions[active] = guard.act(active, frames, policy(frames, pair[active]))
         obs, _, terminated, truncated, info = vec.step(actions)
         counter.add(purpose, len(active))
         ended = running & (terminated | truncated)
@@ -56,7 +62,7 @@ def run_pairs(policy: Policy, tasks: Sequence[Task], episodes: int, seed: int, c
 
 def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[Expr | None],
                     episodes: int, seed: int, counter: StepCounter, purpose: str = "eval",
-                    symbol_map: dict[str, str] | None = None) -> np.ndarray:
+                    symbol_map: dict[str, str] | None = None, loop_guard: bool = True) -> np.ndarray:
     """Success rate of each (task, expression) pair (see :func:`run_pairs`).
 
     Pair ``i`` acts greedily on the composed WVF of ``trees[i]``; ``None`` (an
@@ -68,40 +74,42 @@ def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[
     group_trees = list(dict.fromkeys(trees[i] for i in live))  # compose each distinct tree once a step
     group_of_pair = np.array([group_trees.index(trees[i]) for i in live], dtype=np.int64)
 
-    def policy(frames: np.ndarray, pair: np.ndarray) -> np.ndarray:
+    def policy(frames: np.ndarray, pair: np.ndarray) -> torch.Tensor:
         q_min, q_max = q_values(frames)
-        actions = np.zeros(len(frames), dtype=np.int64)
+        values = torch.zeros(len(frames), q_min.shape[-1])
         for g in np.unique(group_of_pair[pair]):
             rows = np.flatnonzero(group_of_pair[pair] == g)
-            actions[rows] = greedy_actions(compose(group_trees[g], q_min[rows], q_max[rows], symbol_map)).numpy()
-        return actions
+            values[rows] = action_values(compose(group_trees[g], q_min[rows], q_max[rows], symbol_map))
+        return values
 
     success = np.zeros(len(tasks))
-    success[live] = run_pairs(policy, [tasks[i] for i in live], episodes, seed, counter, purpose)
+    success[live] = run_pairs(policy, [tasks[i] for i in live], episodes, seed, counter, purpose, loop_guard)
     return success
 
 
 def basis_success(q_values: QFunction, episodes: int, seed: int, counter: StepCounter,
-                  purpose: str = "eval") -> dict[str, float]:
+                  purpose: str = "eval", loop_guard: bool = True) -> dict[str, float]:
     """Success of each basis WVF alone on its own task ("pick up a red object", ...)."""
     from cerlla.domain.attributes import ATTRIBUTES
     from cerlla.domain.expression import Var
 
     tasks = [next(t for t in TASKS if t.expression == a) for a in ATTRIBUTES]
-    rates = rollout_success(q_values, tasks, [Var(a) for a in ATTRIBUTES], episodes, seed, counter, purpose)
+    rates = rollout_success(q_values, tasks, [Var(a) for a in ATTRIBUTES], episodes, seed, counter, purpose,
+                            loop_guard=loop_guard)
     return dict(zip(ATTRIBUTES, rates.tolist()))
 
 
 def oracle_success(q_values: QFunction, episodes: int, seed: int, counter: StepCounter,
-                   tasks: Sequence[Task] = TASKS, purpose: str = "eval") -> dict[str, float]:
+                   tasks: Sequence[Task] = TASKS, purpose: str = "eval", loop_guard: bool = True) -> dict[str, float]:
     """The oracle agent: each task's ground-truth expression, composed."""
-    rates = rollout_success(q_values, tasks, [t.tree for t in tasks], episodes, seed, counter, purpose)
+    rates = rollout_success(q_values, tasks, [t.tree for t in tasks], episodes, seed, counter, purpose,
+                            loop_guard=loop_guard)
     return {t.instruction: r for t, r in zip(tasks, rates.tolist())}
 
 
 def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, threshold: float, seed: int,
              counter: StepCounter, symbol_map: dict[str, str] | None = None, stop_early: bool = True,
-             wave: int = 20, purpose: str = "validate") -> tuple[bool, int, int]:
+             wave: int = 20, purpose: str = "validate", loop_guard: bool = True) -> tuple[bool, int, int]:
     """Does the composed WVF of ``tree`` succeed in at least ``threshold`` of ``episodes`` episodes of ``task``?
 
     Episode ``i`` always starts from the ``i``-th layout drawn from ``seed``
@@ -111,24 +119,29 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     is decided either way (enough wins, or too many losses): the verdict is the
     one all ``episodes`` would give, and a candidate that loses everything
     costs just the episodes that reject it.  Without it, all episodes run at
-    once, as the paper did.
+    once, as the paper did.  ``loop_guard`` as in :func:`run_pairs`.
 
     Returns ``(passed, wins, episodes played)``.
     """
     need = int(np.ceil(threshold * episodes - 1e-9))
+    if stop_early and need > episodes:
+        return False, 0, 0                                 # decided before any episode: no step spent
     task_id = TASKS.index(task)
     layouts = sample_layouts(np.random.default_rng(seed), np.full(episodes, task_id), goal_table(TASKS))
     vec = PickUpVectorEnv(wave if stop_early else episodes)
+    guard = LoopGuard(vec.num_envs, enabled=loop_guard)
     wins = losses = played = 0
     while played < episodes:
         size = min(wave, episodes - need - losses + 1, episodes - played) if stop_early else episodes
         index = np.arange(played, played + vec.num_envs).clip(max=episodes - 1)   # pad a short wave
         obs, _ = vec.reset(options={"layouts": layouts[index]})
+        guard.reset()
         running = np.arange(vec.num_envs) < size
         played += size
         while running.any():
             q_min, q_max = q_values(obs["image"])
-            actions = greedy_actions(compose(tree, q_min, q_max, symbol_map)).numpy()
+            envs = np.arange(vec.num_envs)
+            actions = guard.act(envs, obs["image"], action_values(compose(tree, q_min, q_max, symbol_map)))
             obs, _, terminated, truncated, info = vec.step(actions)
             counter.add(purpose, int(running.sum()))
             ended = running & (terminated | truncated)

@@ -105,9 +105,13 @@ class WVFNetwork(nn.Module):
             self.absent_values[-1].bias.fill_(value)
 
     @torch.no_grad()
-    def q_values(self, frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B, 56, 56, 3) uint8`` array -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
-        q = self(torch.from_numpy(np.ascontiguousarray(frames)))
+    def q_values(self, frames: np.ndarray, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, 56, 56, 3) uint8`` array -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``.
+
+        Runs ``chunk`` frames at a time, so memory stays bounded for any ``B``.
+        """
+        frames = torch.from_numpy(np.ascontiguousarray(frames))
+        q = torch.cat([self(part) for part in frames.split(chunk)]) if len(frames) else self(frames)
         return q[:, MIN_TASK], q[:, MAX_TASK]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:

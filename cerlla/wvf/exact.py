@@ -1,8 +1,11 @@
 """Exact world value functions by value iteration on the grid decoded from a frame.
 
-A reference for testing composition and evaluation: it reads the frame's
-cell codes (as the learner could), so it is an honest Q function of frames.
-Toggling is treated as a no-op (the optimal policy never needs it).
+A reference ceiling for the learned ones (``cerlla evaluate --exact``) and for
+testing composition and evaluation: it reads the frame's cell codes (as the
+learner could), so it is an honest Q function of frames.  Toggling is treated
+as a no-op (the optimal policy never needs it), so a goal walled in by other
+objects stays out of reach: those episodes are lost by any agent.  Slow: tens
+of milliseconds a frame, one frame at a time.
 """
 
 import numpy as np
@@ -17,7 +20,8 @@ CODEC = FrameCodec()
 
 
 def optimal_q(frames: np.ndarray, gamma: float = 0.95, penalty: float = -10.0, sweeps: int = 60):
-    """``(B, 56, 56, 3)`` -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
+    """``(B, 56, 56, 3) uint8`` -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``: the exact WVFs of the
+    min and max tasks at discount ``gamma``, ``penalty`` (r-bar_MIN) for a wrong goal."""
     out_min, out_max = [], []
     for codes in CODEC.encode(frames).astype(np.int64):
         agent = np.argwhere(codes >= AGENT_CODE)[0]
