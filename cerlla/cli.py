@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -293,21 +294,40 @@ def run_learn(cfg) -> None:
 class ParseConfig:
     """Parse instructions with a learning run's parser; goals come from the WVF's hidden map."""
 
-    instructions: list[str] = arg(None, "one or more instructions", positional=True)
+    instructions: list[str] = arg((), "instructions to parse", positional=True)
     run: str = arg("runs/learn", "the run directory of `cerlla learn`")
-    json: bool = arg(False, "print a JSON list of {instruction, expression, goals}")
+    all: bool = arg(False, "parse all 162 task instructions and count the parses that select exactly the task's goals")
+    examples: bool = arg(False, "audit the run's verified examples instead of parsing: which select exactly "
+                                "their task's goals")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, right}")
 
 
 def run_parse(cfg: ParseConfig) -> None:
-    from cerlla.parser.learn import load_run_parser
+    from cerlla.domain.tasks import TASKS
+    from cerlla.parser.learn import audit_examples, load_run_parser, right_goals
 
-    parser, wvf = load_run_parser(cfg.run)
-    rows = parser.parse(cfg.instructions, wvf)
+    if cfg.examples:
+        from cerlla.wvf.checkpoint import load_wvf
+
+        rows = audit_examples(cfg.run, load_wvf(json.loads((Path(cfg.run) / "state.json").read_text())
+                                                ["config"].get("wvf")))
+    else:
+        instructions = [t.instruction for t in TASKS] if cfg.all else list(cfg.instructions)
+        if not instructions:
+            raise SystemExit("cerlla parse: give instructions, or --all, or --examples")
+        parser, wvf = load_run_parser(cfg.run)
+        rows = [{**row, "right": right_goals(row["instruction"], row["goals"])}
+                for row in parser.parse(instructions, wvf)]
     if cfg.json:
         print(json.dumps(rows))
         return
     for row in rows:
-        print(f"{row['instruction']!r} -> {row['expression']}  goals: {', '.join(' '.join(g) for g in row['goals']) or '(none)'}")
+        verdict = {True: "  (right)", False: "  (WRONG goals)", None: ""}[row["right"]]
+        print(f"{row['instruction']!r} -> {row['expression']}  goals: "
+              f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{verdict}")
+    judged = [r["right"] for r in rows if r["right"] is not None]
+    if judged:
+        print(f"{sum(judged)} of {len(judged)} select exactly their task's goals")
 
 
 # ---------------------------------------------------------------- baselines
@@ -326,6 +346,14 @@ def run_experiment(cfg) -> None:
     print(json.dumps(run(cfg, progress=lambda line: print(line, file=sys.stderr, flush=True))))
 
 
+def run_ablation(cfg) -> None:
+    from cerlla.ablation import run_ablation as run
+
+    rows = run(cfg, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    print((Path(cfg.out) / "ablation.md").read_text(), file=sys.stderr)
+    print(json.dumps(rows))
+
+
 @dataclass
 class PlotConfig:
     """Draw an experiment's figures (PNG) and summaries (JSON, CSV) from its saved logs."""
@@ -340,6 +368,7 @@ def run_plot(cfg: PlotConfig) -> None:
 
 
 def _commands() -> dict[str, tuple[type, Callable]]:
+    from cerlla.ablation import AblationConfig
     from cerlla.baseline.train import BaselineConfig
     from cerlla.experiments import ExperimentConfig
     from cerlla.parser.learn import LearnConfig
@@ -347,7 +376,8 @@ def _commands() -> dict[str, tuple[type, Callable]]:
 
     return {**COMMANDS, "pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
             "parse": (ParseConfig, run_parse), "train-baseline": (BaselineConfig, run_train_baseline),
-            "experiment": (ExperimentConfig, run_experiment), "plot": (PlotConfig, run_plot)}
+            "experiment": (ExperimentConfig, run_experiment), "plot": (PlotConfig, run_plot),
+            "ablation": (AblationConfig, run_ablation)}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,11 +21,13 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
             kind = next(a for a in typing.get_args(kind) if a is not type(None))
         meta = dict(f.metadata)
         help_text = meta.get("help", "")
-        if f.default is not MISSING and f.default is not None and kind is not bool:
+        if f.default is not MISSING and f.default not in (None, ()) and kind is not bool:
             help_text += f" (default: {f.default})"
         if meta.get("positional"):
             many = typing.get_origin(kind) is list
-            parser.add_argument(f.name, nargs="+" if many else None, choices=meta.get("choices"), help=help_text)
+            nargs = ("+" if f.default is None else "*") if many else None
+            parser.add_argument(f.name, nargs=nargs, choices=meta.get("choices"), help=help_text,
+                                **({} if f.default is None else {"default": f.default}))
         elif kind is bool:  # on by default: --name / --no-name
             action = argparse.BooleanOptionalAction if f.default else "store_true"
             parser.add_argument("--" + f.name.replace("_", "-"), action=action, default=f.default, help=help_text)

@@ -76,6 +76,39 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
             "--channels", str(cfg.baseline_channels), "--checkpoint-every", str(cfg.eval_every)] + common
 
 
+def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, progress=print) -> None:
+    """Run ``(name, run_dir, cerlla arguments)`` trials as processes, ``jobs`` at a time.
+
+    Each writes ``run_dir/stdout.log``; its last JSON line becomes ``run_dir/summary.json``
+    (which marks the trial finished).  Every process gets ``cores / jobs`` threads.
+    """
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, jobs)))
+    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+    queue, running, done = list(trials), [], 0
+    while queue or running:
+        while queue and len(running) < jobs:
+            name, run_dir, args = queue.pop(0)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            with (run_dir / "stdout.log").open("a") as log:       # the child keeps its own handle
+                cmd = [sys.executable, "-m", "cerlla.cli", *args]
+                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            running.append((proc, name, run_dir, time.perf_counter()))
+            progress(f"started {name}: cerlla {' '.join(args)}")
+        time.sleep(1.0)
+        for item in list(running):
+            proc, name, run_dir, start = item
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            lines = (run_dir / "stdout.log").read_text().splitlines()
+            result = next((line for line in reversed(lines) if line.startswith("{")), None)
+            if proc.returncode != 0 or result is None:
+                raise RuntimeError(f"{name} failed (exit {proc.returncode}); see {run_dir / 'stdout.log'}")
+            (run_dir / SUMMARY_FILE).write_text(result)
+            done += 1
+            progress(f"finished {name} in {time.perf_counter() - start:,.0f} s ({done}/{len(trials)}): {result}")
+
+
 def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
     """Run every unfinished trial (``jobs`` at a time), then :func:`plot_experiment`."""
     agents = [a.strip() for a in cfg.agents.split(",") if a.strip()]
@@ -96,33 +129,8 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
             if not cfg.resume and run_dir.exists() and any(run_dir.iterdir()):
                 raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
             queue.append((agent, seed, run_dir))
-    threads = str(max(1, (os.cpu_count() or 1) // max(1, cfg.jobs)))
-    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
-    running: list[tuple[subprocess.Popen, str, int, Path, float]] = []
-    done = 0
-    total = len(queue)
-    while queue or running:
-        while queue and len(running) < cfg.jobs:
-            agent, seed, run_dir = queue.pop(0)
-            run_dir.mkdir(parents=True, exist_ok=True)
-            with (run_dir / "stdout.log").open("a") as log:       # the child keeps its own handle
-                cmd = [sys.executable, "-m", "cerlla.cli", *trial_command(cfg, agent, seed, run_dir)]
-                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-            running.append((proc, agent, seed, run_dir, time.perf_counter()))
-            progress(f"started {agent} trial {seed}: cerlla {' '.join(cmd[3:])}")
-        time.sleep(1.0)
-        for item in list(running):
-            proc, agent, seed, run_dir, start = item
-            if proc.poll() is None:
-                continue
-            running.remove(item)
-            lines = (run_dir / "stdout.log").read_text().splitlines()
-            result = next((line for line in reversed(lines) if line.startswith("{")), None)
-            if proc.returncode != 0 or result is None:
-                raise RuntimeError(f"{agent} trial {seed} failed (exit {proc.returncode}); see {run_dir / 'stdout.log'}")
-            (run_dir / SUMMARY_FILE).write_text(result)
-            done += 1
-            progress(f"finished {agent} trial {seed} in {time.perf_counter() - start:,.0f} s ({done}/{total}): {result}")
+    run_trials([(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))
+                for agent, seed, run_dir in queue], cfg.jobs, progress)
     return plot_experiment(out)
 
 

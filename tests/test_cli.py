@@ -75,6 +75,22 @@ def test_bench_env_json():
     assert set(out) == {"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"} and out["num_envs"] == 8
 
 
+def test_parse_examples_audits_a_runs_store_against_the_hidden_map(tmp_path):
+    from cerlla.parser.store import Example, ExampleStore
+    from cerlla.wvf.checkpoint import load_wvf
+
+    inverse = {a: s for s, a in load_wvf().symbol_map.items()}
+    store = ExampleStore(tmp_path / "examples.jsonl")
+    store.add(Example("pick up a red key", f"{inverse['red']} & {inverse['key']}", 0.99, 500))
+    store.add(Example("pick up a box that is not red", inverse["box"], 0.93, 900))   # a box, red ones too
+    (tmp_path / "state.json").write_text(json.dumps({"config": {"wvf": None}}))
+    rows = json.loads(cerlla("parse", "--examples", "--run", str(tmp_path), "--json").stdout)
+    assert [(r["instruction"], r["right"]) for r in rows] == [("pick up a red key", True),
+                                                             ("pick up a box that is not red", False)]
+    assert rows[0]["goals"] == [["red", "key"]] and len(rows[1]["goals"]) == 6
+    assert "1 of 2 select exactly" in cerlla("parse", "--examples", "--run", str(tmp_path)).stdout
+
+
 def test_parse_names_a_directory_that_is_not_a_run(tmp_path):
     proc = cerlla("parse", "pick up a red ball", "--run", str(tmp_path), check=False)
     assert proc.returncode == 2

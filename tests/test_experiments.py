@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from cerlla.experiments import ExperimentConfig, combine, mean_and_interval, plot_experiment, run_experiment
+from cerlla.experiments import SUMMARY_FILE, ExperimentConfig, combine, mean_and_interval, plot_experiment, run_experiment
 
 
 def test_95_percent_interval_of_the_mean():
@@ -66,3 +66,28 @@ def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
     subprocess.run(cmd + ["--resume"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
     assert "resumed" in (run / "stdout.log").read_text()
     assert json.loads((run / "summary.json").read_text())["env_steps"] == 768
+
+
+def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
+    """Two variants of the learning loop on one easy task, each a real `cerlla learn` process;
+    the table is rebuilt from their summaries alone."""
+    from cerlla.ablation import AblationConfig, ablation_table, run_ablation, variant_flags
+    from cerlla.parser.learn import CERLLA_ADDITIONS
+
+    assert set(variant_flags()) == {"cerlla", "paper", "paper-threshold"} | {
+        "no-" + a.replace("_", "-") for a in CERLLA_ADDITIONS}
+    cfg = AblationConfig(variants="cerlla,no-atoms", task_ids="150", steps=3_000, eval_episodes=5,
+                         out=str(tmp_path))
+    rows = run_ablation(cfg, progress=lambda line: None)
+    assert [r["variant"] for r in rows] == ["cerlla", "no-atoms"]
+    assert all(r["tasks"] == 1 and r["trials"] == 1 and 0 < r["env_steps"] for r in rows)
+    for r in rows:
+        assert (r["steps_to_all_solved"] is not None) == (r["solved"] == 1)
+    assert ablation_table(tmp_path) == rows
+    table = (tmp_path / "ablation.md").read_text()
+    assert table.count("\n") == 4 and "| no-atoms | 1 |" in table
+    state = json.loads((tmp_path / "no-atoms" / "trial-0" / "state.json").read_text())
+    assert state["config"]["atoms"] is False and state["config"]["recombine"] is True
+    (tmp_path / "no-atoms" / "trial-0" / SUMMARY_FILE).unlink()       # unfinished: only --resume may touch it
+    with pytest.raises(FileExistsError):
+        run_ablation(cfg)

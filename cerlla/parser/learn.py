@@ -473,6 +473,33 @@ class RunParser:
         return rows
 
 
+def right_goals(instruction: str, goals: list[list[str]]) -> Optional[bool]:
+    """Do ``goals`` (``[[colour, type], ...]``) equal the goal set of the task ``instruction``?
+    ``None`` for a sentence that is not one of the 162 tasks.  For evaluation only."""
+    from cerlla.domain.attributes import mask_of_goals
+    from cerlla.domain.tasks import task_by_instruction
+
+    try:
+        return mask_of_goals(goals) == task_by_instruction(instruction).goal_mask
+    except KeyError:
+        return None
+
+
+def audit_examples(run_dir: str | Path, wvf) -> list[dict]:
+    """The run's verified examples as ``[{"instruction", "expression", "goals", "right", "success",
+    "env_steps"}]``: ``right`` says whether the expression selects exactly its task's goals
+    (under the hidden map; for evaluation only)."""
+    from cerlla.domain.attributes import goals_of_mask
+
+    rows = []
+    for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
+        goals = [list(g) for g in goals_of_mask(evaluate(parse(example.expression), wvf.symbol_map))]
+        rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
+                     "right": right_goals(example.instruction, goals), "success": example.success,
+                     "env_steps": example.env_steps})
+    return rows
+
+
 def load_run_parser(run_dir: str | Path):
     """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
     else its language model with its example store in the prompt."""
