@@ -189,6 +189,8 @@ class Learner:
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
         """Wall time of the loop's three parts (evaluation apart)."""
         self.last_eval: dict = {}
+        self.evaluated_at = -1
+        """Validation steps at the last evaluation (the run's end skips a second one there)."""
         if cfg.resume and (self.out / STATE_FILE).exists():
             state = json.loads((self.out / STATE_FILE).read_text())
             self.counter = StepCounter(state["counter"])
@@ -196,7 +198,7 @@ class Learner:
             self.rng.bit_generator.state = state["rng"]
             self.tried = {k: set(v) for k, v in state["tried"].items()}
             self.attempts, self.seconds = state["attempts"], state["seconds"]
-            self.last_eval = state["last_eval"]
+            self.last_eval, self.evaluated_at = state["last_eval"], state.get("evaluated_at", -1)
             if self.cfg.finetune:
                 self.restore_parser()
             progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
@@ -357,7 +359,7 @@ class Learner:
             result[name] = {"eval_mean": float(rates.mean()), "oracle_mean": float(oracle.mean()),
                             "parses": dict(zip([t.instruction for t in tasks], parses)),
                             "success": dict(zip([t.instruction for t in tasks], rates.tolist()))}
-        self.last_eval = result
+        self.last_eval, self.evaluated_at = result, self.counter["validate"]
         return result
 
     # ------------------------------------------------------------ the run
@@ -369,7 +371,7 @@ class Learner:
                  "wall_s": self.wall_s, "rng": self.rng.bit_generator.state,
                  "tried": {k: sorted(v) for k, v in self.tried.items()}, "attempts": self.attempts,
                  "seconds": self.seconds,
-                 "last_eval": self.last_eval}
+                 "last_eval": self.last_eval, "evaluated_at": self.evaluated_at}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:
@@ -438,7 +440,8 @@ class Learner:
                     self.save_parser()
                 tick()
             self.save()
-        self.eval_and_log()
+        if self.evaluated_at != self.counter["validate"]:
+            self.eval_and_log()
         if c.finetune:
             self.save_parser()
         tick()
