@@ -430,9 +430,10 @@ class Learner:
             if example is not None or self.episodes % 10 == 0:
                 last = f"new: {example.instruction!r} -> {example.expression}" if example else ""
                 parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
+                eta = f"{(c.steps - steps) / sps / 60:.1f} min" if sps > 0 else "unknown (no step yet)"
                 self.progress(f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved "
                               f"{len(self.store)}/{len(self.train_tasks)}  {sps:,.0f} steps/s  "
-                              f"ETA {(c.steps - steps) / max(sps, 1e-9) / 60:.1f} min  ({parts})  {last}")
+                              f"ETA {eta}  ({parts})  {last}")
             if steps >= next_eval:
                 next_eval += c.eval_every
                 self.eval_and_log()
