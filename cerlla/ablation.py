@@ -21,7 +21,7 @@ import numpy as np
 
 from cerlla.config import arg
 from cerlla.experiments import SUMMARY_FILE, run_trials
-from cerlla.parser.learn import CERLLA_ADDITIONS, PAPER_THRESHOLD
+from cerlla.parser.learn import CERLLA_ADDITIONS, PAPER_THRESHOLD, STATE_FILE
 
 
 def variant_flags() -> dict[str, list[str]]:
@@ -63,16 +63,12 @@ def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
     for name in names:
         for seed in range(cfg.trials):
             run_dir = out / name / f"trial-{seed}"
-            if (run_dir / SUMMARY_FILE).exists():
-                continue
-            if not cfg.resume and run_dir.exists() and any(run_dir.iterdir()):
-                raise FileExistsError(f"{run_dir} holds an earlier run: pass --resume, or another --out")
             args = ["learn", "--steps", str(cfg.steps), "--seed", str(seed), "--out", str(run_dir),
                     "--eval-every", str(cfg.steps), "--eval-episodes", str(cfg.eval_episodes), "--json",
                     *(["--task-ids", cfg.task_ids] if cfg.task_ids else []), *flags[name],
                     *(["--resume"] if cfg.resume else [])]
             trials.append((f"{name} seed {seed}", run_dir, args))
-    run_trials(trials, cfg.jobs, progress)
+    run_trials(trials, cfg.jobs, cfg.resume, progress)
     return ablation_table(out, names)
 
 
@@ -82,12 +78,11 @@ def ablation_table(out: str | Path, names: list[str] | None = None) -> list[dict
     names = names or [p.name for p in sorted(out.iterdir()) if p.is_dir()]
     rows = []
     for name in names:
-        runs = [json.loads((d / SUMMARY_FILE).read_text()) for d in sorted((out / name).glob("trial-*"))
-                if (d / SUMMARY_FILE).exists()]
-        if not runs:
+        finished = [d for d in sorted((out / name).glob("trial-*")) if (d / SUMMARY_FILE).exists()]
+        if not finished:
             continue
-        tasks = [len(json.loads((d / "state.json").read_text())["last_eval"]["train"]["parses"])
-                 for d in sorted((out / name).glob("trial-*")) if (d / SUMMARY_FILE).exists()]
+        runs = [json.loads((d / SUMMARY_FILE).read_text()) for d in finished]
+        tasks = [len(json.loads((d / STATE_FILE).read_text())["last_eval"]["train"]["parses"]) for d in finished]
         done = [r["env_steps"] for r, n in zip(runs, tasks) if r["solved"] == n]
         mean = lambda key: float(np.mean([r[key] for r in runs]))  # noqa: E731
         rows.append({"variant": name, "trials": len(runs), "tasks": tasks[0], "solved": mean("solved"),

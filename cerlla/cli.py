@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Optional
 
 from cerlla.config import add_config, arg, config_from_args
@@ -111,7 +111,7 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
 
         from cerlla.wvf.exact import optimal_q
 
-        train = json.loads(wvf.meta.get("extra", "{}")).get("config", {})
+        train = wvf.pretrain_config
         q_values = partial(optimal_q, gamma=train.get("gamma", 0.9), penalty=train.get("penalty", -2.0))
     counter, start = StepCounter(), time.perf_counter()
     basis = basis_success(q_values, cfg.episodes, cfg.seed, counter, loop_guard=cfg.loop_guard)
@@ -151,10 +151,10 @@ def run_render(cfg: RenderConfig) -> None:
 
     from cerlla.domain.attributes import OBJECTS
     from cerlla.domain.expression import parse
+    from cerlla.env.loop_guard import LoopGuard
     from cerlla.env.pickup import PickUpObjectEnv
     from cerlla.env.render import caption_frame, save_gif
     from cerlla.wvf.checkpoint import load_wvf
-    from cerlla.env.loop_guard import LoopGuard
     from cerlla.wvf.compose import action_values, compose
 
     wvf = load_wvf(cfg.wvf)
@@ -239,7 +239,6 @@ class BenchParseConfig:
 
 def run_bench_parse(cfg: BenchParseConfig) -> None:
     import time
-    from pathlib import Path
 
     import numpy as np
     import torch
@@ -307,10 +306,7 @@ def run_parse(cfg: ParseConfig) -> None:
     from cerlla.parser.learn import audit_examples, load_run_parser, right_goals
 
     if cfg.examples:
-        from cerlla.wvf.checkpoint import load_wvf
-
-        rows = audit_examples(cfg.run, load_wvf(json.loads((Path(cfg.run) / "state.json").read_text())
-                                                ["config"].get("wvf")))
+        rows = audit_examples(cfg.run)
     else:
         instructions = [t.instruction for t in TASKS] if cfg.all else list(cfg.instructions)
         if not instructions:

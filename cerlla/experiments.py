@@ -76,15 +76,21 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
             "--channels", str(cfg.baseline_channels), "--checkpoint-every", str(cfg.eval_every)] + common
 
 
-def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, progress=print) -> None:
+def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: bool, progress=print) -> None:
     """Run ``(name, run_dir, cerlla arguments)`` trials as processes, ``jobs`` at a time.
 
     Each writes ``run_dir/stdout.log``; its last JSON line becomes ``run_dir/summary.json``
-    (which marks the trial finished).  Every process gets ``cores / jobs`` threads.
+    (which marks the trial finished: finished trials are skipped).  A run directory with
+    something in it but no summary is an unfinished trial: without ``resume`` it is an error,
+    raised before any trial starts.  Every process gets ``cores / jobs`` threads.
     """
+    queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
+    for _, run_dir, _ in queue:
+        if not resume and run_dir.exists() and any(run_dir.iterdir()):
+            raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
     threads = str(max(1, (os.cpu_count() or 1) // max(1, jobs)))
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
-    queue, running, done = list(trials), [], 0
+    total, running, done = len(queue), [], 0
     while queue or running:
         while queue and len(running) < jobs:
             name, run_dir, args = queue.pop(0)
@@ -106,7 +112,7 @@ def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, progress=pr
                 raise RuntimeError(f"{name} failed (exit {proc.returncode}); see {run_dir / 'stdout.log'}")
             (run_dir / SUMMARY_FILE).write_text(result)
             done += 1
-            progress(f"finished {name} in {time.perf_counter() - start:,.0f} s ({done}/{len(trials)}): {result}")
+            progress(f"finished {name} in {time.perf_counter() - start:,.0f} s ({done}/{total}): {result}")
 
 
 def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
@@ -120,17 +126,10 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
     out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials}))
-    queue = []
-    for agent in agents:
-        for seed in range(cfg.trials):
-            run_dir = out / agent / f"trial-{seed}"
-            if agent == "oracle" or (run_dir / SUMMARY_FILE).exists():
-                continue
-            if not cfg.resume and run_dir.exists() and any(run_dir.iterdir()):
-                raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
-            queue.append((agent, seed, run_dir))
-    run_trials([(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))
-                for agent, seed, run_dir in queue], cfg.jobs, progress)
+    trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))
+              for agent in agents if agent != "oracle" for seed in range(cfg.trials)
+              for run_dir in [out / agent / f"trial-{seed}"]]
+    run_trials(trials, cfg.jobs, cfg.resume, progress)
     return plot_experiment(out)
 
 

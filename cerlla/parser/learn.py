@@ -489,12 +489,22 @@ def right_goals(instruction: str, goals: list[list[str]]) -> Optional[bool]:
         return None
 
 
-def audit_examples(run_dir: str | Path, wvf) -> list[dict]:
+def run_config(run_dir: str | Path) -> LearnConfig:
+    """The config a learning run in ``run_dir`` was started with (from its ``state.json``)."""
+    run = Path(run_dir)
+    if not (run / STATE_FILE).exists():
+        raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
+    return LearnConfig(**json.loads((run / STATE_FILE).read_text())["config"])
+
+
+def audit_examples(run_dir: str | Path) -> list[dict]:
     """The run's verified examples as ``[{"instruction", "expression", "goals", "right", "success",
     "env_steps"}]``: ``right`` says whether the expression selects exactly its task's goals
-    (under the hidden map; for evaluation only)."""
+    (under the hidden map of the run's WVFs; for evaluation only)."""
     from cerlla.domain.attributes import goals_of_mask
+    from cerlla.wvf.checkpoint import load_wvf
 
+    wvf = load_wvf(run_config(run_dir).wvf)
     rows = []
     for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
         goals = [list(g) for g in goals_of_mask(evaluate(parse(example.expression), wvf.symbol_map))]
@@ -511,10 +521,7 @@ def load_run_parser(run_dir: str | Path):
     from cerlla.parser.parsers import FinetunedParser, InContextParser
     from cerlla.wvf.checkpoint import load_wvf
 
-    run = Path(run_dir)
-    if not (run / STATE_FILE).exists():
-        raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
-    cfg = LearnConfig(**json.loads((run / STATE_FILE).read_text())["config"])
+    run, cfg = Path(run_dir), run_config(run_dir)
     store = ExampleStore(run / STORE_FILE)
     if cfg.finetune:
         if not (run / PARSER_DIR).exists():

@@ -124,6 +124,11 @@ class WVF:
         """``(B, 56, 56, 3) uint8`` -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
         return self.network.q_values(frames)
 
+    @property
+    def pretrain_config(self) -> dict:
+        """The pretraining settings saved with the checkpoint (``{}`` if it holds none)."""
+        return json.loads(self.meta.get("extra", "{}")).get("config", {})
+
 
 def save_wvf(directory: str | Path, network: WVFNetwork, symbol_map: dict[str, str],
              pretrain_steps: int, seed: int, extra: dict | None = None) -> Path:

@@ -129,7 +129,7 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     task_id = TASKS.index(task)
     layouts = sample_layouts(np.random.default_rng(seed), np.full(episodes, task_id), goal_table(TASKS))
     vec = PickUpVectorEnv(wave if stop_early else episodes)
-    guard = LoopGuard(vec.num_envs, enabled=loop_guard)
+    guard, envs = LoopGuard(vec.num_envs, enabled=loop_guard), np.arange(vec.num_envs)
     wins = losses = played = 0
     while played < episodes:
         size = min(wave, episodes - need - losses + 1, episodes - played) if stop_early else episodes
@@ -140,7 +140,6 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
         played += size
         while running.any():
             q_min, q_max = q_values(obs["image"])
-            envs = np.arange(vec.num_envs)
             actions = guard.act(envs, obs["image"], action_values(compose(tree, q_min, q_max, symbol_map)))
             obs, _, terminated, truncated, info = vec.step(actions)
             counter.add(purpose, int(running.sum()))
