@@ -69,8 +69,8 @@ CERLLA_THRESHOLD = 0.96
 """Stricter than the paper's 92 of 100: with the loop guard the right expression of every task
 wins at least 97% of its episodes (``cerlla evaluate --oracle --episodes 1000``), while a
 narrower or broader one that mostly works ("a ball" for "a ball or a green object", "a box"
-for "a box that is not red") wins 92-96% and, tried first for being shorter, would pass the
-paper's test about half the time and be kept for good."""
+for "a box that is not red") wins less and, tried first for being shorter, can pass the
+paper's test and be kept for good (`cerlla parse --examples` audits a run's store)."""
 
 
 @dataclass
