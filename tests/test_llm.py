@@ -72,3 +72,42 @@ def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path
     assert resumed.counter["validate"] == steps_then
     summary = resumed.run()
     assert summary["solved"] == 2 and summary["env_steps"] > steps_then
+
+
+@pytest.mark.parametrize("layers", [6, 0])
+def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, layers):
+    """The cached path (frozen blocks run once per pair, the trained ones and the vocabulary
+    projection only where the loss is) gives the loss transformers computes for the whole
+    model, on a padded batch; after fine-tuning, the one-pass ``reproduces`` check agrees
+    with real greedy decoding."""
+    import torch
+
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import Example, ExampleStore
+
+    model = LocalModel(progress=lambda m: None)            # trained in place: not the shared one
+    store = ExampleStore(tmp_path / "examples.jsonl")
+    pairs = [("pick up a red ball", "Symbol_3 & Symbol_7"), ("pick up a key", "Symbol_1"),
+             ("pick up a box that is not yellow", "~Symbol_5 & Symbol_0")]
+    for instruction, expression in pairs:
+        store.add(Example(instruction, expression, 1.0, 0))
+    parser = FinetunedParser(model, store, layers=layers)
+    rows = [parser.pair_tokens(p) for p in pairs]
+    width = max(len(ids) for ids, _ in rows)
+    pad = model.tokenizer.eos_token_id
+    ids = torch.tensor([i + [pad] * (width - len(i)) for i, _ in rows])
+    mask = torch.tensor([[1] * len(i) + [0] * (width - len(i)) for i, _ in rows])
+    labels = torch.tensor([lab + [-100] * (width - len(lab)) for _, lab in rows])
+    with torch.no_grad():
+        full = model.model(input_ids=ids, attention_mask=mask, labels=labels).loss
+        logits, targets, row = parser.target_logits(pairs)
+        cached = torch.nn.functional.cross_entropy(logits, targets)
+    assert torch.allclose(cached, full, atol=1e-4), (cached, full)
+    assert row.tolist() == sorted(row.tolist()) and set(row.tolist()) == {0, 1, 2}
+    assert not parser.reproduces(pairs)                   # the untrained model writes none of them
+    for _ in range(6):
+        parser.fit()
+        if parser.reproduces(pairs):
+            break
+    assert parser.reproduces(pairs)
+    assert parser.greedy([i for i, _ in pairs]) == [e for _, e in pairs]

@@ -123,3 +123,37 @@ def test_each_protocol_has_its_threshold_and_an_explicit_one_wins():
     assert paper.threshold == PAPER_THRESHOLD == 0.92
     assert not any(getattr(paper, name) for name in CERLLA_ADDITIONS)
     assert LearnConfig(protocol="paper", threshold=0.5).effective().threshold == 0.5
+
+
+def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its_episodes(wvf, tmp_path):
+    """The challenge: "a red object" mostly works for "an object that is not grey"; the right
+    "~grey", longer, loses fewer of the same episodes and replaces it; a challenger that loses
+    more is stopped before the end; with no loss to beat, nobody is tried."""
+    from cerlla.parser.learn import LearnConfig, Learner
+
+    inverse = {a: s for s, a in wvf.symbol_map.items()}
+    task = task_by_instruction("pick up an object that is not grey")
+    narrow, right, wrong = (parse(e) for e in (inverse["red"], f"~{inverse['grey']}",
+                                               f"{inverse['red']} & {inverse['ball']}"))
+    learner = Learner.__new__(Learner)
+    learner.cfg = LearnConfig(out=str(tmp_path)).effective()
+    learner.wvf, learner.counter, learner.seconds = wvf, StepCounter(), {"rollouts": 0.0}
+
+    def full(tree):
+        counter = StepCounter()
+        wins = validate(wvf.q_values, task, tree, 100, 0.0, 7, counter, wvf.symbol_map, stop_early=False)[1]
+        return wins, counter["validate"]
+
+    (narrow_wins, _), (right_wins, _), (wrong_wins, wrong_steps) = full(narrow), full(right), full(wrong)
+    assert wrong_wins < narrow_wins < right_wins
+    passed, wins, played = learner.validate(task, narrow, 0.9, 7, stop_on_pass=False)
+    assert passed and (wins, played) == (narrow_wins, 100)  # a pass that plays every episode
+    before = learner.counter["validate"]
+    text, kept = learner.challenged(task, "narrow", narrow, narrow_wins, 7, [("wrong", wrong)])
+    assert (text, kept) == ("narrow", narrow_wins)
+    assert 0 < learner.counter["validate"] - before < wrong_steps / 2
+    text, kept = learner.challenged(task, "narrow", narrow, narrow_wins, 7, [("wrong", wrong), ("right", right)])
+    assert (text, kept) == ("right", right_wins)
+    before = learner.counter["validate"]
+    assert learner.challenged(task, "right", right, 100, 7, [("wrong", wrong)]) == ("right", 100)
+    assert learner.counter["validate"] == before

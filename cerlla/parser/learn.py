@@ -24,8 +24,12 @@ Protocols:
   what a symbol means far sooner than samples from a model that does not know
   yet), and the expressions of the two BM25-nearest verified examples joined
   by & and | with and without ~ (how "a red key" relates to "a red object" and
-  "a key", before the model has learnt to say so).  Each addition has its own
-  ``--no-...`` switch.
+  "a key", before the model has learnt to say so).  Shortest first favours
+  expressions that mostly work ("a red object" for "an object that is not
+  grey" passes 96 of 100 when red objects are common), so the candidate that
+  passes is challenged: the beam's next longer candidates play its very
+  episodes, and one that loses fewer of them replaces it.  Each addition has
+  its own ``--no-...`` switch.
 """
 
 from __future__ import annotations
@@ -53,8 +57,8 @@ STATE_FILE = "state.json"
 LOG_FILE = "log.csv"
 PARSER_DIR = "parser"
 """The fine-tuned model's weights, written when a cerlla-protocol run ends."""
-REFIT_CHECKS = 15
-"""Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
+CHALLENGERS = 6
+"""Longer candidates of a beam that may challenge the one that passed (``challenge``)."""
 STALLED_EPISODES = 50
 """Learning episodes in a row without a valid candidate (no step taken) that end a run."""
 LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
@@ -62,7 +66,7 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
 
 
 CERLLA_ADDITIONS = ("finetune", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "recombine")
+                    "curriculum", "greedy_first", "atoms", "recombine", "challenge")
 """The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
 PAPER_THRESHOLD = 0.92
 CERLLA_THRESHOLD = 0.96
@@ -109,6 +113,8 @@ class LearnConfig:
                                 "verified examples with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
+    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} longer candidates of the beam play the "
+                                "same episodes; one that loses fewer of them is kept instead")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
@@ -295,47 +301,62 @@ class Learner:
 
     def learning_episode(self) -> Optional[Example]:
         """Draw a task, try its candidates; the example it verified and stored, if any."""
-        from cerlla.wvf.evaluate import validate
-
         c = self.cfg
         task = self.draw_task()
         self.attempts[task.instruction] = self.attempts.get(task.instruction, 0) + 1
         verified = None
         with self.timed("sampling"):
-            candidates = self.candidates(task)
-        for text in candidates:
-            tree = parse_or_none(text)
-            if tree is None:
-                continue                                   # a failed candidate, no steps
-            with self.timed("rollouts"):
-                passed, wins, played = validate(
-                    self.wvf.q_values, task, tree, c.rollouts, c.threshold, seed=int(self.rng.integers(2**31)),
-                    counter=self.counter, symbol_map=self.wvf.symbol_map, stop_early=c.sequential,
-                    loop_guard=c.loop_guard)
+            candidates = [(text, tree) for text in self.candidates(task)
+                          if (tree := parse_or_none(text)) is not None]   # a failed candidate costs no step
+        for i, (text, tree) in enumerate(candidates):
+            seed = int(self.rng.integers(2**31))
+            passed, wins, played = self.validate(task, tree, c.threshold, seed, stop_on_pass=not c.challenge)
             if passed:
+                if c.challenge:
+                    text, wins = self.challenged(task, text, tree, wins, seed, candidates[i + 1:])
                 example = Example(task.instruction, text, wins / played, self.counter["validate"])
                 if self.store.add(example):
                     verified = example
-                if c.sequential:
+                if c.sequential or c.challenge:
                     break
         self.episodes += 1
         return verified
 
+    def validate(self, task: Task, tree, threshold: float, seed: int, stop_on_pass: bool = True):
+        """``cerlla.wvf.evaluate.validate`` with this run's WVF, budget and switches."""
+        from cerlla.wvf.evaluate import validate
+
+        c = self.cfg
+        with self.timed("rollouts"):
+            return validate(self.wvf.q_values, task, tree, c.rollouts, threshold, seed=seed, counter=self.counter,
+                            symbol_map=self.wvf.symbol_map, stop_early=c.sequential, stop_on_pass=stop_on_pass,
+                            loop_guard=c.loop_guard)
+
+    def challenged(self, task: Task, text: str, tree, wins: int, seed: int, rest: list) -> tuple[str, int]:
+        """The candidate that passed (``text``, ``wins`` of all ``rollouts`` episodes of ``seed``)
+        against up to ``CHALLENGERS`` longer ones of ``rest`` ((text, tree), in beam order), each on
+        the same episodes and stopped once it has lost as many as the best so far: ``(text, wins)``
+        of the one that lost fewest (the shorter on a tie)."""
+        episodes = self.cfg.rollouts
+        challengers = [(t, e) for t, e in rest if length(e) > length(tree)][:CHALLENGERS]
+        for challenger, challenger_tree in challengers:
+            losses = episodes - wins
+            if losses == 0:
+                break
+            fewer = (episodes - losses + 1) / episodes     # passing = losing at most losses - 1
+            passed, challenger_wins, _ = self.validate(task, challenger_tree, fewer, seed, stop_on_pass=False)
+            if passed:
+                text, wins = challenger, challenger_wins
+        return text, wins
+
     def refit(self, example: Optional[Example], max_rounds: int = 4) -> tuple[float, int]:
         """Fine-tune on the store (with ``example``, if given, in every batch) until the greedy
-        parse reproduces the stored expressions of a check set (or ``max_rounds``); ``(last loss,
-        rounds)``.  The check set is ``example`` and up to ``REFIT_CHECKS`` other stored pairs drawn
-        at random, so its cost does not grow with the store (on resume, the whole store)."""
-        pairs = self.store.pairs()
+        parse reproduces every stored expression (:meth:`FinetunedParser.reproduces`, one
+        teacher-forced pass over the store) or ``max_rounds`` rounds; ``(last loss, rounds)``."""
         newest = (example.instruction, example.expression) if example is not None else None
-        check = pairs
-        if newest is not None:
-            others = [p for p in pairs if p != newest]
-            pick = self.rng.permutation(len(others))[:REFIT_CHECKS]
-            check = [newest] + [others[i] for i in pick]
         for rounds in range(1, max_rounds + 1):
             loss = self.parser.fit(newest)
-            if self.parser.greedy([i for i, _ in check]) == [e for _, e in check]:
+            if self.parser.reproduces(self.store.pairs()):
                 break
         return loss, rounds
 

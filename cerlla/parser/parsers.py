@@ -53,16 +53,21 @@ def top_level_prefixes(expression: str) -> list[str]:
 
 
 class FinetunedParser:
-    """The local model, fine-tuned (all weights, AdamW) on the store's verified pairs.
+    """The local model, fine-tuned (AdamW) on the store's verified pairs.
 
     Fine-tuning is incremental: each refresh takes ``steps`` gradient steps on
     batches of ``batch_size`` pairs drawn from the store, each batch holding
     the newest example, so its cost does not grow with the store.
 
+    With ``layers`` > 0 only the top ``layers`` transformer blocks learn.  The
+    frozen blocks below them then map a pair's tokens to the same hidden states
+    forever, so those states are computed once per pair and cached
+    (:meth:`trunk_states`); each step runs just the trained blocks, and the
+    vocabulary projection only at the expression's positions, the ones with a loss.
+
     Args:
         llm: the local model (trained in place).
-        layers: train only the top ``layers`` transformer blocks (0: every weight);
-            the backward pass then stops there, which makes each step far cheaper.
+        layers: train only the top ``layers`` transformer blocks (0: every weight).
         lr: AdamW learning rate; ``constrained``: grammar-constrained sampling;
         ``prefixes``: add each sample's top-level prefixes to the beam.
     """
@@ -76,51 +81,95 @@ class FinetunedParser:
         self.lr, self.steps, self.batch_size = lr, steps, batch_size
         self.constrained, self.prefixes = constrained, prefixes
         self.generator = torch.Generator().manual_seed(seed)
+        blocks = llm.model.model.layers
+        self.frozen = len(blocks) - layers if layers else 0
+        """Number of frozen blocks at the bottom (their output is cached per pair)."""
         trained = list(llm.model.parameters())
         if layers:
             for weight in trained:
                 weight.requires_grad_(False)
-            trained = [w for block in llm.model.model.layers[-layers:] for w in block.parameters()]
+            trained = [w for block in blocks[self.frozen:] for w in block.parameters()]
             for weight in trained:
                 weight.requires_grad_(True)
         self.optimizer = torch.optim.AdamW(trained, lr=lr, weight_decay=0.0)
+        self._trunk: dict[tuple[str, str], torch.Tensor] = {}
 
-    def training_batch(self, pairs: Sequence[tuple[str, str]]) -> tuple[torch.Tensor, ...]:
-        """Token ids, attention mask and labels (-100 outside the expression and EOS)."""
+    def pair_tokens(self, pair: tuple[str, str]) -> tuple[list[int], list[int]]:
+        """Token ids of prompt + expression + EOS, and labels (-100 on the prompt)."""
         tok = self.llm.tokenizer
-        rows = []
-        for instruction, expression in pairs:
-            prompt = tok(sentence_prompt(instruction)).input_ids
-            target = tok(" " + expression).input_ids + [tok.eos_token_id]
-            rows.append((prompt + target, [-100] * len(prompt) + target))
+        instruction, expression = pair
+        prompt = tok(sentence_prompt(instruction)).input_ids
+        target = tok(" " + expression).input_ids + [tok.eos_token_id]
+        return prompt + target, [-100] * len(prompt) + target
+
+    @torch.no_grad()
+    def trunk_states(self, pair: tuple[str, str]) -> torch.Tensor:
+        """``(tokens, hidden)`` float32: the pair's hidden states entering the first trained block, cached."""
+        if pair not in self._trunk:
+            ids = torch.tensor([self.pair_tokens(pair)[0]])
+            out = self.llm.model.model(input_ids=ids, output_hidden_states=True)
+            self._trunk[pair] = out.hidden_states[self.frozen][0]
+        return self._trunk[pair]
+
+    def target_logits(self, pairs: Sequence[tuple[str, str]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Teacher-forced next-token logits at the expression's positions: ``(logits (n, vocab),
+        targets (n,), row (n,))``, ``n`` the expression and EOS tokens of all pairs.
+
+        Rows are right-padded and attention is causal, so no real token ever sees padding.
+        """
+        model = self.llm.model.model
+        rows = [self.pair_tokens(p) for p in pairs]
         width = max(len(ids) for ids, _ in rows)
-        pad = tok.eos_token_id
-        ids = torch.tensor([r[0] + [pad] * (width - len(r[0])) for r in rows])
-        labels = torch.tensor([r[1] + [-100] * (width - len(r[1])) for r in rows])
-        mask = torch.tensor([[1] * len(r[0]) + [0] * (width - len(r[0])) for r in rows])
-        return ids, mask, labels
+        labels = torch.tensor([lab + [-100] * (width - len(lab)) for _, lab in rows])
+        if self.frozen:
+            hidden = torch.nn.utils.rnn.pad_sequence([self.trunk_states(p) for p in pairs], batch_first=True)
+        else:
+            pad = self.llm.tokenizer.eos_token_id
+            hidden = model.embed_tokens(torch.tensor([ids + [pad] * (width - len(ids)) for ids, _ in rows]))
+        positions = torch.arange(width)[None]
+        rope = model.rotary_emb(hidden, positions)
+        for block in model.layers[self.frozen:]:
+            hidden = block(hidden, position_embeddings=rope, position_ids=positions)
+        targets = labels[:, 1:]
+        scored = targets != -100                           # position t predicts token t + 1
+        logits = self.llm.model.lm_head(model.norm(hidden[:, :-1][scored]))
+        row = torch.arange(len(pairs))[:, None].expand_as(targets)[scored]
+        return logits, targets[scored], row
 
     def fit(self, newest: tuple[str, str] | None = None, steps: int | None = None) -> float:
-        """``steps`` gradient steps on the store (each batch holds ``newest``); the mean loss."""
+        """``steps`` gradient steps on the store (each batch holds ``newest``); the mean loss
+        (cross-entropy per expression token, nats)."""
         pairs = self.store.pairs()
         if not pairs:
             return float("nan")
-        model = self.llm.model
-        model.train()
+        self.llm.model.train()
         losses = []
         for _ in range(self.steps if steps is None else steps):
             pick = torch.randint(len(pairs), (self.batch_size,), generator=self.generator).tolist()
             batch = [pairs[i] for i in pick]
             if newest is not None:
                 batch[0] = newest
-            ids, mask, labels = self.training_batch(batch)
-            loss = model(input_ids=ids, attention_mask=mask, labels=labels).loss
+            logits, targets, _ = self.target_logits(batch)
+            loss = torch.nn.functional.cross_entropy(logits, targets)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
             losses.append(loss.item())
-        model.eval()
+        self.llm.model.eval()
         return sum(losses) / len(losses)
+
+    @torch.no_grad()
+    def reproduces(self, pairs: Sequence[tuple[str, str]], batch_size: int = 32) -> bool:
+        """Would the greedy parse of each instruction be exactly its expression?  Checked in one
+        teacher-forced pass: greedy decoding yields the expression if every expression token
+        (and the EOS after it) is the argmax given the tokens before it (grammar-constrained
+        decoding only removes tokens, so it then yields the expression too).  A little stricter
+        than decoding, which could reach the same text by another tokenization."""
+        for start in range(0, len(pairs), batch_size):
+            logits, targets, _ = self.target_logits(pairs[start:start + batch_size])
+            if not bool((logits.argmax(-1) == targets).all()):
+                return False
+        return True
 
     def greedy(self, instructions: Sequence[str]) -> list[str]:
         """The temperature-0 parse of each instruction, batched."""

@@ -109,7 +109,8 @@ def oracle_success(q_values: QFunction, episodes: int, seed: int, counter: StepC
 
 def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, threshold: float, seed: int,
              counter: StepCounter, symbol_map: dict[str, str] | None = None, stop_early: bool = True,
-             wave: int = 20, purpose: str = "validate", loop_guard: bool = True) -> tuple[bool, int, int]:
+             wave: int = 20, purpose: str = "validate", loop_guard: bool = True,
+             stop_on_pass: bool = True) -> tuple[bool, int, int]:
     """Does the composed WVF of ``tree`` succeed in at least ``threshold`` of ``episodes`` episodes of ``task``?
 
     Episode ``i`` always starts from the ``i``-th layout drawn from ``seed``
@@ -119,7 +120,10 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     is decided either way (enough wins, or too many losses): the verdict is the
     one all ``episodes`` would give, and a candidate that loses everything
     costs just the episodes that reject it.  Without it, all episodes run at
-    once, as the paper did.  ``loop_guard`` as in :func:`run_pairs`.
+    once, as the paper did.  With ``stop_on_pass`` off, only a decided failure
+    stops early, so a pass has played every episode and ``wins`` is exact
+    (to compare candidates on the same episodes).  ``loop_guard`` as in
+    :func:`run_pairs`.
 
     Returns ``(passed, wins, episodes played)``.
     """
@@ -147,6 +151,6 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
             wins += int(info["success"][ended].sum())
             losses += int((~info["success"][ended]).sum())
             running &= ~ended
-            if stop_early and (wins >= need or losses > episodes - need):
+            if stop_early and (losses > episodes - need or (stop_on_pass and wins >= need)):
                 return wins >= need, wins, wins + losses
     return wins >= need, wins, wins + losses
