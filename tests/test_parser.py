@@ -12,7 +12,7 @@ from cerlla.parser.prompt import SYSTEM_PROMPT, paper_messages
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
 from cerlla.wvf.checkpoint import load_wvf
-from cerlla.wvf.evaluate import validate
+from cerlla.wvf.evaluate import Validation, validate
 
 
 def test_prompt_is_table_3():
@@ -80,7 +80,7 @@ def test_sequential_validation_gives_the_full_verdict_for_fewer_steps(wvf):
     wrong = parse(f"{inverse['red']}")
     for tree in (right, wrong):
         full = StepCounter()
-        _, wins, played = validate(wvf.q_values, task, tree, 100, 0.0, 5, full, wvf.symbol_map, stop_early=False)
+        _, wins, played, _ = validate(wvf.q_values, task, tree, 100, 0.0, 5, full, wvf.symbol_map, stop_early=False)
         assert played == 100
         for threshold in (wins / 100, wins / 100 + 0.01, 0.92):
             quick, slow = StepCounter(), StepCounter()
@@ -89,10 +89,10 @@ def test_sequential_validation_gives_the_full_verdict_for_fewer_steps(wvf):
             assert fast_verdict == full_verdict == (wins >= np.ceil(threshold * 100 - 1e-9))
             assert quick["validate"] <= slow["validate"] == full["validate"]
     hopeless, quick, full = parse(f"~{inverse['red']}"), StepCounter(), StepCounter()
-    assert validate(wvf.q_values, task, hopeless, 100, 0.92, 5, quick, wvf.symbol_map) == (False, 0, 9)
+    assert validate(wvf.q_values, task, hopeless, 100, 0.92, 5, quick, wvf.symbol_map)[:3] == (False, 0, 9)
     validate(wvf.q_values, task, hopeless, 100, 0.92, 5, full, wvf.symbol_map, stop_early=False)
     assert quick["validate"] < full["validate"] / 5      # rejected by its first 9 losses
-    assert validate(wvf.q_values, task, right, 100, 1.01, 5, StepCounter(), wvf.symbol_map) == (False, 0, 0)
+    assert validate(wvf.q_values, task, right, 100, 1.01, 5, StepCounter(), wvf.symbol_map)[:3] == (False, 0, 0)
 
 
 def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path):
@@ -128,7 +128,7 @@ def test_each_protocol_has_its_threshold_and_an_explicit_one_wins():
 def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its_episodes(wvf, tmp_path):
     """The challenge: "a red object" mostly works for "an object that is not grey"; the right
     "~grey", longer, loses fewer of the same episodes and replaces it; a challenger that loses
-    more is stopped before the end; with no loss to beat, nobody is tried."""
+    the episodes the best so far lost costs just those; with no loss to beat, nobody is tried."""
     from cerlla.parser.learn import LearnConfig, Learner
 
     inverse = {a: s for s, a in wvf.symbol_map.items()}
@@ -141,19 +141,20 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
 
     def full(tree):
         counter = StepCounter()
-        wins = validate(wvf.q_values, task, tree, 100, 0.0, 7, counter, wvf.symbol_map, stop_early=False)[1]
-        return wins, counter["validate"]
+        return validate(wvf.q_values, task, tree, 100, 0.0, 7, counter, wvf.symbol_map, stop_early=False), counter
 
-    (narrow_wins, _), (right_wins, _), (wrong_wins, wrong_steps) = full(narrow), full(right), full(wrong)
-    assert wrong_wins < narrow_wins < right_wins
-    passed, wins, played = learner.validate(task, narrow, 0.9, 7, stop_on_pass=False)
-    assert passed and (wins, played) == (narrow_wins, 100)  # a pass that plays every episode
+    (narrow_full, _), (right_full, _), (wrong_full, wrong_steps) = full(narrow), full(right), full(wrong)
+    assert wrong_full.wins < narrow_full.wins < right_full.wins
+    lost = np.flatnonzero(narrow_full.outcomes == 0)
+    assert 0 < len(lost) < 10 and (wrong_full.outcomes[lost] == 0).all()   # "a red ball" loses where "a red object" does
+    trial = learner.validate(task, narrow, 0.9, 7, stop_on_pass=False)
+    assert trial.passed and trial.played == 100 and (trial.outcomes == narrow_full.outcomes).all()
     before = learner.counter["validate"]
-    text, kept = learner.challenged(task, "narrow", narrow, narrow_wins, 7, [("wrong", wrong)])
-    assert (text, kept) == ("narrow", narrow_wins)
-    assert 0 < learner.counter["validate"] - before < wrong_steps / 2
-    text, kept = learner.challenged(task, "narrow", narrow, narrow_wins, 7, [("wrong", wrong), ("right", right)])
-    assert (text, kept) == ("right", right_wins)
+    assert learner.challenged(task, "narrow", trial, 7, [("wrong", wrong)]) == ("narrow", trial)
+    assert learner.counter["validate"] - before < wrong_steps["validate"] / 5   # rejected on those few episodes
+    text, kept = learner.challenged(task, "narrow", trial, 7, [("wrong", wrong), ("right", right)])
+    assert text == "right" and (kept.outcomes == right_full.outcomes).all()
+    flawless = Validation(True, 100, 100, np.ones(100, dtype=np.int8))
     before = learner.counter["validate"]
-    assert learner.challenged(task, "right", right, 100, 7, [("wrong", wrong)]) == ("right", 100)
+    assert learner.challenged(task, "narrow", flawless, 7, [("right", right)]) == ("narrow", flawless)
     assert learner.counter["validate"] == before

@@ -27,8 +27,8 @@ Protocols:
   "a key", before the model has learnt to say so).  Shortest first favours
   expressions that mostly work ("a red object" for "an object that is not
   grey" passes 96 of 100 when red objects are common), so the candidate that
-  passes is challenged: the beam's next longer candidates play its very
-  episodes, and one that loses fewer of them replaces it.  Each addition has
+  passes is challenged: the beam's untried candidates play its very episodes
+  (those it lost first), and one that loses fewer of them replaces it.  Each addition has
   its own ``--no-...`` switch.
 """
 
@@ -57,8 +57,10 @@ STATE_FILE = "state.json"
 LOG_FILE = "log.csv"
 PARSER_DIR = "parser"
 """The fine-tuned model's weights, written when a cerlla-protocol run ends."""
-CHALLENGERS = 6
-"""Longer candidates of a beam that may challenge the one that passed (``challenge``)."""
+REFIT_CHECKS = 15
+"""Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
+CHALLENGERS = 16
+"""Untried candidates of a beam that may challenge the one that passed (``challenge``)."""
 STALLED_EPISODES = 50
 """Learning episodes in a row without a valid candidate (no step taken) that end a run."""
 LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
@@ -113,7 +115,7 @@ class LearnConfig:
                                 "verified examples with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
-    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} longer candidates of the beam play the "
+    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play the "
                                 "same episodes; one that loses fewer of them is kept instead")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
@@ -310,11 +312,11 @@ class Learner:
                           if (tree := parse_or_none(text)) is not None]   # a failed candidate costs no step
         for i, (text, tree) in enumerate(candidates):
             seed = int(self.rng.integers(2**31))
-            passed, wins, played = self.validate(task, tree, c.threshold, seed, stop_on_pass=not c.challenge)
-            if passed:
+            trial = self.validate(task, tree, c.threshold, seed, stop_on_pass=not c.challenge)
+            if trial.passed:
                 if c.challenge:
-                    text, wins = self.challenged(task, text, tree, wins, seed, candidates[i + 1:])
-                example = Example(task.instruction, text, wins / played, self.counter["validate"])
+                    text, trial = self.challenged(task, text, trial, seed, candidates[i + 1:])
+                example = Example(task.instruction, text, trial.wins / trial.played, self.counter["validate"])
                 if self.store.add(example):
                     verified = example
                 if c.sequential or c.challenge:
@@ -322,7 +324,7 @@ class Learner:
         self.episodes += 1
         return verified
 
-    def validate(self, task: Task, tree, threshold: float, seed: int, stop_on_pass: bool = True):
+    def validate(self, task: Task, tree, threshold: float, seed: int, stop_on_pass: bool = True, order=None):
         """``cerlla.wvf.evaluate.validate`` with this run's WVF, budget and switches."""
         from cerlla.wvf.evaluate import validate
 
@@ -330,34 +332,43 @@ class Learner:
         with self.timed("rollouts"):
             return validate(self.wvf.q_values, task, tree, c.rollouts, threshold, seed=seed, counter=self.counter,
                             symbol_map=self.wvf.symbol_map, stop_early=c.sequential, stop_on_pass=stop_on_pass,
-                            loop_guard=c.loop_guard)
+                            loop_guard=c.loop_guard, order=order)
 
-    def challenged(self, task: Task, text: str, tree, wins: int, seed: int, rest: list) -> tuple[str, int]:
-        """The candidate that passed (``text``, ``wins`` of all ``rollouts`` episodes of ``seed``)
-        against up to ``CHALLENGERS`` longer ones of ``rest`` ((text, tree), in beam order), each on
-        the same episodes and stopped once it has lost as many as the best so far: ``(text, wins)``
-        of the one that lost fewest (the shorter on a tie)."""
+    def challenged(self, task: Task, text: str, trial, seed: int, rest: list):
+        """The candidate that passed (``text``; ``trial``, its :class:`Validation` on all
+        ``rollouts`` episodes of ``seed``) against the untried ones of ``rest`` ((text, tree), in
+        beam order: shortest first), up to ``CHALLENGERS``: ``(text, trial)`` of the one that lost
+        fewest of those episodes (the earlier on a tie).  Each challenger plays the episodes the best so far lost
+        first, then the rest, and stops once it has lost as many: one that loses all of those
+        costs just them."""
         episodes = self.cfg.rollouts
-        challengers = [(t, e) for t, e in rest if length(e) > length(tree)][:CHALLENGERS]
-        for challenger, challenger_tree in challengers:
-            losses = episodes - wins
-            if losses == 0:
+        for challenger, challenger_tree in rest[:CHALLENGERS]:
+            lost = np.flatnonzero(trial.outcomes == 0)
+            if len(lost) == 0:
                 break
-            fewer = (episodes - losses + 1) / episodes     # passing = losing at most losses - 1
-            passed, challenger_wins, _ = self.validate(task, challenger_tree, fewer, seed, stop_on_pass=False)
-            if passed:
-                text, wins = challenger, challenger_wins
-        return text, wins
+            order = np.concatenate([lost, np.flatnonzero(trial.outcomes != 0)])
+            fewer = (episodes - len(lost) + 1) / episodes  # passing = losing at most len(lost) - 1
+            attempt = self.validate(task, challenger_tree, fewer, seed, stop_on_pass=False, order=order)
+            if attempt.passed:
+                text, trial = challenger, attempt
+        return text, trial
 
     def refit(self, example: Optional[Example], max_rounds: int = 4) -> tuple[float, int]:
         """Fine-tune on the store (with ``example``, if given, in every batch) until the greedy
-        parse reproduces every stored expression (:meth:`FinetunedParser.reproduces`, one
-        teacher-forced pass over the store) or ``max_rounds`` rounds; ``(last loss, rounds)``."""
+        parse reproduces (:meth:`FinetunedParser.reproduces`) the stored expressions of a check
+        set, or ``max_rounds`` rounds; ``(last loss, rounds)``, no round (loss NaN) when the model
+        already writes them.  The check set is ``example`` and up to ``REFIT_CHECKS`` other
+        stored pairs drawn at random, so its cost does not grow with the store (on resume, the
+        whole store)."""
+        pairs = self.store.pairs()
         newest = (example.instruction, example.expression) if example is not None else None
-        for rounds in range(1, max_rounds + 1):
-            loss = self.parser.fit(newest)
-            if self.parser.reproduces(self.store.pairs()):
-                break
+        check = pairs
+        if newest is not None:
+            others = [p for p in pairs if p != newest]
+            check = [newest] + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]
+        loss, rounds = float("nan"), 0
+        while rounds < max_rounds and not self.parser.reproduces(check):
+            loss, rounds = self.parser.fit(newest), rounds + 1
         return loss, rounds
 
     # ------------------------------------------------------------ evaluation
@@ -444,7 +455,8 @@ class Learner:
             if example is not None and c.finetune:
                 with self.timed("fine-tuning"):
                     loss, rounds = self.refit(example)
-                self.progress(f"  fine-tuned on {len(self.store)} examples ({rounds} rounds), loss {loss:.3f}")
+                self.progress(f"  fine-tuned on {len(self.store)} examples ({rounds} rounds), loss {loss:.3f}" if rounds
+                              else "  the parser already writes it: no fine-tuning")
             tick()
             steps = self.counter["validate"]
             sps = (steps - steps0) / max(self.wall_s - wall0, 1e-9)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -107,10 +107,20 @@ def oracle_success(q_values: QFunction, episodes: int, seed: int, counter: StepC
     return {t.instruction: r for t, r in zip(tasks, rates.tolist())}
 
 
+class Validation(NamedTuple):
+    """What :func:`validate` found: the verdict, the wins and episodes played, and
+    ``outcomes`` ``(episodes,) int8``: 1 won, 0 lost, -1 not played."""
+
+    passed: bool
+    wins: int
+    played: int
+    outcomes: np.ndarray
+
+
 def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, threshold: float, seed: int,
              counter: StepCounter, symbol_map: dict[str, str] | None = None, stop_early: bool = True,
              wave: int = 20, purpose: str = "validate", loop_guard: bool = True,
-             stop_on_pass: bool = True) -> tuple[bool, int, int]:
+             stop_on_pass: bool = True, order: np.ndarray | None = None) -> Validation:
     """Does the composed WVF of ``tree`` succeed in at least ``threshold`` of ``episodes`` episodes of ``task``?
 
     Episode ``i`` always starts from the ``i``-th layout drawn from ``seed``
@@ -122,14 +132,15 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     costs just the episodes that reject it.  Without it, all episodes run at
     once, as the paper did.  With ``stop_on_pass`` off, only a decided failure
     stops early, so a pass has played every episode and ``wins`` is exact
-    (to compare candidates on the same episodes).  ``loop_guard`` as in
-    :func:`run_pairs`.
-
-    Returns ``(passed, wins, episodes played)``.
+    (to compare candidates on the same episodes).  ``order``: the episode
+    indices in the order they are played (default ``0..episodes-1``), e.g. the
+    ones another candidate lost first.  ``loop_guard`` as in :func:`run_pairs`.
     """
     need = int(np.ceil(threshold * episodes - 1e-9))
+    outcomes = np.full(episodes, -1, dtype=np.int8)
     if stop_early and need > episodes:
-        return False, 0, 0                                 # decided before any episode: no step spent
+        return Validation(False, 0, 0, outcomes)           # decided before any episode: no step spent
+    order = np.arange(episodes) if order is None else np.asarray(order)
     task_id = TASKS.index(task)
     layouts = sample_layouts(np.random.default_rng(seed), np.full(episodes, task_id), goal_table(TASKS))
     vec = PickUpVectorEnv(wave if stop_early else episodes)
@@ -137,7 +148,7 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     wins = losses = played = 0
     while played < episodes:
         size = min(wave, episodes - need - losses + 1, episodes - played) if stop_early else episodes
-        index = np.arange(played, played + vec.num_envs).clip(max=episodes - 1)   # pad a short wave
+        index = order[np.arange(played, played + vec.num_envs).clip(max=episodes - 1)]   # pad a short wave
         obs, _ = vec.reset(options={"layouts": layouts[index]})
         guard.reset()
         running = np.arange(vec.num_envs) < size
@@ -148,9 +159,10 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
             obs, _, terminated, truncated, info = vec.step(actions)
             counter.add(purpose, int(running.sum()))
             ended = running & (terminated | truncated)
+            outcomes[index[ended]] = info["success"][ended]
             wins += int(info["success"][ended].sum())
             losses += int((~info["success"][ended]).sum())
             running &= ~ended
             if stop_early and (losses > episodes - need or (stop_on_pass and wins >= need)):
-                return wins >= need, wins, wins + losses
-    return wins >= need, wins, wins + losses
+                return Validation(wins >= need, wins, wins + losses, outcomes)
+    return Validation(wins >= need, wins, wins + losses, outcomes)
