@@ -110,9 +110,10 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
         from functools import partial
 
         from cerlla.wvf.exact import optimal_q
+        from cerlla.wvf.pretrain import PretrainConfig
 
-        train = wvf.pretrain_config
-        q_values = partial(optimal_q, gamma=train.get("gamma", 0.9), penalty=train.get("penalty", -2.0))
+        train = {"gamma": PretrainConfig.gamma, "penalty": PretrainConfig.penalty, **wvf.pretrain_config}
+        q_values = partial(optimal_q, gamma=train["gamma"], penalty=train["penalty"])
     counter, start = StepCounter(), time.perf_counter()
     basis = basis_success(q_values, cfg.episodes, cfg.seed, counter, loop_guard=cfg.loop_guard)
     tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, loop_guard=cfg.loop_guard)

@@ -138,6 +138,7 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
     learner = Learner.__new__(Learner)
     learner.cfg = LearnConfig(out=str(tmp_path)).effective()
     learner.wvf, learner.counter, learner.seconds = wvf, StepCounter(), {"rollouts": 0.0}
+    learner.progress, learner.challenges = (lambda line: None), {"steps": 0, "replaced": 0}
 
     def full(tree):
         counter = StepCounter()
@@ -149,11 +150,13 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
     assert 0 < len(lost) < 10 and (wrong_full.outcomes[lost] == 0).all()   # "a red ball" loses where "a red object" does
     trial = learner.validate(task, narrow, 0.9, 7, stop_on_pass=False)
     assert trial.passed and trial.played == 100 and (trial.outcomes == narrow_full.outcomes).all()
-    before = learner.counter["validate"]
+    before = challenged_from = learner.counter["validate"]
     assert learner.challenged(task, "narrow", trial, 7, [("wrong", wrong)]) == ("narrow", trial)
     assert learner.counter["validate"] - before < wrong_steps["validate"] / 5   # rejected on those few episodes
     text, kept = learner.challenged(task, "narrow", trial, 7, [("wrong", wrong), ("right", right)])
     assert text == "right" and (kept.outcomes == right_full.outcomes).all()
+    assert learner.challenges["replaced"] == 1
+    assert learner.challenges["steps"] == learner.counter["validate"] - challenged_from
     flawless = Validation(True, 100, 100, np.ones(100, dtype=np.int8))
     before = learner.counter["validate"]
     assert learner.challenged(task, "narrow", flawless, 7, [("right", right)]) == ("narrow", flawless)

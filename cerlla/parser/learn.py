@@ -196,6 +196,8 @@ class Learner:
         """Learning episodes spent on each instruction (curriculum)."""
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
         """Wall time of the loop's three parts (evaluation apart)."""
+        self.challenges = {"steps": 0, "replaced": 0}
+        """Validation steps spent by challengers, and how many passing candidates they replaced."""
         self.last_eval: dict = {}
         self.evaluated_at = -1
         """Validation steps at the last evaluation (the run's end skips a second one there)."""
@@ -206,6 +208,7 @@ class Learner:
             self.rng.bit_generator.state = state["rng"]
             self.tried = {k: set(v) for k, v in state["tried"].items()}
             self.attempts, self.seconds = state["attempts"], state["seconds"]
+            self.challenges = state.get("challenges", self.challenges)
             self.last_eval, self.evaluated_at = state["last_eval"], state.get("evaluated_at", -1)
             if self.cfg.finetune:
                 self.restore_parser()
@@ -348,8 +351,13 @@ class Learner:
                 break
             order = np.concatenate([lost, np.flatnonzero(trial.outcomes != 0)])
             fewer = (episodes - len(lost) + 1) / episodes  # passing = losing at most len(lost) - 1
+            before = self.counter["validate"]
             attempt = self.validate(task, challenger_tree, fewer, seed, stop_on_pass=False, order=order)
+            self.challenges["steps"] += self.counter["validate"] - before
             if attempt.passed:
+                self.challenges["replaced"] += 1
+                self.progress(f"  challenge: {challenger} loses {episodes - attempt.wins} of the {episodes} "
+                              f"episodes, {text} {len(lost)}: it replaces it")
                 text, trial = challenger, attempt
         return text, trial
 
@@ -402,7 +410,7 @@ class Learner:
         state = {"config": asdict(self.cfg), "counter": self.counter.to_dict(), "episodes": self.episodes,
                  "wall_s": self.wall_s, "rng": self.rng.bit_generator.state,
                  "tried": {k: sorted(v) for k, v in self.tried.items()}, "attempts": self.attempts,
-                 "seconds": self.seconds,
+                 "seconds": self.seconds, "challenges": self.challenges,
                  "last_eval": self.last_eval, "evaluated_at": self.evaluated_at}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
@@ -488,6 +496,7 @@ class Learner:
             summary["held_out_oracle_mean"] = round(self.last_eval["held_out"]["oracle_mean"], 4)
         summary["wall_s"] = round(self.wall_s, 1)
         summary["seconds"] = {k: round(v, 1) for k, v in self.seconds.items()}
+        summary["challenges"] = dict(self.challenges)
         return summary
 
 
