@@ -136,7 +136,7 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
     narrow, right, wrong = (parse(e) for e in (inverse["red"], f"~{inverse['grey']}",
                                                f"{inverse['red']} & {inverse['ball']}"))
     learner = Learner.__new__(Learner)
-    learner.cfg = LearnConfig(out=str(tmp_path)).effective()
+    learner.cfg = LearnConfig(out=str(tmp_path), challenge=True).effective()
     learner.wvf, learner.counter, learner.seconds = wvf, StepCounter(), {"rollouts": 0.0}
     learner.progress, learner.challenges = (lambda line: None), {"steps": 0, "replaced": 0}
 

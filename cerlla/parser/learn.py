@@ -24,12 +24,14 @@ Protocols:
   what a symbol means far sooner than samples from a model that does not know
   yet), and the expressions of the two BM25-nearest verified examples joined
   by & and | with and without ~ (how "a red key" relates to "a red object" and
-  "a key", before the model has learnt to say so).  Shortest first favours
-  expressions that mostly work ("a red object" for "an object that is not
-  grey" passes 96 of 100 when red objects are common), so the candidate that
-  passes is challenged: the beam's untried candidates play its very episodes
-  (those it lost first), and one that loses fewer of them replaces it.  Each addition has
-  its own ``--no-...`` switch.
+  "a key", before the model has learnt to say so).  Each addition has its own
+  ``--no-...`` switch.
+
+Shortest first favours expressions that mostly work ("a red object" for "an
+object that is not grey" passes 96 of 100 when red objects are common).  With
+``--challenge`` (off by default) the candidate that passes is challenged: the
+beam's untried candidates play its very episodes (those it lost first), and
+one that loses fewer of them replaces it.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
 
 
 CERLLA_ADDITIONS = ("finetune", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "recombine", "challenge")
+                    "curriculum", "greedy_first", "atoms", "recombine")
 """The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
 PAPER_THRESHOLD = 0.92
 CERLLA_THRESHOLD = 0.96
@@ -115,8 +117,9 @@ class LearnConfig:
                                 "verified examples with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
-    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play the "
-                                "same episodes; one that loses fewer of them is kept instead")
+    challenge: bool = arg(False, f"after a pass, up to {CHALLENGERS} untried candidates of the beam play the same "
+                                 "episodes; one that loses fewer of them is kept instead (off by default: on all "
+                                 "162 tasks it cost steps and did not make the store more exact, see the README)")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
@@ -341,9 +344,9 @@ class Learner:
         """The candidate that passed (``text``; ``trial``, its :class:`Validation` on all
         ``rollouts`` episodes of ``seed``) against the untried ones of ``rest`` ((text, tree), in
         beam order: shortest first), up to ``CHALLENGERS``: ``(text, trial)`` of the one that lost
-        fewest of those episodes (the earlier on a tie).  Each challenger plays the episodes the best so far lost
-        first, then the rest, and stops once it has lost as many: one that loses all of those
-        costs just them."""
+        fewest of those episodes (the earlier on a tie).  Each challenger plays the episodes the
+        best so far lost first, then the rest, and stops once it has lost as many: one that
+        loses all of those costs just them."""
         episodes = self.cfg.rollouts
         for challenger, challenger_tree in rest[:CHALLENGERS]:
             lost = np.flatnonzero(trial.outcomes == 0)
@@ -364,19 +367,21 @@ class Learner:
     def refit(self, example: Optional[Example], max_rounds: int = 4) -> tuple[float, int]:
         """Fine-tune on the store (with ``example``, if given, in every batch) until the greedy
         parse reproduces (:meth:`FinetunedParser.reproduces`) the stored expressions of a check
-        set, or ``max_rounds`` rounds; ``(last loss, rounds)``, no round (loss NaN) when the model
-        already writes them.  The check set is ``example`` and up to ``REFIT_CHECKS`` other
-        stored pairs drawn at random, so its cost does not grow with the store (on resume, the
-        whole store)."""
+        set, or ``max_rounds`` rounds; ``(last loss, rounds)``.  The check set is ``example`` and
+        up to ``REFIT_CHECKS`` other stored pairs drawn at random, so its cost does not grow with
+        the store (on resume, the whole store).  There is always a first round, even when the
+        model already writes the new example: skipping it (40% of the examples of a 162-task
+        run) left the model generalising worse to the unsolved tasks."""
         pairs = self.store.pairs()
         newest = (example.instruction, example.expression) if example is not None else None
         check = pairs
         if newest is not None:
             others = [p for p in pairs if p != newest]
             check = [newest] + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]
-        loss, rounds = float("nan"), 0
-        while rounds < max_rounds and not self.parser.reproduces(check):
-            loss, rounds = self.parser.fit(newest), rounds + 1
+        for rounds in range(1, max_rounds + 1):
+            loss = self.parser.fit(newest)
+            if self.parser.reproduces(check):
+                break
         return loss, rounds
 
     # ------------------------------------------------------------ evaluation
@@ -463,8 +468,7 @@ class Learner:
             if example is not None and c.finetune:
                 with self.timed("fine-tuning"):
                     loss, rounds = self.refit(example)
-                self.progress(f"  fine-tuned on {len(self.store)} examples ({rounds} rounds), loss {loss:.3f}" if rounds
-                              else "  the parser already writes it: no fine-tuning")
+                self.progress(f"  fine-tuned on {len(self.store)} examples ({rounds} rounds), loss {loss:.3f}")
             tick()
             steps = self.counter["validate"]
             sps = (steps - steps0) / max(self.wall_s - wall0, 1e-9)
