@@ -119,7 +119,7 @@ class LearnConfig:
                             "uses yet (the grammar's shortest expressions)")
     challenge: bool = arg(False, f"after a pass, up to {CHALLENGERS} untried candidates of the beam play the same "
                                  "episodes; one that loses fewer of them is kept instead (off by default: on all "
-                                 "162 tasks it cost steps and did not make the store more exact, see the README)")
+                                 "162 tasks, one seed, it made no measurable difference, see the README)")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
@@ -370,8 +370,9 @@ class Learner:
         set, or ``max_rounds`` rounds; ``(last loss, rounds)``.  The check set is ``example`` and
         up to ``REFIT_CHECKS`` other stored pairs drawn at random, so its cost does not grow with
         the store (on resume, the whole store).  There is always a first round, even when the
-        model already writes the new example: skipping it (40% of the examples of a 162-task
-        run) left the model generalising worse to the unsolved tasks."""
+        model already writes the new example: two 162-task runs that skipped it (for 29% and 40%
+        of their examples) had 76 and 79 tasks verified by 89k steps, a run that did not had 93
+        (seed 0 each, README)."""
         pairs = self.store.pairs()
         newest = (example.instruction, example.expression) if example is not None else None
         check = pairs
