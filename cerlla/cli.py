@@ -230,7 +230,10 @@ def run_bench_env(cfg: BenchEnvConfig) -> None:
 
 @dataclass
 class BenchParseConfig:
-    """Latency of the local parser: a beam of candidates (constrained sampling) and a greedy parse."""
+    """Latency of the local parser: a beam of candidates (constrained sampling) and a greedy parse;
+    and the cost of fine-tuning it: one gradient step on a batch of 8 pairs with the frozen blocks
+    cached, against transformers' whole forward pass with the same blocks trained, and the check
+    that the parse reproduces 16 pairs, one teacher-forced pass against greedy decoding."""
 
     beam: int = arg(10, "candidates per beam")
     repeats: int = arg(10, "instructions timed (each a different task)")
@@ -264,7 +267,65 @@ def run_bench_parse(cfg: BenchParseConfig) -> None:
     result = {"beam": cfg.beam, "beam_median_s": round(float(np.median(beams)), 3),
               "beam_max_s": round(max(beams), 3), "greedy_median_s": round(float(np.median(greedy)), 3),
               "instructions": len(instructions), "threads": torch.get_num_threads()}
+    result.update(bench_finetune(llm))
     print(json.dumps(result) if cfg.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+
+
+def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
+    """Median seconds of one fine-tuning step (batch of 8 task pairs, the top ``layers`` blocks
+    trained) the cached way and through transformers' whole model, and of the reproduce check on
+    16 pairs as one teacher-forced pass and as greedy decoding.  The weights are restored after."""
+    import re
+    import time
+
+    import numpy as np
+    import torch
+
+    from cerlla.domain.attributes import ATTRIBUTES
+    from cerlla.domain.tasks import TASKS
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import ExampleStore
+
+    symbol = {a: f"Symbol_{i}" for i, a in enumerate(ATTRIBUTES)}
+    pairs = [(t.instruction, re.sub(r"\w+", lambda m: symbol.get(m.group(), m.group()), t.expression))
+             for t in TASKS[::10]][:16]
+    saved = {k: v.clone() for k, v in llm.model.state_dict().items()}
+    parser = FinetunedParser(llm, ExampleStore(), layers=layers)
+    batch = pairs[:8]
+
+    def timed(step) -> float:
+        step()                                                     # warm up (and fill the trunk cache)
+        times = []
+        for _ in range(steps):
+            start = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - start)
+        return round(float(np.median(times)), 3)
+
+    def cached_step():
+        logits, targets, _ = parser.target_logits(batch)
+        loss = torch.nn.functional.cross_entropy(logits, targets)
+        loss.backward()
+        parser.optimizer.zero_grad(set_to_none=True)
+
+    def whole_model_step():
+        rows = [parser.pair_tokens(p) for p in batch]
+        width = max(len(ids) for ids, _ in rows)
+        pad = llm.tokenizer.eos_token_id
+        ids = torch.tensor([i + [pad] * (width - len(i)) for i, _ in rows])
+        labels = torch.tensor([lab + [-100] * (width - len(lab)) for _, lab in rows])
+        mask = torch.tensor([[1] * len(i) + [0] * (width - len(i)) for i, _ in rows])
+        llm.model(input_ids=ids, attention_mask=mask, labels=labels).loss.backward()
+        parser.optimizer.zero_grad(set_to_none=True)
+
+    result = {"finetune_layers": layers, "finetune_step_cached_s": timed(cached_step),
+              "finetune_step_whole_model_s": timed(whole_model_step),
+              "check_16_teacher_forced_s": timed(lambda: parser.reproduces(pairs)),
+              "check_16_greedy_decoding_s": timed(lambda: parser.greedy([i for i, _ in pairs]))}
+    llm.model.load_state_dict(saved)
+    for weight in llm.model.parameters():
+        weight.requires_grad_(True)
+    return result
 
 
 # ---------------------------------------------------------------- main

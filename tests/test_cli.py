@@ -75,6 +75,16 @@ def test_bench_env_json():
     assert set(out) == {"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"} and out["num_envs"] == 8
 
 
+def test_bench_parse_times_the_beam_and_both_ways_of_fine_tuning():
+    """The local model's latency and its fine-tuning costs, each a positive time (the speed itself
+    is the benchmark's to report, not a test's to assert)."""
+    out = json.loads(cerlla("bench", "parse", "--json", "--beam", "2", "--repeats", "2").stdout)
+    for key in ("beam_median_s", "greedy_median_s", "finetune_step_cached_s", "finetune_step_whole_model_s",
+                "check_16_teacher_forced_s", "check_16_greedy_decoding_s"):
+        assert out[key] > 0, key
+    assert out["finetune_layers"] == 6 and out["instructions"] == 2
+
+
 def test_parse_examples_audits_a_runs_store_against_the_hidden_map(tmp_path):
     from cerlla.parser.store import Example, ExampleStore
     from cerlla.wvf.checkpoint import load_wvf
