@@ -309,12 +309,7 @@ def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
         parser.optimizer.zero_grad(set_to_none=True)
 
     def whole_model_step():
-        rows = [parser.pair_tokens(p) for p in batch]
-        width = max(len(ids) for ids, _ in rows)
-        pad = llm.tokenizer.eos_token_id
-        ids = torch.tensor([i + [pad] * (width - len(i)) for i, _ in rows])
-        labels = torch.tensor([lab + [-100] * (width - len(lab)) for _, lab in rows])
-        mask = torch.tensor([[1] * len(i) + [0] * (width - len(i)) for i, _ in rows])
+        ids, mask, labels = parser.padded_batch(batch)
         llm.model(input_ids=ids, attention_mask=mask, labels=labels).loss.backward()
         parser.optimizer.zero_grad(set_to_none=True)
 

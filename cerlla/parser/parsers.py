@@ -102,6 +102,17 @@ class FinetunedParser:
         target = tok(" " + expression).input_ids + [tok.eos_token_id]
         return prompt + target, [-100] * len(prompt) + target
 
+    def padded_batch(self, pairs: Sequence[tuple[str, str]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(ids, attention mask, labels)``, each ``(len(pairs), width)``: :meth:`pair_tokens`
+        right-padded with EOS (mask 0, label -100)."""
+        rows = [self.pair_tokens(p) for p in pairs]
+        width = max(len(ids) for ids, _ in rows)
+        pad = self.llm.tokenizer.eos_token_id
+        ids = torch.tensor([i + [pad] * (width - len(i)) for i, _ in rows])
+        mask = torch.tensor([[1] * len(i) + [0] * (width - len(i)) for i, _ in rows])
+        labels = torch.tensor([lab + [-100] * (width - len(lab)) for _, lab in rows])
+        return ids, mask, labels
+
     @torch.no_grad()
     def trunk_states(self, pair: tuple[str, str]) -> torch.Tensor:
         """``(tokens, hidden)`` float32: the pair's hidden states entering the first trained block, cached."""
@@ -118,15 +129,12 @@ class FinetunedParser:
         Rows are right-padded and attention is causal, so no real token ever sees padding.
         """
         model = self.llm.model.model
-        rows = [self.pair_tokens(p) for p in pairs]
-        width = max(len(ids) for ids, _ in rows)
-        labels = torch.tensor([lab + [-100] * (width - len(lab)) for _, lab in rows])
+        ids, _, labels = self.padded_batch(pairs)
         if self.frozen:
             hidden = torch.nn.utils.rnn.pad_sequence([self.trunk_states(p) for p in pairs], batch_first=True)
         else:
-            pad = self.llm.tokenizer.eos_token_id
-            hidden = model.embed_tokens(torch.tensor([ids + [pad] * (width - len(ids)) for ids, _ in rows]))
-        positions = torch.arange(width)[None]
+            hidden = model.embed_tokens(ids)
+        positions = torch.arange(ids.shape[1])[None]
         rope = model.rotary_emb(hidden, positions)
         for block in model.layers[self.frozen:]:
             hidden = block(hidden, position_embeddings=rope, position_ids=positions)
