@@ -36,6 +36,39 @@ def test_constrained_decoding_yields_only_valid_expressions(local):
     assert greedy[0] == greedy[1] and is_valid_prefix(greedy[0])
 
 
+@pytest.mark.parametrize("constrained", [True, False])
+def test_one_pass_beam_decoding_agrees_with_transformers_generate(local, constrained):
+    """The beam's own decoder (prompt run once, rows leaving at EOS, a restricted vocabulary
+    projection when constrained): its greedy row is transformers' greedy completion."""
+    prompts = ["Sentence: pick up a red ball\nExpression:", "Sentence: pick up a box that is not yellow\nExpression:",
+               "What is the capital of France?"]
+    reference = local.greedy_batch(prompts, max_new_tokens=12, constrained=constrained)
+    for prompt, expected in zip(prompts, reference):
+        beam = local.complete(prompt, 4, 1.0, max_new_tokens=12, constrained=constrained, greedy_first=True)
+        assert len(beam) == 5 and beam[0] == expected
+        assert local.complete(prompt, 3, 0.0, max_new_tokens=12, constrained=constrained) == [expected] * 3
+
+
+def test_the_grammar_vocabulary_holds_every_token_the_grammar_allows(local):
+    """Constrained decoding projects onto the grammar's characters only: a token xgrammar
+    allows anywhere in an expression is never missing from that projection."""
+    import torch
+    import xgrammar as xgr
+
+    local.logits_processors(True)
+    vocabulary = set(local.grammar_vocabulary().tolist())
+    vocab_size = local.model.config.vocab_size
+    for prefix in ["", " ", "Symbol_1", "~", "~(", "Symbol_2 & (Symbol_3 |", "(Symbol_4 | ~Symbol_5) &"]:
+        matcher = xgr.GrammarMatcher(local._grammar)
+        assert prefix == "" or matcher.accept_string(prefix), prefix
+        bitmask = xgr.allocate_token_bitmask(1, vocab_size)
+        matcher.fill_next_token_bitmask(bitmask)
+        logits = torch.zeros(1, vocab_size)
+        xgr.apply_token_bitmask_inplace(logits, bitmask)
+        allowed = set(torch.nonzero(logits[0] == 0)[:, 0].tolist())
+        assert allowed and allowed <= vocabulary, (prefix, sorted(allowed - vocabulary)[:5])
+
+
 def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     """Two single-attribute tasks, learned from rollouts alone by the local model; then parsed."""
     from cerlla.parser.learn import LearnConfig, Learner, load_run_parser

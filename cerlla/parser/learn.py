@@ -257,23 +257,27 @@ class Learner:
         tried goal sets are forgotten and the last beam is tried again on fresh episodes: a right
         expression can fail one validation by chance (a basis WVF near 96% can win fewer
         than 92 of 100 episodes), and a task must never be left with no candidate at all."""
-        first = self.parser.greedy([task.instruction]) if self.cfg.greedy_first else []
         atoms = []
         if self.cfg.atoms and task.instruction not in self.store:
             used = {v for e in self.store.examples.values() for v in operands_of(parse(e.expression))}
             atoms = [symbol for symbol in SYMBOLS if symbol not in used]
         if self.cfg.recombine and task.instruction not in self.store:
             atoms += recombinations([e for _, e in self.store.retrieve(task.instruction, k=2)])
+        greedy = int(self.cfg.greedy_first)                # the beam's first candidate is the T=0 parse
+        beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature, greedy_first=greedy == 1)
+        first, beam = beam[:greedy], beam[greedy:] + atoms
         if not self.cfg.dedupe and not self.cfg.sequential:
-            return first + self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature) + atoms
-        keep = self.filtered(task, first)
-        for heat in (1.0, 1.5, 2.0) if self.cfg.dedupe else (1.0,):
-            beam = first + self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature * heat) + atoms
-            keep += self.filtered(task, beam)
+            return first + beam
+        keep = self.filtered(task, first) + self.filtered(task, beam)
+        for heat in (1.5, 2.0) if self.cfg.dedupe else ():
             if keep:
                 return keep
+            beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature * heat) + atoms
+            keep = self.filtered(task, beam)
+        if keep:
+            return keep
         self.tried[task.instruction] = set()
-        return self.filtered(task, beam)
+        return self.filtered(task, first) + self.filtered(task, beam)
 
     def filtered(self, task: Task, texts: list[str]) -> list[str]:
         """Valid candidates that could still change the store, new goal sets only (``dedupe``), shortest first (``sequential``)."""

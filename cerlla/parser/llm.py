@@ -39,6 +39,8 @@ factor ::= "~" factor | "Symbol_" [0-8] | "(" expr ")"
 '''
 """EBNF of the expressions the parser may write (``cerlla.domain.expression``'s
 grammar with single spaces around binary operators)."""
+GRAMMAR_CHARACTERS = frozenset(" Symbol_012345678&|~()")
+"""Every character :data:`EXPRESSION_GRAMMAR` can write."""
 
 
 class ModelUnavailable(RuntimeError):
@@ -49,8 +51,9 @@ class LanguageModel(Protocol):
     name: str
 
     def complete(self, prompt: Prompt, n: int, temperature: float, max_new_tokens: int = 48,
-                 constrained: bool = False) -> list[str]:
-        """``n`` completions of ``prompt`` (temperature 0: the greedy one, ``n`` times)."""
+                 constrained: bool = False, greedy_first: bool = False) -> list[str]:
+        """``n`` completions of ``prompt`` (temperature 0: the greedy one, ``n`` times), after
+        the greedy one when ``greedy_first``."""
 
 
 def cache_dir() -> Path:
@@ -120,6 +123,7 @@ class LocalModel:
     def __init__(self, progress=print, path: Path | None = None):
         self.model, self.tokenizer = load_smollm2(progress, path)
         self._grammar = None
+        self._vocabulary = None
 
     def logits_processors(self, constrained: bool) -> list:
         """For one ``generate`` call: a fresh xgrammar processor (it keeps per-call matcher state)
@@ -138,19 +142,84 @@ class LocalModel:
         text = self.tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
         return self.tokenizer(text, return_tensors="pt").input_ids
 
+    def grammar_vocabulary(self) -> torch.Tensor:
+        """``(k,)`` ids of the tokens made only of the grammar's characters, and EOS: a superset
+        of what grammar-constrained decoding can ever pick (223 of SmolLM2's 49,152)."""
+        if self._vocabulary is None:
+            decode = self.tokenizer.decode
+            ids = [i for i in range(self.model.config.vocab_size)
+                   if (text := decode([i])) and set(text) <= GRAMMAR_CHARACTERS]
+            self._vocabulary = torch.tensor(ids + [self.tokenizer.eos_token_id])
+        return self._vocabulary
+
     @torch.no_grad()
     def complete(self, prompt: Prompt, n: int, temperature: float, max_new_tokens: int = 48,
-                 constrained: bool = False) -> list[str]:
-        ids = self.encode(prompt)
+                 constrained: bool = False, greedy_first: bool = False) -> list[str]:
+        """``n`` completions at ``temperature`` (0: the greedy one, ``n`` times), after the greedy
+        completion when ``greedy_first``: ``n + greedy_first`` strings, from one :meth:`decode`."""
         greedy = temperature <= 0
-        out = self.model.generate(
-            ids, attention_mask=torch.ones_like(ids), max_new_tokens=max_new_tokens,
-            do_sample=not greedy, temperature=None if greedy else temperature, top_p=None, top_k=None,
-            num_return_sequences=1 if greedy else n, logits_processor=self.logits_processors(constrained),
-            pad_token_id=self.tokenizer.eos_token_id)
-        texts = self.tokenizer.batch_decode(out[:, ids.shape[1]:], skip_special_tokens=True)
-        return [t.strip() for t in texts] * (n if greedy else 1)
+        rows = 1 if greedy else n + greedy_first
+        texts = self.decode(self.encode(prompt), rows, temperature, greedy or greedy_first, max_new_tokens, constrained)
+        return texts * (n + greedy_first) if greedy else texts
 
+    def decode(self, ids: torch.Tensor, rows: int, temperature: float, greedy_row: bool, max_new_tokens: int,
+               constrained: bool) -> list[str]:
+        """``rows`` completions of one prompt (``ids``: ``(1, tokens)``) sampled at ``temperature``,
+        row 0 greedy when ``greedy_row``.
+
+        Cheaper than ``generate(num_return_sequences=rows)``, which runs the prompt once per row
+        and every row until the longest ends: the prompt runs once and its key/value cache is
+        copied to every row, a row leaves the batch at its EOS, and when ``constrained`` the
+        next-token logits are computed only over :meth:`grammar_vocabulary` (the vocabulary
+        projection is a fifth of the model's weights) before xgrammar masks them.
+        """
+        from transformers import DynamicCache
+
+        model, eos = self.model.model, self.tokenizer.eos_token_id
+        cache = DynamicCache(config=self.model.config)
+        hidden = model(input_ids=ids, cache=cache, use_cache=True).last_hidden_state[:, -1].expand(rows, -1)
+        cache.batch_repeat_interleave(rows)
+        head, bias = self.model.lm_head.weight, self.model.lm_head.bias
+        vocabulary = None
+        if constrained:
+            import xgrammar as xgr
+            vocabulary = self.grammar_vocabulary()
+            head, bias = head[vocabulary], None if bias is None else bias[vocabulary]
+            self.logits_processors(True)                    # compiles the grammar once
+            matchers = [xgr.GrammarMatcher(self._grammar) for _ in range(rows)]
+            bitmask = xgr.allocate_token_bitmask(rows, self.model.config.vocab_size)
+            word, bit = vocabulary // 32, vocabulary % 32
+        alive, tokens = list(range(rows)), [[] for _ in range(rows)]
+        for position in range(ids.shape[1], ids.shape[1] + max_new_tokens):
+            logits = torch.nn.functional.linear(hidden, head, bias)        # (alive, k or vocab)
+            if constrained:
+                for r, row in enumerate(alive):
+                    matchers[row].fill_next_token_bitmask(bitmask, r)
+                allowed = (bitmask[:len(alive), word] >> bit) & 1
+                logits = logits.masked_fill(allowed == 0, float("-inf"))
+            if temperature > 0:
+                pick = torch.multinomial(torch.softmax(logits / temperature, -1), 1)[:, 0]
+            else:
+                pick = logits.argmax(-1)
+            if greedy_row and alive[0] == 0:
+                pick[0] = logits[0].argmax()
+            picked = (pick if vocabulary is None else vocabulary[pick]).tolist()
+            keep = []
+            for r, (row, token) in enumerate(zip(alive, picked)):
+                if constrained:
+                    matchers[row].accept_token(token)
+                if token != eos:
+                    tokens[row].append(token)
+                    keep.append(r)
+            if not keep or position == ids.shape[1] + max_new_tokens - 1:
+                break
+            if len(keep) < len(alive):
+                cache.batch_select_indices(torch.tensor(keep))
+                alive = [alive[r] for r in keep]
+            step = torch.tensor([[picked[r]] for r in keep])
+            hidden = model(input_ids=step, cache=cache, use_cache=True,
+                           position_ids=torch.full((len(keep), 1), position)).last_hidden_state[:, -1]
+        return [self.tokenizer.decode(t, skip_special_tokens=True).strip() for t in tokens]
 
     @torch.no_grad()
     def greedy_batch(self, prompts: Sequence[str], max_new_tokens: int = 48, constrained: bool = False,
@@ -215,14 +284,15 @@ class OpenAIModel:
             delay *= 2
 
     def complete(self, prompt: Prompt, n: int, temperature: float, max_new_tokens: int = 48,
-                 constrained: bool = False) -> list[str]:
-        """``n`` answers; asked one at a time, since not every server honours ``n`` > 1."""
+                 constrained: bool = False, greedy_first: bool = False) -> list[str]:
+        """``n`` answers, after a temperature-0 one when ``greedy_first``; asked one at a time,
+        since not every server honours ``n`` > 1."""
         messages = [{"role": "user", "content": prompt}] if isinstance(prompt, str) else list(prompt)
-        answers = []
-        for _ in range(1 if temperature <= 0 else n):
-            reply = self._request(messages, temperature, max_new_tokens, constrained)
-            answers.append(reply.choices[0].message.content or "")
-        return answers * (n if temperature <= 0 else 1)
+        greedy = temperature <= 0
+        temperatures = [0.0] * (greedy or greedy_first) + [temperature] * (0 if greedy else n)
+        answers = [self._request(messages, t, max_new_tokens, constrained).choices[0].message.content or ""
+                   for t in temperatures]
+        return answers * (n + greedy_first) if greedy else answers
 
 
 def make_model(spec: str, base_url: str | None = None, progress=print) -> LanguageModel:

@@ -27,12 +27,15 @@ class InContextParser:
     def __init__(self, llm: LanguageModel, store: ExampleStore, constrained: bool = False):
         self.llm, self.store, self.constrained = llm, store, constrained
 
-    def propose(self, instruction: str, n: int, temperature: float) -> list[str]:
-        """Candidates from one reply (the prompt asks for a list of 10); at T=0 the first only."""
+    def propose(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
+        """Candidates from one reply (the prompt asks for a list of 10); at T=0 the first only.
+        With ``greedy_first``, the temperature-0 parse comes first (``""`` when there is none)."""
         messages = paper_messages(instruction, self.store.retrieve(instruction))
-        reply = self.llm.complete(messages, 1, temperature, max_new_tokens=160, constrained=self.constrained)[0]
-        candidates = extract_candidates(reply)
-        return candidates[:1] if temperature <= 0 else candidates[:n]
+        replies = self.llm.complete(messages, 1, temperature, max_new_tokens=160, constrained=self.constrained,
+                                    greedy_first=greedy_first)
+        first = (extract_candidates(replies[0])[:1] or [""]) if greedy_first else []
+        candidates = extract_candidates(replies[-1])
+        return first + (candidates[:1] if temperature <= 0 else candidates[:n])
 
     def greedy(self, instructions: Sequence[str]) -> list[str]:
         """The temperature-0 parse of each instruction (the first candidate of the greedy reply)."""
@@ -184,12 +187,15 @@ class FinetunedParser:
         return self.llm.greedy_batch([sentence_prompt(i) for i in instructions], max_new_tokens=32,
                                      constrained=self.constrained)
 
-    def propose(self, instruction: str, n: int, temperature: float) -> list[str]:
+    def propose(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
+        """Distinct candidates from ``n`` samples (with their top-level prefixes when ``prefixes``);
+        at T=0 the greedy parse only.  With ``greedy_first`` the greedy parse comes first (even
+        when empty), drawn in the same decoding pass as the samples."""
         samples = self.llm.complete(sentence_prompt(instruction), n, temperature, max_new_tokens=32,
-                                    constrained=self.constrained)
+                                    constrained=self.constrained, greedy_first=greedy_first)
         if temperature <= 0:
             return samples[:1]
         out = []
-        for s in samples:
+        for s in samples[greedy_first:]:
             out += top_level_prefixes(s) if self.prefixes else [s]
-        return list(dict.fromkeys(c for c in out if c))
+        return list(dict.fromkeys(samples[:greedy_first] + [c for c in out if c]))
