@@ -355,12 +355,14 @@ class ParseConfig:
     all: bool = arg(False, "parse all 162 task instructions and count the parses that select exactly the task's goals")
     examples: bool = arg(False, "audit the run's verified examples instead of parsing: which select exactly "
                                 "their task's goals")
-    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, right}")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, relation, right}")
 
 
 def run_parse(cfg: ParseConfig) -> None:
+    from collections import Counter
+
     from cerlla.domain.tasks import TASKS
-    from cerlla.parser.learn import audit_examples, load_run_parser, right_goals
+    from cerlla.parser.learn import audit_examples, goal_relation, load_run_parser
 
     if cfg.examples:
         rows = audit_examples(cfg.run)
@@ -369,18 +371,22 @@ def run_parse(cfg: ParseConfig) -> None:
         if not instructions:
             raise SystemExit("cerlla parse: give instructions, or --all, or --examples")
         parser, wvf = load_run_parser(cfg.run)
-        rows = [{**row, "right": right_goals(row["instruction"], row["goals"])}
-                for row in parser.parse(instructions, wvf)]
+        rows = []
+        for row in parser.parse(instructions, wvf):
+            relation = goal_relation(row["instruction"], row["goals"])
+            rows.append({**row, "relation": relation, "right": None if relation is None else relation == "exact"})
     if cfg.json:
         print(json.dumps(rows))
         return
     for row in rows:
-        verdict = {True: "  (right)", False: "  (WRONG goals)", None: ""}[row["right"]]
+        verdict = "" if row["relation"] is None else "  (right)" if row["right"] else f"  (WRONG goals: {row['relation']})"
         print(f"{row['instruction']!r} -> {row['expression']}  goals: "
               f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{verdict}")
-    judged = [r["right"] for r in rows if r["right"] is not None]
-    if judged:
-        print(f"{sum(judged)} of {len(judged)} select exactly their task's goals")
+    relations = Counter(r["relation"] for r in rows if r["relation"] is not None)
+    if relations:
+        wrong = ", ".join(f"{relations[k]} {k}" for k in ("narrower", "broader", "other"))
+        print(f"{relations['exact']} of {sum(relations.values())} select exactly their task's goals; "
+              f"of the rest {wrong}")
 
 
 # ---------------------------------------------------------------- baselines

@@ -93,12 +93,16 @@ def test_parse_examples_audits_a_runs_store_against_the_hidden_map(tmp_path):
     store = ExampleStore(tmp_path / "examples.jsonl")
     store.add(Example("pick up a red key", f"{inverse['red']} & {inverse['key']}", 0.99, 500))
     store.add(Example("pick up a box that is not red", inverse["box"], 0.93, 900))   # a box, red ones too
+    store.add(Example("pick up a key or a red object", inverse["key"], 0.97, 1400))  # keys only
     (tmp_path / "state.json").write_text(json.dumps({"config": {"wvf": None}}))
     rows = json.loads(cerlla("parse", "--examples", "--run", str(tmp_path), "--json").stdout)
-    assert [(r["instruction"], r["right"]) for r in rows] == [("pick up a red key", True),
-                                                             ("pick up a box that is not red", False)]
+    assert [(r["instruction"], r["relation"], r["right"]) for r in rows] == [
+        ("pick up a red key", "exact", True), ("pick up a box that is not red", "broader", False),
+        ("pick up a key or a red object", "narrower", False)]
     assert rows[0]["goals"] == [["red", "key"]] and len(rows[1]["goals"]) == 6
-    assert "1 of 2 select exactly" in cerlla("parse", "--examples", "--run", str(tmp_path)).stdout
+    text = cerlla("parse", "--examples", "--run", str(tmp_path)).stdout
+    assert "(WRONG goals: narrower)" in text
+    assert "1 of 3 select exactly their task's goals; of the rest 1 narrower, 1 broader, 0 other" in text
 
 
 def test_parse_names_a_directory_that_is_not_a_run(tmp_path):

@@ -528,16 +528,22 @@ class RunParser:
         return rows
 
 
-def right_goals(instruction: str, goals: list[list[str]]) -> Optional[bool]:
-    """Do ``goals`` (``[[colour, type], ...]``) equal the goal set of the task ``instruction``?
-    ``None`` for a sentence that is not one of the 162 tasks.  For evaluation only."""
+def goal_relation(instruction: str, goals: list[list[str]]) -> Optional[str]:
+    """How ``goals`` (``[[colour, type], ...]``) relate to the goal set of the task
+    ``instruction``: ``"exact"``, ``"narrower"`` (a proper subset: "a key" for "a key or a red
+    object"), ``"broader"`` (a proper superset), or ``"other"``; ``None`` for a sentence that is
+    not one of the 162 tasks.  For evaluation only."""
     from cerlla.domain.attributes import mask_of_goals
     from cerlla.domain.tasks import task_by_instruction
 
     try:
-        return mask_of_goals(goals) == task_by_instruction(instruction).goal_mask
+        task = task_by_instruction(instruction).goal_mask
     except KeyError:
         return None
+    mask = mask_of_goals(goals)
+    if mask == task:
+        return "exact"
+    return "narrower" if mask & task == mask else "broader" if mask & task == task else "other"
 
 
 def run_config(run_dir: str | Path) -> LearnConfig:
@@ -549,9 +555,9 @@ def run_config(run_dir: str | Path) -> LearnConfig:
 
 
 def audit_examples(run_dir: str | Path) -> list[dict]:
-    """The run's verified examples as ``[{"instruction", "expression", "goals", "right", "success",
-    "env_steps"}]``: ``right`` says whether the expression selects exactly its task's goals
-    (under the hidden map of the run's WVFs; for evaluation only)."""
+    """The run's verified examples as ``[{"instruction", "expression", "goals", "relation", "right",
+    "success", "env_steps"}]``: how the expression's goals (under the hidden map of the run's
+    WVFs) relate to its task's (:func:`goal_relation`), ``right`` when exactly; for evaluation only."""
     from cerlla.domain.attributes import goals_of_mask
     from cerlla.wvf.checkpoint import load_wvf
 
@@ -559,8 +565,9 @@ def audit_examples(run_dir: str | Path) -> list[dict]:
     rows = []
     for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
         goals = [list(g) for g in goals_of_mask(evaluate(parse(example.expression), wvf.symbol_map))]
+        relation = goal_relation(example.instruction, goals)
         rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
-                     "right": right_goals(example.instruction, goals), "success": example.success,
+                     "relation": relation, "right": relation == "exact", "success": example.success,
                      "env_steps": example.env_steps})
     return rows
 
