@@ -71,6 +71,8 @@ def test_grammar_constrained_answers_from_a_llama_cpp_server_are_expressions(lla
         assert is_valid_prefix(answer), answer
     greedy = model.complete(messages, 4, 0.0, max_new_tokens=24, constrained=True)
     assert len(greedy) == 4 and len(set(greedy)) == 1 and is_valid_prefix(greedy[0])
+    beam = model.complete(messages, 2, 1.0, max_new_tokens=24, constrained=True, greedy_first=True)
+    assert len(beam) == 3 and beam[0] == greedy[0]                 # the T=0 answer, then the samples
 
 
 def test_the_paper_parser_runs_on_the_server_and_bad_answers_are_failed_candidates(llama_server):
