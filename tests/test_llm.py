@@ -55,11 +55,10 @@ def test_the_grammar_vocabulary_holds_every_token_the_grammar_allows(local):
     import torch
     import xgrammar as xgr
 
-    local.logits_processors(True)
     vocabulary = set(local.grammar_vocabulary().tolist())
     vocab_size = local.model.config.vocab_size
     for prefix in ["", " ", "Symbol_1", "~", "~(", "Symbol_2 & (Symbol_3 |", "(Symbol_4 | ~Symbol_5) &"]:
-        matcher = xgr.GrammarMatcher(local._grammar)
+        matcher = xgr.GrammarMatcher(local.compiled_grammar())
         assert prefix == "" or matcher.accept_string(prefix), prefix
         bitmask = xgr.allocate_token_bitmask(1, vocab_size)
         matcher.fill_next_token_bitmask(bitmask)

@@ -263,9 +263,10 @@ class Learner:
             atoms = [symbol for symbol in SYMBOLS if symbol not in used]
         if self.cfg.recombine and task.instruction not in self.store:
             atoms += recombinations([e for _, e in self.store.retrieve(task.instruction, k=2)])
-        greedy = int(self.cfg.greedy_first)                # the beam's first candidate is the T=0 parse
-        beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature, greedy_first=greedy == 1)
-        first, beam = beam[:greedy], beam[greedy:] + atoms
+        leading = int(self.cfg.greedy_first)               # the T=0 parse leads the beam, unsorted
+        beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
+                                   greedy_first=self.cfg.greedy_first)
+        first, beam = beam[:leading], beam[leading:] + atoms
         if not self.cfg.dedupe and not self.cfg.sequential:
             return first + beam
         keep = self.filtered(task, first) + self.filtered(task, beam)

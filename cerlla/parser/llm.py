@@ -5,7 +5,9 @@
   in float32.  Dequantising the GGUF takes 16-18 s, so the converted weights
   are cached (safetensors, keyed by the GGUF's hash) under
   :func:`cache_dir`; later loads read the cache.  Optional grammar-constrained
-  decoding (xgrammar) makes every completion a valid expression.
+  decoding (xgrammar) makes every completion a valid expression.  A beam is
+  sampled by :meth:`LocalModel.decode`, batched evaluation parses by
+  transformers' ``generate`` (:meth:`LocalModel.greedy_batch`).
 - :class:`OpenAIModel` (``openai:MODEL``): any OpenAI-compatible
   chat-completions server through the official ``openai`` client.
 
@@ -125,16 +127,21 @@ class LocalModel:
         self._grammar = None
         self._vocabulary = None
 
+    def compiled_grammar(self):
+        """:data:`EXPRESSION_GRAMMAR` compiled by xgrammar for this tokenizer (once)."""
+        if self._grammar is None:
+            import xgrammar as xgr
+            info = xgr.TokenizerInfo.from_huggingface(self.tokenizer, vocab_size=self.model.config.vocab_size)
+            self._grammar = xgr.GrammarCompiler(info).compile_grammar(EXPRESSION_GRAMMAR)
+        return self._grammar
+
     def logits_processors(self, constrained: bool) -> list:
         """For one ``generate`` call: a fresh xgrammar processor (it keeps per-call matcher state)
-        over the expression grammar, compiled once; none when unconstrained."""
+        over the compiled grammar; none when unconstrained."""
         if not constrained:
             return []
         import xgrammar as xgr
-        if self._grammar is None:
-            info = xgr.TokenizerInfo.from_huggingface(self.tokenizer, vocab_size=self.model.config.vocab_size)
-            self._grammar = xgr.GrammarCompiler(info).compile_grammar(EXPRESSION_GRAMMAR)
-        return [xgr.contrib.hf.LogitsProcessor(self._grammar)]
+        return [xgr.contrib.hf.LogitsProcessor(self.compiled_grammar())]
 
     def encode(self, prompt: Prompt) -> torch.Tensor:
         if isinstance(prompt, str):
@@ -185,8 +192,7 @@ class LocalModel:
             import xgrammar as xgr
             vocabulary = self.grammar_vocabulary()
             head, bias = head[vocabulary], None if bias is None else bias[vocabulary]
-            self.logits_processors(True)                    # compiles the grammar once
-            matchers = [xgr.GrammarMatcher(self._grammar) for _ in range(rows)]
+            matchers = [xgr.GrammarMatcher(self.compiled_grammar()) for _ in range(rows)]
             bitmask = xgr.allocate_token_bitmask(rows, self.model.config.vocab_size)
             word, bit = vocabulary // 32, vocabulary % 32
         alive, tokens = list(range(rows)), [[] for _ in range(rows)]
