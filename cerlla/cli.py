@@ -362,7 +362,7 @@ def run_parse(cfg: ParseConfig) -> None:
     from collections import Counter
 
     from cerlla.domain.tasks import TASKS
-    from cerlla.parser.learn import audit_examples, goal_relation, load_run_parser
+    from cerlla.parser.learn import audit_examples, judged, load_run_parser
 
     if cfg.examples:
         rows = audit_examples(cfg.run)
@@ -371,10 +371,7 @@ def run_parse(cfg: ParseConfig) -> None:
         if not instructions:
             raise SystemExit("cerlla parse: give instructions, or --all, or --examples")
         parser, wvf = load_run_parser(cfg.run)
-        rows = []
-        for row in parser.parse(instructions, wvf):
-            relation = goal_relation(row["instruction"], row["goals"])
-            rows.append({**row, "relation": relation, "right": None if relation is None else relation == "exact"})
+        rows = [{**row, **judged(row["instruction"], row["goals"])} for row in parser.parse(instructions, wvf)]
     if cfg.json:
         print(json.dumps(rows))
         return

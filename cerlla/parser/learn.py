@@ -547,6 +547,13 @@ def goal_relation(instruction: str, goals: list[list[str]]) -> Optional[str]:
     return "narrower" if mask & task == mask else "broader" if mask & task == task else "other"
 
 
+def judged(instruction: str, goals: list[list[str]]) -> dict:
+    """``{"relation": goal_relation(...), "right": relation == "exact"}``, ``right`` ``None``
+    (like ``relation``) for a sentence that is not one of the 162 tasks."""
+    relation = goal_relation(instruction, goals)
+    return {"relation": relation, "right": None if relation is None else relation == "exact"}
+
+
 def run_config(run_dir: str | Path) -> LearnConfig:
     """The config a learning run in ``run_dir`` was started with (from its ``state.json``)."""
     run = Path(run_dir)
@@ -558,7 +565,7 @@ def run_config(run_dir: str | Path) -> LearnConfig:
 def audit_examples(run_dir: str | Path) -> list[dict]:
     """The run's verified examples as ``[{"instruction", "expression", "goals", "relation", "right",
     "success", "env_steps"}]``: how the expression's goals (under the hidden map of the run's
-    WVFs) relate to its task's (:func:`goal_relation`), ``right`` when exactly; for evaluation only."""
+    WVFs) relate to its task's (:func:`judged`); for evaluation only."""
     from cerlla.domain.attributes import goals_of_mask
     from cerlla.wvf.checkpoint import load_wvf
 
@@ -566,9 +573,8 @@ def audit_examples(run_dir: str | Path) -> list[dict]:
     rows = []
     for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
         goals = [list(g) for g in goals_of_mask(evaluate(parse(example.expression), wvf.symbol_map))]
-        relation = goal_relation(example.instruction, goals)
         rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
-                     "relation": relation, "right": relation == "exact", "success": example.success,
+                     **judged(example.instruction, goals), "success": example.success,
                      "env_steps": example.env_steps})
     return rows
 
