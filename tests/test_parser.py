@@ -4,14 +4,14 @@
 import numpy as np
 import pytest
 
-from cerlla.domain.expression import parse
+from cerlla.domain.expression import evaluate, parse
 from cerlla.domain.tasks import TASKS, task_by_instruction
-from cerlla.parser.learn import split_tasks
+from cerlla.parser.learn import recombinations, split_tasks
 from cerlla.parser.parsers import top_level_prefixes
 from cerlla.parser.prompt import SYSTEM_PROMPT, paper_messages
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
-from cerlla.wvf.checkpoint import load_wvf
+from cerlla.wvf.checkpoint import load_wvf, random_symbol_map
 from cerlla.wvf.evaluate import Validation, validate
 
 
@@ -51,6 +51,30 @@ def test_bm25_retrieves_the_nearest_instructions():
     near = store.retrieve("pick up a red key", k=3)
     assert len(near) == 3 and all("red" in i or "key" in i for i, _ in near)
     assert len(store.retrieve("pick up a red key", k=100)) == len(store)
+
+
+def test_associated_symbols_tie_a_task_to_its_attributes_and_recombinations_reach_its_goals():
+    """With the right examples of the 1- and 2-attribute tasks written over hidden symbols,
+    every longer task's words tie to its colour's and type's symbols, and one of their
+    recombinations selects exactly its goals; words spread over all symbols tie to none."""
+    symbol_of = {attribute: symbol for symbol, attribute in random_symbol_map(3).items()}
+    hidden = {symbol: attribute for attribute, symbol in symbol_of.items()}
+    store = ExampleStore()
+    for t in TASKS:
+        if len(t.instruction.split()) <= 5:
+            written = " ".join(symbol_of.get(token, token) for token in t.expression.split())
+            store.add(Example(t.instruction, written, 1.0, 0))
+    longer = [t for t in TASKS if len(t.instruction.split()) > 5]
+    assert len(longer) == 162 - 18 - 6 - 3
+    for t in longer:
+        symbols = store.associated_symbols(t.instruction)
+        assert {hidden[s] for s in symbols} == {a for a in t.expression.replace("~", " ").split() if a not in "&|"}
+        assert t.goal_mask in {evaluate(parse(c), hidden) for c in recombinations(symbols)}, t.instruction
+    assert store.associated_symbols("pick up an object that is not") == []
+    assert recombinations(["Symbol_1"]) == ["Symbol_1", "~Symbol_1"]
+    assert len(recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])) == 12
+    assert "~(Symbol_2 & Symbol_3) | Symbol_1" not in recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])
+    assert "Symbol_1 | ~(Symbol_2 & Symbol_3)" in recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])
 
 
 def test_top_level_prefixes():

@@ -22,16 +22,15 @@ Protocols:
   the first candidate, each symbol that no verified example uses yet among an
   unsolved task's candidates (the grammar's shortest expressions: they find
   what a symbol means far sooner than samples from a model that does not know
-  yet), and the expressions of the two BM25-nearest verified examples joined
-  by & and | with and without ~ (how "a red key" relates to "a red object" and
-  "a key", before the model has learnt to say so).  Each addition has its own
-  ``--no-...`` switch.
+  yet), and the two symbols the verified examples tie to the instruction's
+  words (``ExampleStore.associated_symbols``: "red" and "key" for "a key that
+  is not red") joined by & and | with and without ~, before the model has
+  learnt to say so.  Each addition has its own ``--no-...`` switch.
 
-Shortest first favours expressions that mostly work ("a red object" for "an
-object that is not grey" passes 96 of 100 when red objects are common).  With
-``--challenge`` (off by default) the candidate that passes is challenged: the
-beam's untried candidates play its very episodes (those it lost first), and
-one that loses fewer of them replaces it.
+Shortest first favours expressions that mostly work ("a key" for "a key or a
+green object" wins 95 of 100, the right one 99).  So the candidate that passes
+is challenged (``--challenge``): the beam's untried candidates play its very
+episodes (those it lost first), and one that loses fewer of them replaces it.
 """
 
 from __future__ import annotations
@@ -70,7 +69,7 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
 
 
 CERLLA_ADDITIONS = ("finetune", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "recombine")
+                    "curriculum", "greedy_first", "atoms", "recombine", "challenge")
 """The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
 PAPER_THRESHOLD = 0.92
 CERLLA_THRESHOLD = 0.96
@@ -113,13 +112,12 @@ class LearnConfig:
     sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
     curriculum: bool = arg(True, "cerlla: draw the unsolved tasks with the fewest words plus attempts first")
     greedy_first: bool = arg(True, "cerlla: the model's temperature-0 parse is the beam's first candidate")
-    recombine: bool = arg(True, "cerlla: an unsolved task's beam also joins the expressions of its two BM25-nearest "
-                                "verified examples with &, | and ~")
+    recombine: bool = arg(True, "cerlla: an unsolved task's beam also joins the two symbols the verified examples "
+                                "tie to its words with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
-    challenge: bool = arg(False, f"after a pass, up to {CHALLENGERS} untried candidates of the beam play the same "
-                                 "episodes; one that loses fewer of them is kept instead (off by default: on all "
-                                 "162 tasks, one seed, it made no measurable difference, see the README)")
+    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
+                                "the same episodes; one that loses fewer of them is kept instead")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
@@ -143,14 +141,15 @@ def split_tasks(mode: str, seed: int) -> tuple[list[Task], list[Task]]:
 
 
 def recombinations(expressions: list[str]) -> list[str]:
-    """Two expressions ``a`` and ``b`` joined as ``a & b``, ``a | b`` and with either negated
-    (``~a``, ``~b`` alone too); fewer than two give nothing."""
-    if len(expressions) < 2:
-        return []
-    a, b = (f"({e})" if len(e.split()) > 1 else e for e in expressions[:2])
-    out = [f"~{a}", f"~{b}"]
-    for x, y in ((a, b), (f"~{a}", b), (a, f"~{b}"), (f"~{a}", f"~{b}")):
-        out += [f"{x} & {y}", f"{x} | {y}"]
+    """The Boolean combinations of up to two expressions ``a`` and ``b``: each alone and
+    negated, and the two joined by ``&`` and ``|`` with either or both negated (every task of
+    the domain is one of these over its colour's and type's symbols)."""
+    wrapped = [f"({e})" if len(e.split()) > 1 else e for e in expressions[:2]]
+    out = list(expressions[:2]) + [f"~{x}" for x in wrapped]
+    if len(wrapped) == 2:
+        a, b = wrapped
+        for x, y in ((a, b), (f"~{a}", b), (a, f"~{b}"), (f"~{a}", f"~{b}")):
+            out += [f"{x} & {y}", f"{x} | {y}"]
     return out
 
 
@@ -262,7 +261,7 @@ class Learner:
             used = {v for e in self.store.examples.values() for v in operands_of(parse(e.expression))}
             atoms = [symbol for symbol in SYMBOLS if symbol not in used]
         if self.cfg.recombine and task.instruction not in self.store:
-            atoms += recombinations([e for _, e in self.store.retrieve(task.instruction, k=2)])
+            atoms += recombinations(self.store.associated_symbols(task.instruction))
         leading = int(self.cfg.greedy_first)               # the T=0 parse leads the beam, unsorted
         beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
                                    greedy_first=self.cfg.greedy_first)

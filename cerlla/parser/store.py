@@ -13,7 +13,11 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from cerlla.domain.expression import length, parse
+from cerlla.domain.expression import length, operands_of, parse
+
+
+ASSOCIATION_FLOOR = 0.3
+"""Least association (a difference of two frequencies) that ties a symbol to a word."""
 
 
 @dataclass
@@ -82,3 +86,23 @@ class ExampleStore:
         docs, _ = self._index.retrieve(bm25s.tokenize([command], stopwords=None, show_progress=False),
                                        k=k, show_progress=False)
         return [(items[i].instruction, items[i].expression) for i in docs[0].tolist()]
+
+    def associated_symbols(self, instruction: str, k: int = 2) -> list[str]:
+        """Up to ``k`` symbols the stored examples tie to ``instruction``'s words, strongest
+        first.  A symbol goes with a word by P(symbol in expression | word in instruction) -
+        P(symbol in expression | word not in instruction) over the store, and counts where that
+        reaches ``ASSOCIATION_FLOOR`` ("red" -> the symbol in every verified red task's
+        expression; "not" and "object", spread over every symbol, tie to none).  Learnt from
+        the verified examples alone: the symbols' meanings stay hidden."""
+        stored = [(set(e.instruction.split()), set(operands_of(parse(e.expression))))
+                  for e in self.examples.values()]
+        strength: dict[str, float] = {}
+        for word in set(instruction.split()):
+            with_word = [symbols for words, symbols in stored if word in words]
+            without = [symbols for words, symbols in stored if word not in words]
+            for symbol in set().union(*with_word):
+                given = sum(symbol in s for s in with_word) / len(with_word)
+                otherwise = sum(symbol in s for s in without) / len(without) if without else 0.0
+                if given - otherwise >= ASSOCIATION_FLOOR:
+                    strength[symbol] = max(strength.get(symbol, 0.0), given - otherwise)
+        return sorted(strength, key=lambda symbol: (-strength[symbol], symbol))[:k]
