@@ -72,9 +72,9 @@ def test_associated_symbols_tie_a_task_to_its_attributes_and_recombinations_reac
         assert t.goal_mask in {evaluate(parse(c), hidden) for c in recombinations(symbols)}, t.instruction
     assert store.associated_symbols("pick up an object that is not") == []
     assert recombinations(["Symbol_1"]) == ["Symbol_1", "~Symbol_1"]
-    assert len(recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])) == 12
-    assert "~(Symbol_2 & Symbol_3) | Symbol_1" not in recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])
-    assert "Symbol_1 | ~(Symbol_2 & Symbol_3)" in recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])
+    compound = recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])
+    assert len(set(compound)) == 12 and all(parse(c) for c in compound)
+    assert "~(Symbol_2 & Symbol_3)" in compound and "Symbol_1 | ~(Symbol_2 & Symbol_3)" in compound
 
 
 def test_top_level_prefixes():

@@ -256,23 +256,23 @@ class Learner:
         tried goal sets are forgotten and the last beam is tried again on fresh episodes: a right
         expression can fail one validation by chance (a basis WVF near 96% can win fewer
         than 92 of 100 episodes), and a task must never be left with no candidate at all."""
-        atoms = []
+        extras = []                                        # the loop's own candidates, beside the model's
         if self.cfg.atoms and task.instruction not in self.store:
             used = {v for e in self.store.examples.values() for v in operands_of(parse(e.expression))}
-            atoms = [symbol for symbol in SYMBOLS if symbol not in used]
+            extras = [symbol for symbol in SYMBOLS if symbol not in used]
         if self.cfg.recombine and task.instruction not in self.store:
-            atoms += recombinations(self.store.associated_symbols(task.instruction))
+            extras += recombinations(self.store.associated_symbols(task.instruction))
         leading = int(self.cfg.greedy_first)               # the T=0 parse leads the beam, unsorted
         beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
                                    greedy_first=self.cfg.greedy_first)
-        first, beam = beam[:leading], beam[leading:] + atoms
+        first, beam = beam[:leading], beam[leading:] + extras
         if not self.cfg.dedupe and not self.cfg.sequential:
             return first + beam
         keep = self.filtered(task, first) + self.filtered(task, beam)
         for heat in (1.5, 2.0) if self.cfg.dedupe else ():
             if keep:
                 return keep
-            beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature * heat) + atoms
+            beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature * heat) + extras
             keep = self.filtered(task, beam)
         if keep:
             return keep
