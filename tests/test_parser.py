@@ -1,6 +1,8 @@
 """The parser's parts that need no language model: prompt, store, retrieval, candidates, validation."""
 
 
+import re
+
 import numpy as np
 import pytest
 
@@ -53,6 +55,11 @@ def test_bm25_retrieves_the_nearest_instructions():
     assert len(store.retrieve("pick up a red key", k=100)) == len(store)
 
 
+def over_symbols(expression: str, symbol_of: dict[str, str]) -> str:
+    """A ground-truth expression with each attribute written as its hidden symbol."""
+    return re.sub(r"[a-z]+", lambda m: symbol_of[m.group()], expression)
+
+
 def test_associated_symbols_tie_a_task_to_its_attributes_and_recombinations_reach_its_goals():
     """With the right examples of the 1- and 2-attribute tasks written over hidden symbols,
     every longer task's words tie to its colour's and type's symbols, and one of their
@@ -62,8 +69,7 @@ def test_associated_symbols_tie_a_task_to_its_attributes_and_recombinations_reac
     store = ExampleStore()
     for t in TASKS:
         if len(t.instruction.split()) <= 5:
-            written = " ".join(symbol_of.get(token, token) for token in t.expression.split())
-            store.add(Example(t.instruction, written, 1.0, 0))
+            store.add(Example(t.instruction, over_symbols(t.expression, symbol_of), 1.0, 0))
     longer = [t for t in TASKS if len(t.instruction.split()) > 5]
     assert len(longer) == 162 - 18 - 6 - 3
     for t in longer:
@@ -75,6 +81,26 @@ def test_associated_symbols_tie_a_task_to_its_attributes_and_recombinations_reac
     compound = recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])
     assert len(set(compound)) == 12 and all(parse(c) for c in compound)
     assert "~(Symbol_2 & Symbol_3)" in compound and "Symbol_1 | ~(Symbol_2 & Symbol_3)" in compound
+
+
+def test_substitutions_make_the_unseen_half_from_the_right_examples_of_the_other():
+    """With the right examples of the training half over hidden symbols, the pairs made by
+    swapping a word and its symbol for another of its kind are right (each selects exactly its
+    task's goals), all of them unseen tasks, and most of the unseen half is made."""
+    from cerlla.domain.tasks import task_by_instruction
+
+    symbol_of = {attribute: symbol for symbol, attribute in random_symbol_map(5).items()}
+    hidden = {symbol: attribute for attribute, symbol in symbol_of.items()}
+    train, held_out = split_tasks("half", 0)
+    store = ExampleStore()
+    for t in train:
+        store.add(Example(t.instruction, over_symbols(t.expression, symbol_of), 1.0, 0))
+    assert {hidden[s] for s in store.word_symbols().values()} == set(hidden.values())
+    made = store.substitutions()
+    unseen = {t.instruction for t in held_out}
+    assert {i for i, _ in made} <= unseen and len(made) >= 70
+    for instruction, expression in made:
+        assert evaluate(parse(expression), hidden) == task_by_instruction(instruction).goal_mask, instruction
 
 
 def test_top_level_prefixes():

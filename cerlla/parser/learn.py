@@ -105,6 +105,8 @@ class LearnConfig:
     finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
     finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
     finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
+    augment: bool = arg(False, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
+                               "word and its symbol for another of its kind (ExampleStore.substitutions)")
     focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")
     constrained: bool = arg(True, "cerlla: grammar-constrained decoding")
     prefixes: bool = arg(True, "cerlla: each sample's top-level prefixes are candidates too")
@@ -185,7 +187,7 @@ class Learner:
         if self.cfg.finetune:
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
                                           constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
-                                          seed=cfg.seed, layers=self.cfg.finetune_layers)
+                                          seed=cfg.seed, layers=self.cfg.finetune_layers, augment=self.cfg.augment)
         else:
             self.parser = InContextParser(self.llm, self.store, constrained=self.cfg.constrained)
         self.rng = np.random.default_rng(cfg.seed)

@@ -72,17 +72,19 @@ class FinetunedParser:
         llm: the local model (trained in place).
         layers: train only the top ``layers`` transformer blocks (0: every weight).
         lr: AdamW learning rate; ``constrained``: grammar-constrained sampling;
-        ``prefixes``: add each sample's top-level prefixes to the beam.
+        ``prefixes``: add each sample's top-level prefixes to the beam; ``augment``: half of
+        each batch comes from the store's :meth:`~ExampleStore.substitutions` (when it has any).
     """
 
     def __init__(self, llm: LocalModel, store: ExampleStore, lr: float = 3e-4, steps: int = 12,
                  batch_size: int = 8, constrained: bool = True, prefixes: bool = True, seed: int = 0,
-                 layers: int = 0):
+                 layers: int = 0, augment: bool = False):
         if not isinstance(llm, LocalModel):
             raise ValueError("the cerlla protocol fine-tunes the local model; use --protocol paper with openai:MODEL")
         self.llm, self.store = llm, store
         self.lr, self.steps, self.batch_size = lr, steps, batch_size
-        self.constrained, self.prefixes = constrained, prefixes
+        self.constrained, self.prefixes, self.augment = constrained, prefixes, augment
+        self._made: tuple[int, list[tuple[str, str]]] = (-1, [])
         self.generator = torch.Generator().manual_seed(seed)
         blocks = llm.model.model.layers
         self.frozen = len(blocks) - layers if layers else 0
@@ -147,17 +149,28 @@ class FinetunedParser:
         row = torch.arange(len(pairs))[:, None].expand_as(targets)[scored]
         return logits, targets[scored], row
 
+    def made_pairs(self) -> list[tuple[str, str]]:
+        """The store's substitutions (``augment``), recomputed only when the store has changed."""
+        if self._made[0] != self.store.version:
+            self._made = (self.store.version, self.store.substitutions())
+        return self._made[1]
+
     def fit(self, newest: tuple[str, str] | None = None, steps: int | None = None) -> float:
-        """``steps`` gradient steps on the store (each batch holds ``newest``); the mean loss
-        (cross-entropy per expression token, nats)."""
+        """``steps`` gradient steps on the store (each batch holds ``newest``, and with
+        ``augment`` half of it made pairs); the mean loss (cross-entropy per expression token, nats)."""
         pairs = self.store.pairs()
         if not pairs:
             return float("nan")
+        made = self.made_pairs() if self.augment else []
         self.llm.model.train()
         losses = []
         for _ in range(self.steps if steps is None else steps):
             pick = torch.randint(len(pairs), (self.batch_size,), generator=self.generator).tolist()
             batch = [pairs[i] for i in pick]
+            if made:
+                half = self.batch_size // 2
+                pick = torch.randint(len(made), (half,), generator=self.generator).tolist()
+                batch[-half:] = [made[i] for i in pick]
             if newest is not None:
                 batch[0] = newest
             logits, targets, _ = self.target_logits(batch)

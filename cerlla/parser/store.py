@@ -10,6 +10,7 @@ append-only JSONL file, so a killed run loses nothing it had verified.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -40,6 +41,8 @@ class ExampleStore:
     def __init__(self, path: str | Path | None = None):
         self.path = Path(path) if path else None
         self.examples: dict[str, Example] = {}
+        self.version = 0
+        """Counts the changes to ``examples``."""
         self._index = None
         if self.path and self.path.exists():
             for line in self.path.read_text().splitlines():
@@ -57,6 +60,7 @@ class ExampleStore:
         if old is not None and old.length <= example.length:
             return False
         self.examples[example.instruction] = example
+        self.version += 1
         self._index = None
         return True
 
@@ -87,22 +91,77 @@ class ExampleStore:
                                        k=k, show_progress=False)
         return [(items[i].instruction, items[i].expression) for i in docs[0].tolist()]
 
-    def associated_symbols(self, instruction: str, k: int = 2) -> list[str]:
-        """Up to ``k`` symbols the stored examples tie to ``instruction``'s words, strongest
-        first.  A symbol goes with a word by P(symbol in expression | word in instruction) -
-        P(symbol in expression | word not in instruction) over the store, and counts where that
-        reaches ``ASSOCIATION_FLOOR`` ("red" -> the symbol in every verified red task's
-        expression; "not" and "object", spread over every symbol, tie to none).  Learnt from
-        the verified examples alone: the symbols' meanings stay hidden."""
+    def associations(self, words) -> dict[tuple[str, str], float]:
+        """``{(word, symbol): strength}`` for each of ``words`` and each symbol of the stored
+        expressions whose instructions hold it, where the strength P(symbol in expression | word in
+        instruction) - P(symbol in expression | word not in instruction) over the store reaches
+        ``ASSOCIATION_FLOOR`` ("red" -> the symbol in every verified red task's expression; "not"
+        and "object", spread over every symbol, tie to none).  Learnt from the verified examples
+        alone: the symbols' meanings stay hidden."""
         stored = [(set(e.instruction.split()), set(operands_of(parse(e.expression))))
                   for e in self.examples.values()]
-        strength: dict[str, float] = {}
-        for word in set(instruction.split()):
-            with_word = [symbols for words, symbols in stored if word in words]
-            without = [symbols for words, symbols in stored if word not in words]
+        strength = {}
+        for word in set(words):
+            with_word = [symbols for ws, symbols in stored if word in ws]
+            without = [symbols for ws, symbols in stored if word not in ws]
             for symbol in set().union(*with_word):
                 given = sum(symbol in s for s in with_word) / len(with_word)
                 otherwise = sum(symbol in s for s in without) / len(without) if without else 0.0
                 if given - otherwise >= ASSOCIATION_FLOOR:
-                    strength[symbol] = max(strength.get(symbol, 0.0), given - otherwise)
+                    strength[word, symbol] = given - otherwise
+        return strength
+
+    def associated_symbols(self, instruction: str, k: int = 2) -> list[str]:
+        """Up to ``k`` symbols the stored examples tie to ``instruction``'s words
+        (:meth:`associations`), strongest first."""
+        strength: dict[str, float] = {}
+        for (_, symbol), value in self.associations(instruction.split()).items():
+            strength[symbol] = max(strength.get(symbol, 0.0), value)
         return sorted(strength, key=lambda symbol: (-strength[symbol], symbol))[:k]
+
+    def word_symbols(self) -> dict[str, str]:
+        """``{word: symbol}`` for the words and symbols of the store that are each other's strongest
+        association (:meth:`associations`): "red" and the red symbol, once verified red tasks use it."""
+        vocabulary = {w for e in self.examples.values() for w in e.instruction.split()}
+        strength = self.associations(vocabulary)
+        best_symbol, best_word = {}, {}
+        for (word, symbol), value in sorted(strength.items()):
+            if value > strength.get((word, best_symbol.get(word)), -1.0):
+                best_symbol[word] = symbol
+            if value > strength.get((best_word.get(symbol), symbol), -1.0):
+                best_word[symbol] = word
+        return {w: s for w, s in best_symbol.items() if best_word.get(s) == w}
+
+    def substitutions(self) -> list[tuple[str, str]]:
+        """Pairs made from the stored ones by swapping one word for another of its kind, and its
+        symbol for the other's (compositional data augmentation in the manner of GECA, Andreas
+        2020): "pick up a yellow box" -> ``A & B`` gives "pick up a yellow key" -> ``A & C`` when
+        "box" ties to ``B`` and "key" to ``C`` (:meth:`word_symbols`).  Two words are of a kind
+        when some stored instruction holds each in the same context (the rest of its words, in
+        order).  Stored instructions keep their own expressions; of two made for one instruction
+        the shorter stays."""
+        ties = self.word_symbols()
+        contexts: dict[str, set[tuple]] = {}
+        for e in self.examples.values():
+            words = e.instruction.split()
+            for n, w in enumerate(words):
+                if w in ties:
+                    contexts.setdefault(w, set()).add(tuple(words[:n] + ["_"] + words[n + 1:]))
+        kind = {w: {v for v in contexts if v != w and contexts[v] & contexts[w]} for w in contexts}
+        made: dict[str, str] = {}
+        for e in self.examples.values():
+            words, symbols = e.instruction.split(), set(operands_of(parse(e.expression)))
+            for n, w in enumerate(words):
+                symbol = ties.get(w)
+                if symbol not in symbols:
+                    continue
+                for other in sorted(kind.get(w, ())):
+                    if other in words or ties[other] in symbols:
+                        continue
+                    instruction = " ".join(words[:n] + [other] + words[n + 1:])
+                    expression = re.sub(rf"\b{symbol}\b", ties[other], e.expression)
+                    if instruction in self.examples:
+                        continue
+                    if instruction not in made or length(parse(expression)) < length(parse(made[instruction])):
+                        made[instruction] = expression
+        return sorted(made.items())
