@@ -143,3 +143,25 @@ def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, l
             break
     assert parser.reproduces(pairs)
     assert parser.greedy([i for i, _ in pairs]) == [e for _, e in pairs]
+
+
+def test_augmented_fine_tuning_trains_on_pairs_made_by_substitution(tmp_path):
+    """``augment``: the store's substitutions ("a red ball" -> ``A & C`` and "a key" -> ``D``
+    make "a red key" -> ``A & D``) are made once per change of the store and fill half of
+    each fine-tuning batch."""
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import Example, ExampleStore
+
+    store = ExampleStore(tmp_path / "examples.jsonl")
+    for instruction, expression in [("pick up a red object", "Symbol_1"), ("pick up a blue object", "Symbol_2"),
+                                    ("pick up a ball", "Symbol_3"), ("pick up a key", "Symbol_4"),
+                                    ("pick up a red ball", "Symbol_1 & Symbol_3")]:
+        store.add(Example(instruction, expression, 1.0, 0))
+    parser = FinetunedParser(LocalModel(progress=lambda m: None), store, layers=6, augment=True)
+    made = [("pick up a blue ball", "Symbol_2 & Symbol_3"), ("pick up a red key", "Symbol_1 & Symbol_4")]
+    assert parser.made_pairs() == made
+    parser.fit(steps=3)
+    assert set(made) <= set(parser._trunk)                 # the pairs the batches ran through
+    store.add(Example("pick up a blue ball", "Symbol_2 & Symbol_3", 1.0, 0))
+    assert parser.made_pairs() == [("pick up a blue key", "Symbol_2 & Symbol_4"),
+                                   ("pick up a red key", "Symbol_1 & Symbol_4")]
