@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from cerlla.config import arg
-from cerlla.domain.expression import SYMBOLS, ExpressionError, evaluate, length, operands_of, parse
+from cerlla.domain.expression import SYMBOLS, ExpressionError, evaluate, length, parse
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.store import Example, ExampleStore
@@ -260,7 +260,7 @@ class Learner:
         than 92 of 100 episodes), and a task must never be left with no candidate at all."""
         extras = []                                        # the loop's own candidates, beside the model's
         if self.cfg.atoms and task.instruction not in self.store:
-            used = {v for e in self.store.examples.values() for v in operands_of(parse(e.expression))}
+            used = set().union(*(e.symbols for e in self.store.examples.values()))
             extras = [symbol for symbol in SYMBOLS if symbol not in used]
         if self.cfg.recombine and task.instruction not in self.store:
             extras += recombinations(self.store.associated_symbols(task.instruction))

@@ -34,6 +34,11 @@ class Example:
     def length(self) -> int:
         return length(parse(self.expression))
 
+    @property
+    def symbols(self) -> set[str]:
+        """The symbols the expression uses."""
+        return set(operands_of(parse(self.expression)))
+
 
 class ExampleStore:
     """Verified ``instruction -> expression`` examples; optionally backed by a JSONL file."""
@@ -98,8 +103,7 @@ class ExampleStore:
         ``ASSOCIATION_FLOOR`` ("red" -> the symbol in every verified red task's expression; "not"
         and "object", spread over every symbol, tie to none).  Learnt from the verified examples
         alone: the symbols' meanings stay hidden."""
-        stored = [(set(e.instruction.split()), set(operands_of(parse(e.expression))))
-                  for e in self.examples.values()]
+        stored = [(set(e.instruction.split()), e.symbols) for e in self.examples.values()]
         strength = {}
         for word in set(words):
             with_word = [symbols for ws, symbols in stored if word in ws]
@@ -150,7 +154,7 @@ class ExampleStore:
         kind = {w: {v for v in contexts if v != w and contexts[v] & contexts[w]} for w in contexts}
         made: dict[str, str] = {}
         for e in self.examples.values():
-            words, symbols = e.instruction.split(), set(operands_of(parse(e.expression)))
+            words, symbols = e.instruction.split(), e.symbols
             for n, w in enumerate(words):
                 symbol = ties.get(w)
                 if symbol not in symbols:
