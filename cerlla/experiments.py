@@ -24,6 +24,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -56,11 +57,33 @@ class ExperimentConfig:
     baseline_steps: int = arg(200_000, "each baseline's budget of environment steps (paper: 21M)")
     eval_every: int = arg(25_000, "environment steps between evaluations on all tasks, for every agent")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
+    learn_args: str = arg("", "more `cerlla learn` flags for every cerlla trial, after an '=': "
+                              "--learn-args='--no-augment' or --learn-args='--llm openai:gpt-4o'")
     baseline_channels: int = arg(32, "channels of the baselines' convolutions (BabyAI: 128; see the README)")
     jobs: int = arg(2, "trials run at once (each gets cores / jobs threads)")
     out: Optional[str] = arg(None, "experiment directory: one run directory per agent and trial, figures "
                                    "(default: runs/experiment-KIND)")
     resume: bool = arg(False, "resume unfinished trials, skip finished ones")
+
+
+TRIAL_FLAGS = ("--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every", "--eval-episodes", "--json",
+               "--resume")
+"""``cerlla learn`` flags the experiment sets itself (``--learn-args`` may not)."""
+
+
+def extra_learn_args(cfg: ExperimentConfig) -> list[str]:
+    """``--learn-args`` split like a shell would, checked against ``cerlla learn``'s options
+    before any trial starts (a ValueError names the flag that is unknown or the experiment's own)."""
+    from cerlla.cli import build_parser
+
+    args = shlex.split(cfg.learn_args)
+    own = [a for a in args if a.split("=")[0] in TRIAL_FLAGS]
+    if own:
+        raise ValueError(f"--learn-args: {', '.join(own)} is set by the experiment (use its own options)")
+    _, unknown = build_parser().parse_known_args(["learn", *args])
+    if unknown:
+        raise ValueError(f"--learn-args: `cerlla learn` has no {' '.join(unknown)}")
+    return args
 
 
 def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -> list[str]:
@@ -69,7 +92,7 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
     common = ["--tasks", tasks, "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(cfg.eval_every),
               "--eval-episodes", str(cfg.eval_episodes)] + (["--resume"] if cfg.resume else [])
     if agent == "cerlla":
-        return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common
+        return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common + extra_learn_args(cfg)
     encoder = {"baseline": "gru", "lm-baseline": "mpnet"}[agent]
     return ["train-baseline", "--encoder", encoder, "--steps", str(cfg.baseline_steps),
             "--epsilon-decay-steps", str(max(1, cfg.baseline_steps // 2)),     # explore over the first half
@@ -123,6 +146,7 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
         raise ValueError(f"unknown agents {', '.join(unknown)}: choose among {', '.join(AGENTS)}")
     if "oracle" in agents and "cerlla" not in agents:
         raise ValueError("the oracle is evaluated inside the cerlla trials: add cerlla to --agents")
+    extra_learn_args(cfg)
     out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials}))

@@ -50,6 +50,29 @@ def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_
         run_experiment(tiny(tmp_path, agents="baseline,dqn"), progress=lambda _: None)
 
 
+def test_learn_args_reach_every_cerlla_trial_and_bad_ones_stop_the_experiment(tmp_path):
+    """``--learn-args`` (given after an '=' on the command line) ends each cerlla trial's command;
+    an unknown flag, or one the experiment sets itself, is an error before any trial starts."""
+    from cerlla.cli import build_parser
+    from cerlla.config import config_from_args
+    from cerlla.experiments import trial_command
+    from cerlla.parser.learn import LearnConfig
+
+    args = build_parser().parse_args(["experiment", "heldout", "--learn-args=--no-augment --beam 5",
+                                      "--out", str(tmp_path)])
+    cfg = config_from_args(args._config_cls, args)
+    command = trial_command(cfg, "cerlla", 1, tmp_path / "cerlla" / "trial-1")
+    assert command[-3:] == ["--no-augment", "--beam", "5"]
+    learn = build_parser().parse_args(command)
+    trial = config_from_args(learn._config_cls, learn)
+    assert isinstance(trial, LearnConfig) and trial.augment is False and trial.beam == 5 and trial.seed == 1
+    assert "--beam" not in trial_command(cfg, "baseline", 1, tmp_path)
+    for bad, message in (("--frobnicate", "has no --frobnicate"), ("--beam 4 --seed=3", "--seed=3 is set by")):
+        with pytest.raises(ValueError, match=message):
+            run_experiment(tiny(tmp_path, agents="cerlla", learn_args=bad), progress=lambda _: None)
+    assert not (tmp_path / "cerlla").exists()
+
+
 def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
     cmd = [sys.executable, "-m", "cerlla.cli", "experiment", "simultaneous", "--agents", "baseline", "--trials", "1",
            "--baseline-steps", "768", "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8",

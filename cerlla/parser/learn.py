@@ -68,7 +68,7 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
               "held_out_oracle_mean", "wall_s")
 
 
-CERLLA_ADDITIONS = ("finetune", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
+CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "recombine", "challenge")
 """The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
 PAPER_THRESHOLD = 0.92
@@ -105,7 +105,7 @@ class LearnConfig:
     finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
     finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
     finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
-    augment: bool = arg(False, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
+    augment: bool = arg(True, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
                                "word and its symbol for another of its kind (ExampleStore.substitutions)")
     focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")
     constrained: bool = arg(True, "cerlla: grammar-constrained decoding")
