@@ -36,6 +36,24 @@ def test_constrained_decoding_yields_only_valid_expressions(local):
     assert greedy[0] == greedy[1] and is_valid_prefix(greedy[0])
 
 
+def test_constrained_in_context_parsing_samples_a_beam_of_expressions(local):
+    """Under the grammar a reply is one expression, not the paper's list of 10: the beam is
+    ``n`` replies, each cut at EXPRESSION_TOKENS; at T=0 one parse."""
+    from cerlla.parser.parsers import EXPRESSION_TOKENS, InContextParser
+    from cerlla.parser.store import Example, ExampleStore
+
+    store = ExampleStore()
+    store.add(Example("pick up a red object", "Symbol_3", 1.0, 0))
+    parser = InContextParser(local, store, constrained=True)
+    beam = parser.propose("pick up a red ball", 6, 1.0, greedy_first=True)
+    assert len(beam) == 7
+    for text in beam:
+        assert is_valid_prefix(text), text
+        assert len(local.tokenizer(text).input_ids) <= EXPRESSION_TOKENS
+    assert beam[0] == parser.greedy(["pick up a red ball"])[0] == parser.propose("pick up a red ball", 6, 0.0)[0]
+    assert len(parser.propose("pick up a red ball", 6, 0.0)) == 1
+
+
 @pytest.mark.parametrize("constrained", [True, False])
 def test_one_pass_beam_decoding_agrees_with_transformers_generate(local, constrained):
     """The beam's own decoder (prompt run once, rows leaving at EOS, a restricted vocabulary

@@ -23,16 +23,25 @@ from cerlla.parser.prompt import paper_messages, sentence_prompt
 from cerlla.parser.store import ExampleStore
 
 
+EXPRESSION_TOKENS = 32
+"""The longest expression a parser writes, in tokens (a task of the domain needs two symbols, each maybe negated)."""
+
+
 class InContextParser:
     def __init__(self, llm: LanguageModel, store: ExampleStore, constrained: bool = False):
         self.llm, self.store, self.constrained = llm, store, constrained
 
     def propose(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
         """Candidates from one reply (the prompt asks for a list of 10); at T=0 the first only.
-        With ``greedy_first``, the temperature-0 parse comes first (``""`` when there is none)."""
+        Grammar-constrained, a reply is one expression, so there are ``n`` replies of at most
+        :data:`EXPRESSION_TOKENS`.  With ``greedy_first``, the temperature-0 parse comes first
+        (``""`` when there is none)."""
         messages = paper_messages(instruction, self.store.retrieve(instruction))
-        replies = self.llm.complete(messages, 1, temperature, max_new_tokens=160, constrained=self.constrained,
-                                    greedy_first=greedy_first)
+        if self.constrained:
+            replies = self.llm.complete(messages, 1 if temperature <= 0 else n, temperature,
+                                        max_new_tokens=EXPRESSION_TOKENS, constrained=True, greedy_first=greedy_first)
+            return replies[:1] if temperature <= 0 else replies
+        replies = self.llm.complete(messages, 1, temperature, max_new_tokens=160, greedy_first=greedy_first)
         first = (extract_candidates(replies[0])[:1] or [""]) if greedy_first else []
         candidates = extract_candidates(replies[-1])
         return first + (candidates[:1] if temperature <= 0 else candidates[:n])
@@ -197,14 +206,14 @@ class FinetunedParser:
 
     def greedy(self, instructions: Sequence[str]) -> list[str]:
         """The temperature-0 parse of each instruction, batched."""
-        return self.llm.greedy_batch([sentence_prompt(i) for i in instructions], max_new_tokens=32,
+        return self.llm.greedy_batch([sentence_prompt(i) for i in instructions], max_new_tokens=EXPRESSION_TOKENS,
                                      constrained=self.constrained)
 
     def propose(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
         """Distinct candidates from ``n`` samples (with their top-level prefixes when ``prefixes``);
         at T=0 the greedy parse only.  With ``greedy_first`` the greedy parse comes first (even
         when empty), drawn in the same decoding pass as the samples."""
-        samples = self.llm.complete(sentence_prompt(instruction), n, temperature, max_new_tokens=32,
+        samples = self.llm.complete(sentence_prompt(instruction), n, temperature, max_new_tokens=EXPRESSION_TOKENS,
                                     constrained=self.constrained, greedy_first=greedy_first)
         if temperature <= 0:
             return samples[:1]
