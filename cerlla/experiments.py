@@ -59,6 +59,8 @@ class ExperimentConfig:
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     learn_args: str = arg("", "more `cerlla learn` flags for every cerlla trial, after an '=': "
                               "--learn-args='--no-augment' or --learn-args='--llm openai:gpt-4o'")
+    baseline_args: str = arg("", "more `cerlla train-baseline` flags for every baseline trial, after an '=': "
+                                 "--baseline-args='--lr 1e-3 --steps-per-update 8'")
     baseline_channels: int = arg(32, "channels of the baselines' convolutions (BabyAI: 128; see the README)")
     jobs: int = arg(2, "trials run at once (each gets cores / jobs threads)")
     out: Optional[str] = arg(None, "experiment directory: one run directory per agent and trial, figures "
@@ -66,23 +68,31 @@ class ExperimentConfig:
     resume: bool = arg(False, "resume unfinished trials, skip finished ones")
 
 
-TRIAL_FLAGS = ("--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every", "--eval-episodes", "--json",
-               "--resume")
-"""``cerlla learn`` flags the experiment sets itself (``--learn-args`` may not)."""
+TRIAL_FLAGS = {
+    "learn": ("--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every", "--eval-episodes", "--json",
+              "--resume"),
+    "train-baseline": ("--encoder", "--steps", "--tasks", "--seed", "--out", "--eval-every", "--eval-episodes",
+                       "--channels", "--checkpoint-every", "--resume"),
+}
+"""The flags of each trial command that the experiment sets itself (``--learn-args`` and
+``--baseline-args`` may not; ``--epsilon-decay-steps`` is the experiment's default, which
+``--baseline-args`` may override)."""
 
 
-def extra_learn_args(cfg: ExperimentConfig) -> list[str]:
-    """``--learn-args`` split like a shell would, checked against ``cerlla learn``'s options
-    before any trial starts (a ValueError names the flag that is unknown or the experiment's own)."""
+def extra_args(cfg: ExperimentConfig, agent: str) -> list[str]:
+    """The ``--learn-args`` (cerlla) or ``--baseline-args`` (the baselines) of ``agent``'s trials,
+    split like a shell would and checked against the trial command's options before any trial
+    starts (a ValueError names the flag that is unknown or the experiment's own)."""
     from cerlla.cli import build_parser
 
-    args = shlex.split(cfg.learn_args)
-    own = [a for a in args if a.split("=")[0] in TRIAL_FLAGS]
+    option, command = ("learn-args", "learn") if agent == "cerlla" else ("baseline-args", "train-baseline")
+    args = shlex.split(cfg.learn_args if agent == "cerlla" else cfg.baseline_args)
+    own = [a for a in args if a.split("=")[0] in TRIAL_FLAGS[command]]
     if own:
-        raise ValueError(f"--learn-args: {', '.join(own)} is set by the experiment (use its own options)")
-    _, unknown = build_parser().parse_known_args(["learn", *args])
+        raise ValueError(f"--{option}: {', '.join(own)} is set by the experiment (use its own options)")
+    _, unknown = build_parser().parse_known_args([command, *args])
     if unknown:
-        raise ValueError(f"--learn-args: `cerlla learn` has no {' '.join(unknown)}")
+        raise ValueError(f"--{option}: `cerlla {command}` has no {' '.join(unknown)}")
     return args
 
 
@@ -92,11 +102,12 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
     common = ["--tasks", tasks, "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(cfg.eval_every),
               "--eval-episodes", str(cfg.eval_episodes)] + (["--resume"] if cfg.resume else [])
     if agent == "cerlla":
-        return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common + extra_learn_args(cfg)
+        return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common + extra_args(cfg, agent)
     encoder = {"baseline": "gru", "lm-baseline": "mpnet"}[agent]
     return ["train-baseline", "--encoder", encoder, "--steps", str(cfg.baseline_steps),
             "--epsilon-decay-steps", str(max(1, cfg.baseline_steps // 2)),     # explore over the first half
-            "--channels", str(cfg.baseline_channels), "--checkpoint-every", str(cfg.eval_every)] + common
+            "--channels", str(cfg.baseline_channels), "--checkpoint-every", str(cfg.eval_every)] + common + \
+        extra_args(cfg, agent)                                               # last: they may override the decay
 
 
 def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: bool, progress=print) -> None:
@@ -146,7 +157,8 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
         raise ValueError(f"unknown agents {', '.join(unknown)}: choose among {', '.join(AGENTS)}")
     if "oracle" in agents and "cerlla" not in agents:
         raise ValueError("the oracle is evaluated inside the cerlla trials: add cerlla to --agents")
-    extra_learn_args(cfg)
+    for agent in ("cerlla", "baseline"):
+        extra_args(cfg, agent)
     out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials}))
@@ -217,13 +229,68 @@ def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, fl
 LABELS = {"cerlla": "CERLLA", "baseline": "Baseline (GRU)", "lm-baseline": "LM Baseline (mpnet)"}
 
 
+def latest_at(curve: tuple[np.ndarray, np.ndarray], budget: float) -> float | None:
+    """The value of a trial's last evaluation at or before ``budget`` steps (None before its first)."""
+    x, y = curve
+    done = np.flatnonzero(x <= budget)
+    return float(y[done[-1]]) if len(done) else None
+
+
+def compare_at_budgets(curves: dict[str, list[dict]], split: str) -> list[dict]:
+    """CERLLA against each baseline at every evaluation budget of the baseline, on ``split``.
+
+    At a budget of B environment steps every agent is scored by its last evaluation at or
+    before B (what it had shown by then; CERLLA's steps include its WVFs' pretraining, so it
+    has no score before that ends): mean and 95% interval over trials, and whether CERLLA's
+    interval lies wholly above the baseline's.  ``curves``: agent -> its trials' curves
+    (:func:`agent_curves`).  Rows: ``{"baseline", "steps", "cerlla", "other", "beats"}``.
+    """
+    rows = []
+    for other in ("baseline", "lm-baseline"):
+        if other not in curves or "cerlla" not in curves:
+            continue
+        budgets = np.unique(np.concatenate([t[split][0] for t in curves[other] if split in t]))
+        for budget in budgets:
+            scored = {}
+            for agent in ("cerlla", other):
+                values = [latest_at(t[split], budget) for t in curves[agent] if split in t]
+                if not values or None in values:
+                    continue
+                mean, half = mean_and_interval(np.array(values)[:, None])
+                scored[agent] = {"mean": round(float(mean[0]), 4), "low": round(max(0.0, float(mean[0] - half[0])), 4),
+                                 "high": round(min(1.0, float(mean[0] + half[0])), 4), "trials": len(values)}
+            if other in scored:
+                rows.append({"baseline": other, "steps": int(budget), "cerlla": scored.get("cerlla"),
+                             "other": scored[other], "beats": "cerlla" in scored
+                             and scored["cerlla"]["low"] > scored[other]["high"]})
+    return rows
+
+
+def comparison_markdown(rows: list[dict], split: str) -> str:
+    """:func:`compare_at_budgets`'s rows as a Markdown table."""
+    def cell(s):
+        return "no score yet (WVF pretraining)" if s is None else \
+            f"{s['mean']:.1%} [{s['low']:.1%}, {s['high']:.1%}] ({s['trials']})"
+
+    lines = [f"Success on the {split.replace('_', '-')} tasks at each baseline evaluation budget: mean "
+             "[95% interval] (trials); each agent scored by its last evaluation at or before the budget.", "",
+             "| budget (env steps) | baseline | baseline's success | CERLLA's success | CERLLA's interval above |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['steps']:,} | {LABELS[r['baseline']]} | {cell(r['other'])} | {cell(r['cerlla'])} | "
+                     f"{'yes' if r['beats'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_experiment(out: str | Path) -> dict:
     """Figures and summaries of an experiment directory, from its saved logs alone.
 
     Writes ``success.png`` (train set; Figure 3, or Figure 4's left panel),
     ``held_out.png`` (held-out experiments), ``solved.png`` (tasks with a
     verified example, Figure 5), ``summary.json`` and ``summary.csv``
-    (mean and 95% interval of every series at every step).  Returns the summary.
+    (mean and 95% interval of every series at every step) and, with CERLLA
+    and a baseline, ``comparison.json`` and ``comparison.md``
+    (:func:`compare_at_budgets`).  Returns the summary's last points.
     """
     import matplotlib
     matplotlib.use("Agg")
@@ -231,10 +298,12 @@ def plot_experiment(out: str | Path) -> dict:
 
     out = Path(out)
     summary: dict[str, dict] = {}
+    curves: dict[str, list[dict]] = {}
     for agent_dir in sorted(p for p in out.iterdir() if p.is_dir()):
         trials = [agent_curves(d, agent_dir.name) for d in sorted(agent_dir.glob("trial-*")) if (d / "log.csv").exists()]
         if not trials:
             continue
+        curves[agent_dir.name] = trials
         for series in trials[0]:
             name = series if agent_dir.name == "cerlla" and series.startswith("oracle") else f"{agent_dir.name}/{series}"
             summary[name.replace("cerlla/oracle", "oracle")] = combine(
@@ -248,6 +317,11 @@ def plot_experiment(out: str | Path) -> dict:
             for row in zip(s["steps"], s["mean"], s["low"], s["high"]):
                 writer.writerow([name, int(row[0]), *(round(v, 4) for v in row[1:]), s["trials"]])
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    comparison = {split: compare_at_budgets(curves, split) for split in ("train", "held_out")}
+    if any(comparison.values()):
+        (out / "comparison.json").write_text(json.dumps(comparison, indent=1))
+        (out / "comparison.md").write_text("\n".join(comparison_markdown(rows, split)
+                                                     for split, rows in comparison.items() if rows))
 
     for split, oracle, png, title in (("train", "oracle", "success.png", "training tasks"),
                                       ("held_out", "oracle_held_out", "held_out.png", "held-out tasks")):

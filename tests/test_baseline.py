@@ -47,6 +47,22 @@ def test_babyai_network_gives_one_value_per_action(encoder):
     assert q.shape == (5, 7) and torch.isfinite(q).all()
 
 
+def test_the_learners_cell_code_path_gives_the_values_of_the_pixels():
+    """What the replayed update computes from cell codes equals the network on the rendered
+    frames, in training and in evaluation mode (every tile kind: walls, floor, objects, agent)."""
+    from cerlla.env.render import FrameCodec
+
+    torch.manual_seed(0)
+    net = BabyAIQNetwork(make_encoder("gru", INSTRUCTIONS), channels=16)
+    obs, info = PickUpVectorEnv(64).reset(seed=3)
+    frames, task = torch.from_numpy(obs["image"]), torch.from_numpy(info["task"])
+    codes = torch.from_numpy(FrameCodec().encode(obs["image"]))
+    assert len(codes.unique()) > 10
+    for mode in (net.train, net.eval):
+        mode()
+        assert torch.allclose(net.from_codes(codes, net.encoder(task)), net(frames, task), atol=1e-5)
+
+
 def tiny(out, steps, encoder="gru", tasks="all", resume=False):
     return BaselineConfig(encoder=encoder, tasks=tasks, steps=steps, out=str(out), channels=8, num_envs=8,
                           steps_per_update=8, batch_size=16, buffer_size=2_000, learning_starts=64,

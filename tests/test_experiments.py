@@ -26,6 +26,32 @@ def test_95_percent_interval_of_the_mean():
     assert rates["low"] == [0.0] and 0.05 < rates["high"][0] <= 1.0
 
 
+def test_cerlla_and_a_baseline_are_compared_at_each_baseline_budget():
+    """Each agent is scored by its last evaluation at or before the budget; CERLLA has no score
+    before its pretraining ends; "beats" needs CERLLA's whole interval above the baseline's."""
+    from cerlla.experiments import compare_at_budgets, comparison_markdown
+
+    def trial(x, y):
+        return {"train": (np.array(x, float), np.array(y, float))}
+
+    curves = {"cerlla": [trial([100, 150, 180], [0.0, 0.9, 0.99]), trial([100, 150, 170], [0.0, 0.85, 0.98])],
+              "baseline": [trial([0, 50, 100, 150, 200], [0.1, 0.3, 0.5, 0.6, 0.7]),
+                           trial([0, 50, 100, 150, 200], [0.1, 0.35, 0.55, 0.62, 0.72])]}
+    rows = compare_at_budgets(curves, "train")
+    assert [r["steps"] for r in rows] == [0, 50, 100, 150, 200] and {r["baseline"] for r in rows} == {"baseline"}
+    by_budget = {r["steps"]: r for r in rows}
+    assert by_budget[50]["cerlla"] is None and not by_budget[50]["beats"]
+    assert by_budget[100]["cerlla"]["mean"] == 0.0 and not by_budget[100]["beats"]
+    assert by_budget[150]["cerlla"]["mean"] == 0.875 and by_budget[150]["other"]["mean"] == 0.61
+    assert by_budget[200]["cerlla"]["mean"] == 0.985 and by_budget[200]["beats"]       # holds its last value
+    low, high = by_budget[150]["cerlla"]["low"], by_budget[150]["cerlla"]["high"]
+    assert np.isclose(0.875 - low, 12.706 * np.std([0.9, 0.85], ddof=1) / np.sqrt(2), atol=1e-4) and high == 1.0
+    assert by_budget[150]["beats"] == (low > by_budget[150]["other"]["high"])
+    table = comparison_markdown(rows, "train")
+    assert "| 200 | Baseline (GRU) | 71.0%" in table and "no score yet" in table
+    assert compare_at_budgets({"baseline": curves["baseline"]}, "train") == []
+
+
 def tiny(out, **kw):
     return ExperimentConfig(**{"kind": "heldout", "agents": "baseline", "trials": 2, "baseline_steps": 256,
                                "eval_every": 128, "eval_episodes": 1, "baseline_channels": 8, "jobs": 2,
@@ -71,6 +97,25 @@ def test_learn_args_reach_every_cerlla_trial_and_bad_ones_stop_the_experiment(tm
         with pytest.raises(ValueError, match=message):
             run_experiment(tiny(tmp_path, agents="cerlla", learn_args=bad), progress=lambda _: None)
     assert not (tmp_path / "cerlla").exists()
+
+
+def test_baseline_args_reach_every_baseline_trial_and_may_set_its_exploration(tmp_path):
+    from cerlla.baseline.train import BaselineConfig
+    from cerlla.cli import build_parser
+    from cerlla.config import config_from_args
+    from cerlla.experiments import trial_command
+
+    cfg = tiny(tmp_path, baseline_args="--lr 1e-3 --epsilon-decay-steps 64")
+    for agent in ("baseline", "lm-baseline"):
+        parsed = build_parser().parse_args(trial_command(cfg, agent, 0, tmp_path / agent))
+        trial = config_from_args(parsed._config_cls, parsed)
+        assert isinstance(trial, BaselineConfig) and trial.lr == 1e-3 and trial.epsilon_decay_steps == 64
+        assert trial.steps == 256 and trial.channels == 8
+    assert "--lr" not in trial_command(cfg, "cerlla", 0, tmp_path)
+    for bad, message in (("--beam 5", "`cerlla train-baseline` has no --beam"), ("--channels 64", "--channels is set")):
+        with pytest.raises(ValueError, match=message):
+            run_experiment(tiny(tmp_path, baseline_args=bad), progress=lambda _: None)
+    assert not (tmp_path / "baseline").exists()
 
 
 def test_resume_after_a_kill_continues_the_same_trial(tmp_path):

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cerlla.env.render import tile_table
 from cerlla.wvf.network import NUM_ACTIONS
 
 IMAGE_DIM = 128
@@ -70,11 +71,29 @@ class BabyAIQNetwork(nn.Module):
         self.film.apply(initialize_linear)
         self.head.apply(initialize_linear)
 
+        self.register_buffer("tiles", torch.tensor(tile_table()).permute(0, 3, 1, 2).float() / 255.0,
+                             persistent=False)                                  # (NUM_CODES, 3, 8, 8)
+
     def forward(self, frames: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """``(B, 56, 56, 3) uint8`` frames and ``(B,) int64`` task indices -> ``(B, 7)`` action values."""
-        x = self.image_conv(frames.permute(0, 3, 1, 2).float() / 255.0)       # (B, C, 7, 7)
-        y = self.encoder(task)
+        pixels = self.image_conv[0](frames.permute(0, 3, 1, 2).float() / 255.0)  # (B, C, 7, 7)
+        return self.values(pixels, self.encoder(task))
+
+    def from_codes(self, codes: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
+        """The action values of the frames that ``(B, 7, 7)`` cell codes render, given ``(B, dim)``
+        instruction embeddings (``self.encoder(task)``) -> ``(B, 7)``.
+
+        The ``pixels`` convolution (kernel = stride = one tile) sees one tile at a time, so it is
+        applied to the :data:`NUM_CODES` tiles once and gathered: the same values as
+        :meth:`forward` on the rendered frames, without rendering them (the learner's replay
+        holds codes)."""
+        per_code = self.image_conv[0](self.tiles).flatten(1)                   # (NUM_CODES, C)
+        return self.values(per_code[codes.long()].permute(0, 3, 1, 2), instruction)
+
+    def values(self, pixels: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
+        """The network after the ``pixels`` convolution: ``(B, C, 7, 7)``, ``(B, dim)`` -> ``(B, 7)``."""
+        x = self.image_conv[1:](pixels)
         for block in self.film:
-            x = x + block(x, y)                                                 # res
+            x = x + block(x, instruction)                                       # res
         x = F.relu(F.adaptive_max_pool2d(x, 1).flatten(1))                      # endpool: (B, C)
         return self.head(x)

@@ -118,14 +118,11 @@ class BaselineTrainer(OffPolicyTrainer):
 
     # ------------------------------------------------------------ acting and learning
 
-    def q(self, net: BabyAIQNetwork, frames: np.ndarray | torch.Tensor, task: np.ndarray | torch.Tensor) -> torch.Tensor:
-        return net(torch.as_tensor(frames), torch.as_tensor(task))
-
     @torch.no_grad()
     def action_values(self, frames: np.ndarray, task: np.ndarray) -> torch.Tensor:
         """``(n, 56, 56, 3) uint8`` frames, ``(n,)`` task indices -> ``(n, 7)`` online Q values."""
         self.online.eval()
-        values = self.q(self.online, frames, task)
+        values = self.online(torch.as_tensor(frames), torch.as_tensor(task))
         self.online.train()
         return values
 
@@ -144,16 +141,18 @@ class BaselineTrainer(OffPolicyTrainer):
         self.counter.add("train", len(actions))
 
     def update(self) -> float:
+        """One double-DQN step on a replayed batch, through the networks' cell-code path
+        (:meth:`BabyAIQNetwork.from_codes`; a transition's two frames share its instruction)."""
         c = self.cfg
         b = self.replay.sample(self.rng, c.batch_size)
-        frames = torch.from_numpy(self.codec.decode(b["obs"]))
-        next_frames = torch.from_numpy(self.codec.decode(b["next_obs"]))
+        codes, next_codes = torch.from_numpy(b["obs"]), torch.from_numpy(b["next_obs"])
         task = torch.from_numpy(b["task"])
-        with torch.no_grad():                                                # double DQN
-            best = self.q(self.online, next_frames, task).argmax(-1, keepdim=True)
-            next_value = self.q(self.target, next_frames, task).gather(-1, best).squeeze(-1)
+        instruction = self.online.encoder(task)
+        with torch.no_grad():
+            best = self.online.from_codes(next_codes, instruction.detach()).argmax(-1, keepdim=True)
+            next_value = self.target.from_codes(next_codes, self.target.encoder(task)).gather(-1, best).squeeze(-1)
             y = torch.from_numpy(b["reward"]) + c.gamma * next_value * torch.from_numpy(~b["terminated"])
-        q = self.q(self.online, frames, task).gather(-1, torch.from_numpy(b["action"])[:, None]).squeeze(-1)
+        q = self.online.from_codes(codes, instruction).gather(-1, torch.from_numpy(b["action"])[:, None]).squeeze(-1)
         return self.apply_gradient(F.smooth_l1_loss(q, y))
 
     def success(self, tasks: list[Task], seed: int) -> np.ndarray:
