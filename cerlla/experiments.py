@@ -162,9 +162,9 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
     out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials}))
-    trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))
-              for agent in agents if agent != "oracle" for seed in range(cfg.trials)
-              for run_dir in [out / agent / f"trial-{seed}"]]
+    trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))   # seed by seed, so
+              for seed in range(cfg.trials) for agent in agents if agent != "oracle"        # a cut run has every
+              for run_dir in [out / agent / f"trial-{seed}"]]                               # agent's first trials
     run_trials(trials, cfg.jobs, cfg.resume, progress)
     return plot_experiment(out)
 
