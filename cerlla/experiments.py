@@ -229,6 +229,67 @@ def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, fl
 LABELS = {"cerlla": "CERLLA", "baseline": "Baseline (GRU)", "lm-baseline": "LM Baseline (mpnet)"}
 
 
+def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
+    """A trial's last evaluation, task by task: ``{split: {instruction: success}}`` (from a cerlla
+    run's ``state.json``, a baseline's checkpoint; empty when the trial has none yet)."""
+    if agent == "cerlla":
+        path = run_dir / "state.json"
+        last_eval = json.loads(path.read_text())["last_eval"] if path.exists() else {}
+    else:
+        from cerlla.baseline.train import STATE_FILE
+        from cerlla.wvf.checkpoint import read_safetensors
+
+        path = run_dir / STATE_FILE
+        last_eval = json.loads(read_safetensors(path)[1]["last_eval"]) if path.exists() else {}
+    return {split: result["success"] for split, result in last_eval.items()}
+
+
+def success_by_breadth(out: Path, agents: list[str]) -> dict[str, dict[int, dict]]:
+    """Success against a task's breadth (how many of the 18 objects are right for it), from each
+    trial's last evaluation: ``{agent/split: {breadth: {"tasks", "mean", "trials"}}}``.  An agent
+    that ignores the instruction succeeds about as often as a right object is nearest, so its
+    success climbs with breadth; one that follows it is flat."""
+    from cerlla.domain.tasks import TASKS
+
+    breadth = {t.instruction: len(t.goals) for t in TASKS}
+    table: dict[str, dict[int, dict]] = {}
+    for agent in agents:
+        trials = [last_task_success(d, agent) for d in sorted((out / agent).glob("trial-*"))]
+        for split in ("train", "held_out"):
+            runs = [t[split] for t in trials if t.get(split)]
+            if not runs:
+                continue
+            means: dict[int, list[float]] = {}                     # breadth -> one mean per trial
+            counts: dict[int, list[int]] = {}
+            for run in runs:
+                by_size: dict[int, list[float]] = {}
+                for instruction, rate in run.items():
+                    by_size.setdefault(breadth[instruction], []).append(rate)
+                for size, rates in by_size.items():
+                    means.setdefault(size, []).append(float(np.mean(rates)))
+                    counts.setdefault(size, []).append(len(rates))
+            table[f"{agent}/{split}"] = {size: {"tasks": round(sum(counts[size]) / len(runs), 1),   # per trial
+                                               "mean": round(float(np.mean(v)), 4), "trials": len(v)}
+                                        for size, v in sorted(means.items())}
+    return table
+
+
+def breadth_markdown(table: dict[str, dict[int, dict]]) -> str:
+    """:func:`success_by_breadth` as a Markdown table: one row per breadth, one column per agent and split."""
+    columns = list(table)
+    sizes = sorted({size for column in table.values() for size in column})
+    head = [f"{LABELS.get(c.split('/')[0], c.split('/')[0])}, {c.split('/')[1].replace('_', '-')} "
+            f"({max(v['trials'] for v in table[c].values())} trials)" for c in columns]
+    lines = ["Success by a task's breadth (right objects of the 18), each trial's last evaluation, mean over trials "
+             "(tasks of that breadth in brackets).", "",
+             "| right objects | " + " | ".join(head) + " |", "|---|" + "---|" * len(columns)]
+    for size in sizes:
+        cells = [f"{table[c][size]['mean']:.1%} ({table[c][size]['tasks']:g})" if size in table[c] else ""
+                 for c in columns]
+        lines.append(f"| {size} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def latest_at(curve: tuple[np.ndarray, np.ndarray], budget: float) -> float | None:
     """The value of a trial's last evaluation at or before ``budget`` steps (None before its first)."""
     x, y = curve
@@ -247,9 +308,10 @@ def compare_at_budgets(curves: dict[str, list[dict]], split: str) -> list[dict]:
     """
     rows = []
     for other in ("baseline", "lm-baseline"):
-        if other not in curves or "cerlla" not in curves:
+        steps = [t[split][0] for t in curves.get(other, []) if split in t]
+        if not steps or "cerlla" not in curves:
             continue
-        budgets = np.unique(np.concatenate([t[split][0] for t in curves[other] if split in t]))
+        budgets = np.unique(np.concatenate(steps))
         for budget in budgets:
             scored = {}
             for agent in ("cerlla", other):
@@ -277,8 +339,9 @@ def comparison_markdown(rows: list[dict], split: str) -> str:
              "| budget (env steps) | baseline | baseline's success | CERLLA's success | CERLLA's interval above |",
              "|---|---|---|---|---|"]
     for r in rows:
+        verdict = "" if r["cerlla"] is None else "yes" if r["beats"] else "no"
         lines.append(f"| {r['steps']:,} | {LABELS[r['baseline']]} | {cell(r['other'])} | {cell(r['cerlla'])} | "
-                     f"{'yes' if r['beats'] else 'no'} |")
+                     f"{verdict} |")
     return "\n".join(lines) + "\n"
 
 
@@ -290,7 +353,9 @@ def plot_experiment(out: str | Path) -> dict:
     verified example, Figure 5), ``summary.json`` and ``summary.csv``
     (mean and 95% interval of every series at every step) and, with CERLLA
     and a baseline, ``comparison.json`` and ``comparison.md``
-    (:func:`compare_at_budgets`).  Returns the summary's last points.
+    (:func:`compare_at_budgets`), and ``breadth.md`` (:func:`success_by_breadth`, from the
+    trials' last evaluations where their state files are still there).  Returns the summary's
+    last points.
     """
     import matplotlib
     matplotlib.use("Agg")
@@ -322,6 +387,9 @@ def plot_experiment(out: str | Path) -> dict:
         (out / "comparison.json").write_text(json.dumps(comparison, indent=1))
         (out / "comparison.md").write_text("\n".join(comparison_markdown(rows, split)
                                                      for split, rows in comparison.items() if rows))
+    breadth = success_by_breadth(out, [a for a in curves if a != "oracle"])
+    if breadth:
+        (out / "breadth.md").write_text(breadth_markdown(breadth))
 
     for split, oracle, png, title in (("train", "oracle", "success.png", "training tasks"),
                                       ("held_out", "oracle_held_out", "held_out.png", "held-out tasks")):

@@ -10,7 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from cerlla.experiments import SUMMARY_FILE, ExperimentConfig, combine, mean_and_interval, plot_experiment, run_experiment
+from cerlla.domain.tasks import TASKS
+from cerlla.experiments import (SUMMARY_FILE, ExperimentConfig, combine, mean_and_interval, plot_experiment,
+                                run_experiment, success_by_breadth)
 
 
 def test_95_percent_interval_of_the_mean():
@@ -61,6 +63,12 @@ def tiny(out, **kw):
 def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_path):
     result = run_experiment(tiny(tmp_path), progress=lambda _: None)
     assert result["baseline/train"]["trials"] == result["baseline/held_out"]["trials"] == 2
+    breadth = success_by_breadth(tmp_path, ["baseline"])            # from the trials' last evaluations
+    for split in ("train", "held_out"):
+        rows = breadth[f"baseline/{split}"]
+        assert sum(r["tasks"] for r in rows.values()) == 81 and max(r["trials"] for r in rows.values()) == 2
+        assert set(rows) <= {len(t.goals) for t in TASKS} and all(0 <= r["mean"] <= 1 for r in rows.values())
+    assert "| 17 | " in (tmp_path / "breadth.md").read_text()
     for seed in (0, 1):
         run = tmp_path / "baseline" / f"trial-{seed}"
         assert json.loads((run / "summary.json").read_text())["env_steps"] == 256
