@@ -124,6 +124,37 @@ def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path
     assert summary["solved"] == 2 and summary["env_steps"] > steps_then
 
 
+def test_a_run_killed_after_its_last_evaluation_logs_it_on_resume_without_evaluating_again(tmp_path, local):
+    """Interrupted between saving its final evaluation and writing the log's row, the resumed
+    run writes that row and ends: no second evaluation (whose episodes and parser would differ)."""
+    import csv
+
+    from cerlla.parser.learn import LOG_FILE, LearnConfig, Learner
+
+    evaluations = []
+
+    def interrupt_at_the_final_evaluation(line):
+        if line.startswith("eval at"):
+            evaluations.append(line)
+            if len(evaluations) == 2:
+                raise KeyboardInterrupt
+
+    cfg = LearnConfig(task_ids="150", steps=30_000, seed=0, out=str(tmp_path), eval_every=10**9, eval_episodes=10)
+    first = Learner(cfg, progress=interrupt_at_the_final_evaluation, llm=local)
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    rows = list(csv.DictReader((tmp_path / LOG_FILE).open()))
+    assert len(rows) == 1 and len(first.store) == 1                     # the final row is not written yet
+    cfg.resume = True
+    resumed = Learner(cfg, progress=lambda m: None, llm=local)
+    eval_steps = resumed.counter["eval"]
+    summary = resumed.run()
+    assert resumed.counter["eval"] == eval_steps                        # not evaluated again
+    rows = list(csv.DictReader((tmp_path / LOG_FILE).open()))
+    assert [int(r["env_steps"]) for r in rows] == [0, first.counter["validate"]]
+    assert float(rows[-1]["eval_mean"]) == summary["eval_mean"] == round(first.last_eval["train"]["eval_mean"], 4)
+
+
 @pytest.mark.parametrize("layers", [6, 0])
 def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, layers):
     """The cached path (frozen blocks run once per pair, the trained ones and the vocabulary

@@ -35,6 +35,7 @@ episodes (those it lost first), and one that loses fewer of them replaces it.
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 import time
@@ -205,6 +206,8 @@ class Learner:
         self.last_eval: dict = {}
         self.evaluated_at = -1
         """Validation steps at the last evaluation (the run's end skips a second one there)."""
+        self.eval_row: dict = {}
+        """The last evaluation's row of the log."""
         if cfg.resume and (self.out / STATE_FILE).exists():
             state = json.loads((self.out / STATE_FILE).read_text())
             self.counter = StepCounter(state["counter"])
@@ -214,6 +217,7 @@ class Learner:
             self.attempts, self.seconds = state["attempts"], state["seconds"]
             self.challenges = state.get("challenges", self.challenges)
             self.last_eval, self.evaluated_at = state["last_eval"], state.get("evaluated_at", -1)
+            self.eval_row = state.get("eval_row", {})
             if self.cfg.finetune:
                 self.restore_parser()
             progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
@@ -423,7 +427,7 @@ class Learner:
                  "wall_s": self.wall_s, "rng": self.rng.bit_generator.state,
                  "tried": {k: sorted(v) for k, v in self.tried.items()}, "attempts": self.attempts,
                  "seconds": self.seconds, "challenges": self.challenges,
-                 "last_eval": self.last_eval, "evaluated_at": self.evaluated_at}
+                 "last_eval": self.last_eval, "evaluated_at": self.evaluated_at, "eval_row": self.eval_row}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:
@@ -432,6 +436,8 @@ class Learner:
         append_csv_row(self.out / LOG_FILE, LOG_FIELDS, row)
 
     def eval_and_log(self) -> None:
+        """Evaluate, save the parser and the state (which holds the evaluation and its log row),
+        then log the row: a run killed in between logs it on resume instead of evaluating again."""
         result = self.evaluate()
         train = result["train"]
         row = {"env_steps": self.counter["validate"], "learning_episodes": self.episodes,
@@ -440,10 +446,21 @@ class Learner:
         held = result.get("held_out")
         if held:
             row.update(held_out_eval_mean=round(held["eval_mean"], 4), held_out_oracle_mean=round(held["oracle_mean"], 4))
-        self.log(row)
+        self.eval_row = row
+        if self.cfg.finetune:
+            self.save_parser()
+        self.save()
         extra = f"  held-out {held['eval_mean']:.1%} (oracle {held['oracle_mean']:.1%})" if held else ""
         self.progress(f"eval at {row['env_steps']:,} steps: T=0 success {train['eval_mean']:.1%} "
                       f"(oracle {train['oracle_mean']:.1%}), {row['solved']} tasks solved{extra}")
+        self.log_evaluation()
+
+    def log_evaluation(self) -> None:
+        """The last evaluation's row, appended to the log unless it is there already; the curve."""
+        path = self.out / LOG_FILE
+        rows = list(csv.DictReader(path.read_text().splitlines())) if path.exists() else []
+        if self.eval_row and (not rows or int(rows[-1]["env_steps"]) < self.eval_row["env_steps"]):
+            self.log(self.eval_row)
         plot_learning(self.out / LOG_FILE, self.out / "curve.png")
 
     def run(self) -> dict:
@@ -460,7 +477,9 @@ class Learner:
             now = time.perf_counter()
             self.wall_s, mark = self.wall_s + now - mark, now
 
-        if not (self.out / LOG_FILE).exists():
+        if self.eval_row:
+            self.log_evaluation()                # resumed: a kill may have come between state and log
+        elif not (self.out / LOG_FILE).exists():
             self.eval_and_log()
         idle = 0
         while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
@@ -489,8 +508,6 @@ class Learner:
             if steps >= next_eval:
                 next_eval += c.eval_every
                 self.eval_and_log()
-                if c.finetune:
-                    self.save_parser()
                 tick()
             self.save()
         if self.evaluated_at != self.counter["validate"]:
