@@ -271,6 +271,29 @@ def run_bench_parse(cfg: BenchParseConfig) -> None:
     print(json.dumps(result) if cfg.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
 
 
+@dataclass
+class BenchBaselineConfig:
+    """Cost of the baseline agent: one learner update (batch 64) and one acting step of its 16
+    rooms, at each width."""
+
+    encoder: str = arg("gru", "instruction encoder: 'gru' or 'mpnet'", choices=("gru", "mpnet"))
+    channels: str = arg("32,128", "comma-separated widths to time (BabyAI: 128)")
+    updates: int = arg(30, "updates timed at each width (the median is reported)")
+    json: bool = arg(False, "print the result as JSON (one object per width, in a list)")
+
+
+def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
+    from cerlla.baseline.train import bench_updates
+
+    results = [bench_updates(cfg.encoder, int(c), cfg.updates) for c in cfg.channels.split(",")]
+    if cfg.json:
+        print(json.dumps(results))
+    else:
+        for r in results:
+            print(f"{r['encoder']}, {r['channels']} channels: update {r['update_ms']} ms (batch {r['batch']}), "
+                  f"acting step {r['collect_ms']} ms ({r['num_envs']} rooms), {r['threads']} threads")
+
+
 def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
     """Median seconds of one fine-tuning step (batch of 8 task pairs, the top ``layers`` blocks
     trained) the cached way and through transformers' whole model, and of the reproduce check on
@@ -334,7 +357,8 @@ COMMANDS: dict[str, tuple[type, Callable]] = {
 }
 GROUPS: dict[str, tuple[str, dict[str, tuple[type, Callable]]]] = {
     "bench": ("benchmarks of speed and sample efficiency", {"env": (BenchEnvConfig, run_bench_env),
-                                                            "parse": (BenchParseConfig, run_bench_parse)}),
+                                                            "parse": (BenchParseConfig, run_bench_parse),
+                                                            "baseline": (BenchBaselineConfig, run_bench_baseline)}),
 }
 
 

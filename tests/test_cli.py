@@ -75,6 +75,12 @@ def test_bench_env_json():
     assert set(out) == {"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"} and out["num_envs"] == 8
 
 
+def test_bench_baseline_times_an_update_at_each_width():
+    out = json.loads(cerlla("bench", "baseline", "--json", "--channels", "8,16", "--updates", "2").stdout)
+    assert [r["channels"] for r in out] == [8, 16]
+    assert all(r["update_ms"] > 0 and r["collect_ms"] > 0 and r["batch"] == 64 for r in out)
+
+
 def test_bench_parse_times_the_beam_and_both_ways_of_fine_tuning():
     """The local model's latency and its fine-tuning costs, each a positive time (the speed itself
     is the benchmark's to report, not a test's to assert)."""
