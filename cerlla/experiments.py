@@ -244,17 +244,18 @@ def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
     return {split: result["success"] for split, result in last_eval.items()}
 
 
-def success_by_breadth(out: Path, agents: list[str]) -> dict[str, dict[int, dict]]:
-    """Success against a task's breadth (how many of the 18 objects are right for it), from each
-    trial's last evaluation: ``{agent/split: {breadth: {"tasks", "mean", "trials"}}}``.  An agent
-    that ignores the instruction succeeds about as often as a right object is nearest, so its
-    success climbs with breadth; one that follows it is flat."""
+def success_by_breadth(trial_dirs: dict[str, list[Path]]) -> dict[str, dict[int, dict]]:
+    """Success against a task's breadth (how many of the 18 objects are right for it), from the
+    last evaluation of each trial in ``trial_dirs`` (agent -> run directories):
+    ``{agent/split: {breadth: {"tasks", "mean", "trials"}}}``.  An agent that ignores the
+    instruction succeeds about as often as a right object is nearest, so its success climbs
+    with breadth; one that follows it is flat."""
     from cerlla.domain.tasks import TASKS
 
     breadth = {t.instruction: len(t.goals) for t in TASKS}
     table: dict[str, dict[int, dict]] = {}
-    for agent in agents:
-        trials = [last_task_success(d, agent) for d in sorted((out / agent).glob("trial-*"))]
+    for agent, dirs in trial_dirs.items():
+        trials = [last_task_success(d, agent) for d in dirs]
         for split in ("train", "held_out"):
             runs = [t[split] for t in trials if t.get(split)]
             if not runs:
@@ -354,8 +355,9 @@ def plot_experiment(out: str | Path) -> dict:
     (mean and 95% interval of every series at every step) and, with CERLLA
     and a baseline, ``comparison.json`` and ``comparison.md``
     (:func:`compare_at_budgets`), and ``breadth.md`` (:func:`success_by_breadth`, from the
-    trials' last evaluations where their state files are still there).  Returns the summary's
-    last points.
+    trials' last evaluations where their state files are still there); these two count finished
+    trials only (a trial still running has not shown what it does at the later budgets).
+    Returns the summary's last points.
     """
     import matplotlib
     matplotlib.use("Agg")
@@ -363,12 +365,14 @@ def plot_experiment(out: str | Path) -> dict:
 
     out = Path(out)
     summary: dict[str, dict] = {}
-    curves: dict[str, list[dict]] = {}
+    finished: dict[str, list[Path]] = {}
+    """Agent -> its finished trials (with their summary), the ones compared at every budget."""
     for agent_dir in sorted(p for p in out.iterdir() if p.is_dir()):
-        trials = [agent_curves(d, agent_dir.name) for d in sorted(agent_dir.glob("trial-*")) if (d / "log.csv").exists()]
+        dirs = [d for d in sorted(agent_dir.glob("trial-*")) if (d / "log.csv").exists()]
+        trials = [agent_curves(d, agent_dir.name) for d in dirs]
         if not trials:
             continue
-        curves[agent_dir.name] = trials
+        finished[agent_dir.name] = [d for d in dirs if (d / SUMMARY_FILE).exists()]
         for series in trials[0]:
             name = series if agent_dir.name == "cerlla" and series.startswith("oracle") else f"{agent_dir.name}/{series}"
             summary[name.replace("cerlla/oracle", "oracle")] = combine(
@@ -382,12 +386,13 @@ def plot_experiment(out: str | Path) -> dict:
             for row in zip(s["steps"], s["mean"], s["low"], s["high"]):
                 writer.writerow([name, int(row[0]), *(round(v, 4) for v in row[1:]), s["trials"]])
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    curves = {agent: [agent_curves(d, agent) for d in dirs] for agent, dirs in finished.items() if dirs}
     comparison = {split: compare_at_budgets(curves, split) for split in ("train", "held_out")}
     if any(comparison.values()):
         (out / "comparison.json").write_text(json.dumps(comparison, indent=1))
         (out / "comparison.md").write_text("\n".join(comparison_markdown(rows, split)
                                                      for split, rows in comparison.items() if rows))
-    breadth = success_by_breadth(out, [a for a in curves if a != "oracle"])
+    breadth = success_by_breadth(finished)
     if breadth:
         (out / "breadth.md").write_text(breadth_markdown(breadth))
 

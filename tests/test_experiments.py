@@ -63,7 +63,7 @@ def tiny(out, **kw):
 def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_path):
     result = run_experiment(tiny(tmp_path), progress=lambda _: None)
     assert result["baseline/train"]["trials"] == result["baseline/held_out"]["trials"] == 2
-    breadth = success_by_breadth(tmp_path, ["baseline"])            # from the trials' last evaluations
+    breadth = success_by_breadth({"baseline": sorted((tmp_path / "baseline").glob("trial-*"))})
     for split in ("train", "held_out"):
         rows = breadth[f"baseline/{split}"]
         assert sum(r["tasks"] for r in rows.values()) == 81 and max(r["trials"] for r in rows.values()) == 2
