@@ -203,27 +203,33 @@ def agent_curves(run_dir: Path, agent: str) -> dict[str, tuple[np.ndarray, np.nd
 
 
 def mean_and_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``values (trials, points)`` -> the mean and the half-width of its 95% t-interval."""
-    n = values.shape[0]
-    mean = values.mean(axis=0)
-    if n < 2:
-        return mean, np.zeros_like(mean)
-    t = T_975[n - 2] if n - 1 <= len(T_975) else 1.96
-    return mean, t * values.std(axis=0, ddof=1) / np.sqrt(n)
+    """``values (trials, points)``, NaN where a trial has no value -> the mean at each point and
+    the half-width of its 95% t-interval (over the trials that have a value there; 0 for one)."""
+    present = ~np.isnan(values)
+    n = present.sum(axis=0)
+    mean = np.where(present, values, 0.0).sum(axis=0) / np.maximum(n, 1)
+    variance = (np.where(present, values - mean, 0.0) ** 2).sum(axis=0) / np.maximum(n - 1, 1)
+    t = np.array([0.0 if k < 2 else T_975[k - 2] if k - 1 <= len(T_975) else 1.96 for k in n])
+    return mean, t * np.sqrt(variance / np.maximum(n, 1))
 
 
-def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, float] | None = None) -> dict:
-    """Trials' curves on one grid (the union of their steps; a trial that ended early holds its
-    last value): ``{"steps", "mean", "low", "high", "trials"}``; the interval is cut to
-    ``bounds`` (``(0, 1)`` for success rates)."""
+def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, float] | None = None,
+            running: list[bool] | None = None) -> dict:
+    """Trials' curves on one grid (the union of their steps): a finished trial that ended early
+    holds its last value (CERLLA stops once every task is solved), a ``running`` one counts only
+    up to its last evaluation.  ``{"steps", "mean", "low", "high", "trials"}`` (the most trials
+    at any point); the interval is cut to ``bounds`` (``(0, 1)`` for success rates)."""
     grid = np.unique(np.concatenate([x for x, _ in trials]))
     values = np.stack([np.interp(grid, x, y) for x, y in trials])
+    for row, ((x, _), still) in enumerate(zip(trials, running or [False] * len(trials))):
+        if still:
+            values[row, grid > x[-1]] = np.nan
     mean, half = mean_and_interval(values)
     low, high = mean - half, mean + half
     if bounds is not None:
         low, high = low.clip(*bounds), high.clip(*bounds)
     return {"steps": grid.tolist(), "mean": mean.tolist(), "low": low.tolist(), "high": high.tolist(),
-            "trials": len(trials)}
+            "trials": int((~np.isnan(values)).sum(axis=0).max())}
 
 
 LABELS = {"cerlla": "CERLLA", "baseline": "Baseline (GRU)", "lm-baseline": "LM Baseline (mpnet)"}
@@ -298,21 +304,30 @@ def latest_at(curve: tuple[np.ndarray, np.ndarray], budget: float) -> float | No
     return float(y[done[-1]]) if len(done) else None
 
 
+def evaluation_rounds(trials: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The steps by which every trial has made its k-th evaluation (or its last, if it ended
+    sooner), for each k: the budgets at which all trials have shown their k-th result."""
+    longest = max(len(x) for x, _ in trials)
+    return np.array([max(x[min(k, len(x) - 1)] for x, _ in trials) for k in range(longest)])
+
+
 def compare_at_budgets(curves: dict[str, list[dict]], split: str) -> list[dict]:
-    """CERLLA against each baseline at every evaluation budget of the baseline, on ``split``.
+    """CERLLA against each baseline on ``split``, at every evaluation budget of the baseline and
+    at each of CERLLA's :func:`evaluation_rounds`.
 
     At a budget of B environment steps every agent is scored by its last evaluation at or
     before B (what it had shown by then; CERLLA's steps include its WVFs' pretraining, so it
     has no score before that ends): mean and 95% interval over trials, and whether CERLLA's
-    interval lies wholly above the baseline's.  ``curves``: agent -> its trials' curves
-    (:func:`agent_curves`).  Rows: ``{"baseline", "steps", "cerlla", "other", "beats"}``.
+    interval lies wholly above the baseline's.  ``curves``: agent -> its finished trials'
+    curves (:func:`agent_curves`).  Rows: ``{"baseline", "steps", "cerlla", "other", "beats"}``.
     """
     rows = []
+    cerlla = [t[split] for t in curves.get("cerlla", []) if split in t]
     for other in ("baseline", "lm-baseline"):
         steps = [t[split][0] for t in curves.get(other, []) if split in t]
-        if not steps or "cerlla" not in curves:
+        if not steps or not cerlla:
             continue
-        budgets = np.unique(np.concatenate(steps))
+        budgets = np.unique(np.concatenate(steps + [evaluation_rounds(cerlla)]))
         for budget in budgets:
             scored = {}
             for agent in ("cerlla", other):
@@ -335,7 +350,7 @@ def comparison_markdown(rows: list[dict], split: str) -> str:
         return "no score yet (WVF pretraining)" if s is None else \
             f"{s['mean']:.1%} [{s['low']:.1%}, {s['high']:.1%}] ({s['trials']})"
 
-    lines = [f"Success on the {split.replace('_', '-')} tasks at each baseline evaluation budget: mean "
+    lines = [f"Success on the {split.replace('_', '-')} tasks at each evaluation budget (the baseline's and CERLLA's): mean "
              "[95% interval] (trials); each agent scored by its last evaluation at or before the budget.", "",
              "| budget (env steps) | baseline | baseline's success | CERLLA's success | CERLLA's interval above |",
              "|---|---|---|---|---|"]
@@ -375,8 +390,10 @@ def plot_experiment(out: str | Path) -> dict:
         finished[agent_dir.name] = [d for d in dirs if (d / SUMMARY_FILE).exists()]
         for series in trials[0]:
             name = series if agent_dir.name == "cerlla" and series.startswith("oracle") else f"{agent_dir.name}/{series}"
+            having = [(d, t) for d, t in zip(dirs, trials) if series in t]
             summary[name.replace("cerlla/oracle", "oracle")] = combine(
-                [t[series] for t in trials if series in t], None if series == "solved" else (0.0, 1.0))
+                [t[series] for _, t in having], None if series == "solved" else (0.0, 1.0),
+                running=[d not in finished[agent_dir.name] for d, _ in having])
     if not summary:
         raise FileNotFoundError(f"no trial logs under {out} (expected AGENT/trial-N/log.csv)")
     with (out / "summary.csv").open("w", newline="") as f:

@@ -21,34 +21,42 @@ def test_95_percent_interval_of_the_mean():
     assert np.allclose(mean, [0.7, 1.0])
     assert np.isclose(half[0], 4.303 * 0.2 / np.sqrt(3)) and half[1] == 0.0
     assert mean_and_interval(values[:1])[1].tolist() == [0.0, 0.0]
+    gaps = np.array([[0.5, np.nan], [0.7, 1.0], [0.9, 0.8]])              # NaN: no value there
+    mean, half = mean_and_interval(gaps)
+    assert np.allclose(mean, [0.7, 0.9]) and np.isclose(half[1], 12.706 * np.std([1.0, 0.8], ddof=1) / np.sqrt(2))
     joined = combine([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.2, 0.4]))])
     assert joined["steps"] == [0.0, 5.0, 10.0] and joined["trials"] == 2
     assert np.allclose(joined["mean"], [0.1, 0.45, 0.7])        # the shorter trial holds its last value
+    cut = combine([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.2, 0.4]))],
+                  running=[False, True])                             # a running trial is not held
+    assert np.allclose(cut["mean"], [0.1, 0.45, 1.0]) and cut["trials"] == 2
     rates = combine([(np.array([0.0]), np.array([0.0])), (np.array([0.0]), np.array([0.1]))], bounds=(0.0, 1.0))
     assert rates["low"] == [0.0] and 0.05 < rates["high"][0] <= 1.0
 
 
 def test_cerlla_and_a_baseline_are_compared_at_each_baseline_budget():
-    """Each agent is scored by its last evaluation at or before the budget; CERLLA has no score
-    before its pretraining ends; "beats" needs CERLLA's whole interval above the baseline's."""
+    """At the baseline's budgets and CERLLA's evaluation rounds, each agent is scored by its last
+    evaluation at or before the budget; CERLLA has no score before its pretraining ends;
+    "beats" needs CERLLA's whole interval above the baseline's."""
     from cerlla.experiments import compare_at_budgets, comparison_markdown
 
     def trial(x, y):
         return {"train": (np.array(x, float), np.array(y, float))}
 
-    curves = {"cerlla": [trial([100, 150, 180], [0.0, 0.9, 0.99]), trial([100, 150, 170], [0.0, 0.85, 0.98])],
+    curves = {"cerlla": [trial([100, 152, 180], [0.0, 0.9, 0.99]), trial([100, 151, 170], [0.0, 0.85, 0.98])],
               "baseline": [trial([0, 50, 100, 150, 200], [0.1, 0.3, 0.5, 0.6, 0.7]),
                            trial([0, 50, 100, 150, 200], [0.1, 0.35, 0.55, 0.62, 0.72])]}
     rows = compare_at_budgets(curves, "train")
-    assert [r["steps"] for r in rows] == [0, 50, 100, 150, 200] and {r["baseline"] for r in rows} == {"baseline"}
+    assert [r["steps"] for r in rows] == [0, 50, 100, 150, 152, 180, 200]
+    assert {r["baseline"] for r in rows} == {"baseline"}
     by_budget = {r["steps"]: r for r in rows}
     assert by_budget[50]["cerlla"] is None and not by_budget[50]["beats"]
-    assert by_budget[100]["cerlla"]["mean"] == 0.0 and not by_budget[100]["beats"]
-    assert by_budget[150]["cerlla"]["mean"] == 0.875 and by_budget[150]["other"]["mean"] == 0.61
+    assert by_budget[150]["cerlla"]["mean"] == 0.0 and not by_budget[150]["beats"]    # 152 is after 150
+    assert by_budget[152]["cerlla"]["mean"] == 0.875 and by_budget[152]["other"]["mean"] == 0.61
     assert by_budget[200]["cerlla"]["mean"] == 0.985 and by_budget[200]["beats"]       # holds its last value
-    low, high = by_budget[150]["cerlla"]["low"], by_budget[150]["cerlla"]["high"]
+    low, high = by_budget[152]["cerlla"]["low"], by_budget[152]["cerlla"]["high"]
     assert np.isclose(0.875 - low, 12.706 * np.std([0.9, 0.85], ddof=1) / np.sqrt(2), atol=1e-4) and high == 1.0
-    assert by_budget[150]["beats"] == (low > by_budget[150]["other"]["high"])
+    assert by_budget[152]["beats"] == (low > by_budget[152]["other"]["high"])
     table = comparison_markdown(rows, "train")
     assert "| 200 | Baseline (GRU) | 71.0%" in table and "no score yet" in table
     assert compare_at_budgets({"baseline": curves["baseline"]}, "train") == []
