@@ -351,8 +351,8 @@ def comparison_markdown(rows: list[dict], split: str) -> str:
             f"{s['mean']:.1%} [{s['low']:.1%}, {s['high']:.1%}] ({s['trials']})"
 
     lines = [f"Success on the {split.replace('_', '-')} tasks at each evaluation budget (the baseline's and "
-             "CERLLA's): mean "
-             "[95% interval] (trials); each agent scored by its last evaluation at or before the budget.", "",
+             "CERLLA's): mean [95% interval] (trials); each agent scored by its last evaluation at or before "
+             "the budget.", "",
              "| budget (env steps) | baseline | baseline's success | CERLLA's success | CERLLA's interval above |",
              "|---|---|---|---|---|"]
     for r in rows:
