@@ -235,6 +235,11 @@ def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, fl
 LABELS = {"cerlla": "CERLLA", "baseline": "Baseline (GRU)", "lm-baseline": "LM Baseline (mpnet)"}
 
 
+def trial_count(n: int) -> str:
+    """"1 trial", "3 trials"."""
+    return f"{n} trial" + ("" if n == 1 else "s")
+
+
 def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
     """A trial's last evaluation, task by task: ``{split: {instruction: success}}`` (from a cerlla
     run's ``state.json``, a baseline's checkpoint; empty when the trial has none yet)."""
@@ -286,7 +291,7 @@ def breadth_markdown(table: dict[str, dict[int, dict]]) -> str:
     columns = list(table)
     sizes = sorted({size for column in table.values() for size in column})
     head = [f"{LABELS.get(c.split('/')[0], c.split('/')[0])}, {c.split('/')[1].replace('_', '-')} "
-            f"({max(v['trials'] for v in table[c].values())} trials)" for c in columns]
+            f"({trial_count(max(v['trials'] for v in table[c].values()))})" for c in columns]
     lines = ["Success by a task's breadth (right objects of the 18), each trial's last evaluation, mean over trials "
              "(tasks of that breadth in brackets).", "",
              "| right objects | " + " | ".join(head) + " |", "|---|" + "---|" * len(columns)]
@@ -423,7 +428,7 @@ def plot_experiment(out: str | Path) -> dict:
         for name in series:
             s = summary[name]
             agent = name.split("/")[0]
-            line, = ax.plot(s["steps"], s["mean"], label=f"{LABELS.get(agent, agent)} ({s['trials']} trials)")
+            line, = ax.plot(s["steps"], s["mean"], label=f"{LABELS.get(agent, agent)} ({trial_count(s['trials'])})")
             ax.fill_between(s["steps"], s["low"], s["high"], color=line.get_color(), alpha=0.2)
         if oracle in summary:
             ax.axhline(float(np.mean(summary[oracle]["mean"])), ls="--", c="k", label="oracle")
@@ -439,7 +444,7 @@ def plot_experiment(out: str | Path) -> dict:
     if "cerlla/solved" in summary:
         s = summary["cerlla/solved"]
         fig, ax = plt.subplots(figsize=(6, 4))
-        ax.plot(s["steps"], s["mean"], label=f"CERLLA ({s['trials']} trials)")
+        ax.plot(s["steps"], s["mean"], label=f"CERLLA ({trial_count(s['trials'])})")
         ax.fill_between(s["steps"], s["low"], s["high"], alpha=0.2)
         ax.set_xlabel("environment steps (WVF pretraining + learning)")
         ax.set_ylabel("tasks with a verified example")
