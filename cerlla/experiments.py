@@ -251,7 +251,7 @@ def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
         from cerlla.wvf.checkpoint import read_safetensors
 
         path = run_dir / STATE_FILE
-        last_eval = json.loads(read_safetensors(path)[1]["last_eval"]) if path.exists() else {}
+        last_eval = json.loads(read_safetensors(path, tensors=False)[1]["last_eval"]) if path.exists() else {}
     return {split: result["success"] for split, result in last_eval.items()}
 
 

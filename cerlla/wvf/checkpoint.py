@@ -96,8 +96,9 @@ def append_csv_row(path: Path, fields: tuple[str, ...], row: dict) -> None:
         writer.writerow(row)
 
 
-def read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Tensors and metadata of a safetensors file, or a :class:`CheckpointError` saying why not."""
+def read_safetensors(path: Path, tensors: bool = True) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Tensors and metadata of a safetensors file (without ``tensors``, the metadata only and no
+    tensor read), or a :class:`CheckpointError` saying why not."""
     from safetensors import safe_open
 
     if not path.exists():
@@ -105,7 +106,7 @@ def read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str
     try:
         with safe_open(str(path), framework="pt") as f:
             metadata = f.metadata() or {}
-        return load_file(str(path)), metadata
+        return (load_file(str(path)) if tensors else {}), metadata
     except (SafetensorError, OSError, ValueError) as err:
         raise CheckpointError(f"{path} is corrupted or not a safetensors file: {err}") from err
 
