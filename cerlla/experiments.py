@@ -388,18 +388,22 @@ def plot_experiment(out: str | Path) -> dict:
     summary: dict[str, dict] = {}
     finished: dict[str, list[Path]] = {}
     """Agent -> its finished trials (with their summary), the ones compared at every budget."""
+    curves: dict[str, list[dict]] = {}
+    """Agent -> its finished trials' curves."""
     for agent_dir in sorted(p for p in out.iterdir() if p.is_dir()):
         dirs = [d for d in sorted(agent_dir.glob("trial-*")) if (d / "log.csv").exists()]
         trials = [agent_curves(d, agent_dir.name) for d in dirs]
         if not trials:
             continue
-        finished[agent_dir.name] = [d for d in dirs if (d / SUMMARY_FILE).exists()]
+        done = [(d / SUMMARY_FILE).exists() for d in dirs]
+        finished[agent_dir.name] = [d for d, ended in zip(dirs, done) if ended]
+        curves[agent_dir.name] = [t for t, ended in zip(trials, done) if ended]
         for series in trials[0]:
             name = series if agent_dir.name == "cerlla" and series.startswith("oracle") else f"{agent_dir.name}/{series}"
-            having = [(d, t) for d, t in zip(dirs, trials) if series in t]
+            having = [(t, ended) for t, ended in zip(trials, done) if series in t]
             summary[name.replace("cerlla/oracle", "oracle")] = combine(
-                [t[series] for _, t in having], None if series == "solved" else (0.0, 1.0),
-                running=[d not in finished[agent_dir.name] for d, _ in having])
+                [t[series] for t, _ in having], None if series == "solved" else (0.0, 1.0),
+                running=[not ended for _, ended in having])
     if not summary:
         raise FileNotFoundError(f"no trial logs under {out} (expected AGENT/trial-N/log.csv)")
     with (out / "summary.csv").open("w", newline="") as f:
@@ -409,7 +413,6 @@ def plot_experiment(out: str | Path) -> dict:
             for row in zip(s["steps"], s["mean"], s["low"], s["high"]):
                 writer.writerow([name, int(row[0]), *(round(v, 4) for v in row[1:]), s["trials"]])
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    curves = {agent: [agent_curves(d, agent) for d in dirs] for agent, dirs in finished.items() if dirs}
     comparison = {split: compare_at_budgets(curves, split) for split in ("train", "held_out")}
     if any(comparison.values()):
         (out / "comparison.json").write_text(json.dumps(comparison, indent=1))
