@@ -282,9 +282,41 @@ class BenchBaselineConfig:
     json: bool = arg(False, "print the result as JSON (one object per width, in a list)")
 
 
-def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
-    from cerlla.baseline.train import bench_updates
+def median_seconds(step: Callable[[], object], repeats: int, warm_up: bool = True) -> float:
+    """Median wall seconds of ``repeats`` calls of ``step`` (after one untimed call with ``warm_up``)."""
+    import time
 
+    import numpy as np
+
+    if warm_up:
+        step()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def bench_updates(encoder: str = "gru", channels: int = 32, updates: int = 30, seed: int = 0) -> dict:
+    """Median milliseconds of one learner update (:meth:`BaselineTrainer.update`, batch 64) and of
+    one acting step of the 16 rooms (:meth:`BaselineTrainer.collect`; its 64 timed steps fill the
+    replay); nothing is written."""
+    import tempfile
+
+    import torch
+
+    from cerlla.baseline.train import BaselineConfig, BaselineTrainer
+
+    with tempfile.TemporaryDirectory() as out:
+        trainer = BaselineTrainer(BaselineConfig(encoder=encoder, channels=channels, seed=seed, out=out))
+        collect_ms = round(1000 * median_seconds(trainer.collect, 64, warm_up=False), 2)
+        return {"encoder": encoder, "channels": channels, "batch": trainer.cfg.batch_size,
+                "update_ms": round(1000 * median_seconds(trainer.update, updates), 2), "collect_ms": collect_ms,
+                "num_envs": trainer.cfg.num_envs, "threads": torch.get_num_threads()}
+
+
+def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
     results = [bench_updates(cfg.encoder, int(c), cfg.updates) for c in cfg.channels.split(",")]
     if cfg.json:
         print(json.dumps(results))
@@ -299,9 +331,7 @@ def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
     trained) the cached way and through transformers' whole model, and of the reproduce check on
     16 pairs as one teacher-forced pass and as greedy decoding.  The weights are restored after."""
     import re
-    import time
 
-    import numpy as np
     import torch
 
     from cerlla.domain.attributes import ATTRIBUTES
@@ -316,14 +346,8 @@ def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
     parser = FinetunedParser(llm, ExampleStore(), layers=layers)
     batch = pairs[:8]
 
-    def timed(step) -> float:
-        step()                                                     # warm up (and fill the trunk cache)
-        times = []
-        for _ in range(steps):
-            start = time.perf_counter()
-            step()
-            times.append(time.perf_counter() - start)
-        return round(float(np.median(times)), 3)
+    def timed(step) -> float:                                      # the warm-up fills the trunk cache
+        return round(median_seconds(step, steps), 3)
 
     def cached_step():
         logits, targets, _ = parser.target_logits(batch)

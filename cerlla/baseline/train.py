@@ -194,31 +194,6 @@ class BaselineTrainer(OffPolicyTrainer):
         return out
 
 
-def bench_updates(encoder: str = "gru", channels: int = 32, updates: int = 30, seed: int = 0) -> dict:
-    """Median milliseconds of one learner update (:meth:`BaselineTrainer.update`, batch 64) and of
-    one acting step of the 16 rooms (:meth:`BaselineTrainer.collect`), after 64 acting steps fill
-    the replay; nothing is written."""
-    import tempfile
-    import time
-
-    with tempfile.TemporaryDirectory() as out:
-        trainer = BaselineTrainer(BaselineConfig(encoder=encoder, channels=channels, seed=seed, out=out))
-
-        def median_ms(step, n: int) -> float:
-            times = []
-            for _ in range(n):
-                start = time.perf_counter()
-                step()
-                times.append(time.perf_counter() - start)
-            return round(1000 * float(np.median(times)), 2)
-
-        collect_ms = median_ms(trainer.collect, 64)
-        trainer.update()                                                    # warm up
-        return {"encoder": encoder, "channels": channels, "batch": trainer.cfg.batch_size,
-                "update_ms": median_ms(trainer.update, updates), "collect_ms": collect_ms,
-                "num_envs": trainer.cfg.num_envs, "threads": torch.get_num_threads()}
-
-
 def plot_baseline(log_path: Path, png_path: Path, encoder: str) -> None:
     """Success (training tasks, and held-out ones if any) against training steps, as PNG."""
     import matplotlib
