@@ -71,12 +71,12 @@ class ExperimentConfig:
 TRIAL_FLAGS = {
     "learn": ("--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every", "--eval-episodes", "--json",
               "--resume"),
-    "train-baseline": ("--encoder", "--steps", "--tasks", "--seed", "--out", "--eval-every", "--eval-episodes",
-                       "--channels", "--checkpoint-every", "--resume"),
+    "train-baseline": ("--encoder", "--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every",
+                       "--eval-episodes", "--channels", "--checkpoint-every", "--resume"),
 }
-"""The flags of each trial command that the experiment sets itself (``--learn-args`` and
-``--baseline-args`` may not; ``--epsilon-decay-steps`` is the experiment's default, which
-``--baseline-args`` may override)."""
+"""The flags of each trial command that the experiment sets itself, or whose task set it fixes
+(``--learn-args`` and ``--baseline-args`` may not; ``--epsilon-decay-steps`` is the
+experiment's default, which ``--baseline-args`` may override)."""
 
 
 def extra_args(cfg: ExperimentConfig, agent: str) -> list[str]:

@@ -116,7 +116,7 @@ class OffPolicyTrainer:
         """Continue from the checkpoint in ``out``; a run with other ``resume_keys`` is refused."""
         tensors, meta = read_safetensors(self.out / self.state_file)
         saved = json.loads(meta["config"])
-        mismatched = {k for k in self.resume_keys if saved[k] != getattr(self.cfg, k)}
+        mismatched = {k for k in self.resume_keys if saved.get(k) != getattr(self.cfg, k)}   # absent: None
         if mismatched:
             raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
 

@@ -94,6 +94,21 @@ def test_held_out_run_trains_on_one_half_and_evaluates_both(tmp_path):
         BaselineTrainer(cfg).run(progress=lambda _: None)
 
 
+def test_a_run_on_listed_tasks_trains_and_evaluates_on_those_alone(tmp_path):
+    cfg = tiny(tmp_path, 128)
+    cfg.task_ids = "150,0"
+    trainer = BaselineTrainer(cfg)
+    assert trainer.train_tasks == [TASKS[150], TASKS[0]] and trainer.held_out == []
+    assert set(np.unique(trainer.task)) <= {150, 0}
+    summary = trainer.run(progress=lambda _: None)
+    assert set(trainer.last_eval["train"]["success"]) == {TASKS[150].instruction, TASKS[0].instruction}
+    assert "held_out_mean" not in summary
+    resumed = tiny(tmp_path, 256, resume=True)
+    resumed.task_ids = "150"
+    with pytest.raises(CheckpointError, match="task_ids"):
+        BaselineTrainer(resumed).run(progress=lambda _: None)
+
+
 def test_a_short_run_learns_measurably(tmp_path):
     """The TD loss on a fixed replay batch falls with training (the agent fits its targets)."""
     trainer = BaselineTrainer(tiny(tmp_path, 10**9))

@@ -1,7 +1,9 @@
 """The 162 tasks: templates, ground truth and goal sets."""
 
 from cerlla.domain.attributes import COLOURS, OBJECTS, TYPES
-from cerlla.domain.tasks import TASKS, task_by_instruction
+import pytest
+
+from cerlla.domain.tasks import TASKS, task_by_instruction, tasks_by_numbers
 
 
 def test_there_are_162_distinct_tasks():
@@ -41,3 +43,11 @@ def test_goal_sets_follow_the_instruction_semantics():
             assert goals == {(colour, kind)}
     assert len(task_by_instruction("pick up an object that is not red or not a key").goals) == 17
     assert len(task_by_instruction("pick up a key or a red object").goals) == 8
+
+
+def test_task_numbers_name_tasks_in_order_and_a_bad_entry_by_its_position():
+    assert tasks_by_numbers("150, 0") == [TASKS[150], TASKS[0]]
+    for text, message in (("3,162", "task number 2 of '3,162' is '162'"), ("3,,4", "task number 2"),
+                          ("x", "task number 1 of 'x' is 'x'"), ("5,7,5", "task number 3 .*listed twice")):
+        with pytest.raises(ValueError, match=message):
+            tasks_by_numbers(text)

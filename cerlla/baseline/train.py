@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -48,6 +49,8 @@ class BaselineConfig(LoopConfig):
                        choices=ENCODERS)
     tasks: str = arg("all", "train on all 162 tasks, or on a seeded half (evaluated on both halves)",
                      choices=("all", "half"))
+    task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to train and evaluate on "
+                                        "instead (e.g. a sanity check on a few tasks)")
     steps: int = arg(200_000, "environment steps of experience")
     seed: int = arg(0, "random seed (also the half split, as in `cerlla learn`)")
     out: str = arg("runs/baseline", "run directory: checkpoints, log.csv, curve.png")
@@ -86,7 +89,7 @@ class BaselineTrainer(OffPolicyTrainer):
     """The baseline agent's training loop, state and checkpoints (exact resume)."""
 
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
-    resume_keys = ("encoder", "tasks", "channels", "num_envs", "buffer_size", "seed")
+    resume_keys = ("encoder", "tasks", "task_ids", "channels", "num_envs", "buffer_size", "seed")
     loop_arrays = ("frames", "task")
 
     def __init__(self, cfg: BaselineConfig):
@@ -94,7 +97,7 @@ class BaselineTrainer(OffPolicyTrainer):
         self.out = Path(cfg.out)
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed)
+        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed, cfg.task_ids)
         instructions = [t.instruction for t in TASKS]                       # the network indexes all 162
         table = None
         if cfg.encoder == "mpnet" and cfg.resume and (self.out / STATE_FILE).exists():

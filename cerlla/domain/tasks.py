@@ -88,3 +88,19 @@ def task_by_instruction(instruction: str) -> Task:
         return TASKS[TASK_INDEX[instruction]]
     except KeyError:
         raise KeyError(f"no task has the instruction {instruction!r}; `cerlla tasks` lists them") from None
+
+
+def tasks_by_numbers(text: str) -> list[Task]:
+    """The tasks that a comma-separated list of task numbers names (``"150,144"``; `cerlla tasks`
+    numbers them 0..161), in the list's order; a bad entry is named with its position."""
+    tasks, seen = [], set()
+    for position, entry in enumerate(text.split(","), start=1):
+        entry = entry.strip()
+        if not entry.isdigit() or int(entry) >= len(TASKS):
+            raise ValueError(f"task number {position} of {text!r} is {entry!r}: expected a number in "
+                             f"0..{len(TASKS) - 1} (`cerlla tasks` lists them)")
+        if int(entry) in seen:
+            raise ValueError(f"task number {position} of {text!r} ({entry}) is listed twice")
+        seen.add(int(entry))
+        tasks.append(TASKS[int(entry)])
+    return tasks

@@ -49,7 +49,7 @@ import torch
 
 from cerlla.config import arg
 from cerlla.domain.expression import SYMBOLS, ExpressionError, evaluate, length, parse
-from cerlla.domain.tasks import TASKS, Task
+from cerlla.domain.tasks import TASKS, Task, tasks_by_numbers
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
@@ -134,8 +134,11 @@ class LearnConfig:
         return replace(self, **changes)
 
 
-def split_tasks(mode: str, seed: int) -> tuple[list[Task], list[Task]]:
-    """``(train, held_out)``: all tasks and none, or a seeded random 81/81 split."""
+def split_tasks(mode: str, seed: int, task_numbers: str | None = None) -> tuple[list[Task], list[Task]]:
+    """``(train, held_out)``: all tasks and none, a seeded random 81/81 split, or (``task_numbers``
+    given, e.g. ``"150,144"``) those tasks and none."""
+    if task_numbers:
+        return tasks_by_numbers(task_numbers), []
     if mode == "all":
         return list(TASKS), []
     order = np.random.default_rng(seed).permutation(len(TASKS))
@@ -176,9 +179,7 @@ class Learner:
         self.out = Path(cfg.out)
         self.progress = progress
         self.wvf = load_wvf(cfg.wvf)
-        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed)
-        if cfg.task_ids:
-            self.train_tasks, self.held_out = [TASKS[int(i)] for i in cfg.task_ids.split(",")], []
+        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed, cfg.task_ids)
         self.out.mkdir(parents=True, exist_ok=True)
         if not cfg.resume:
             for name in (STORE_FILE, STATE_FILE, LOG_FILE):
