@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from cerlla.baseline.encoders import MPNET_DIM, GRUEncoder, MPNetEncoder, make_encoder, vocabulary
-from cerlla.baseline.model import BabyAIQNetwork
+from cerlla.baseline.model import EGOCENTRIC_SIZE, BabyAIQNetwork, egocentric
 from cerlla.baseline.train import LOG_FILE, STATE_FILE, BaselineConfig, BaselineTrainer
 from cerlla.domain.tasks import TASKS
 from cerlla.env.vector import PickUpVectorEnv
@@ -63,18 +63,49 @@ def test_the_learners_cell_code_path_gives_the_values_of_the_pixels():
         assert torch.allclose(net.from_codes(codes, net.encoder(task)), net(frames, task), atol=1e-5)
 
 
-def tiny(out, steps, encoder="gru", tasks="all", resume=False):
-    return BaselineConfig(encoder=encoder, tasks=tasks, steps=steps, out=str(out), channels=8, num_envs=8,
+def test_the_egocentric_view_puts_the_agent_in_the_centre_facing_up():
+    from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE, WALL, FrameCodec
+
+    room = torch.full((1, 7, 7), EMPTY)
+    room[0, 0, :] = room[0, -1, :] = room[0, :, 0] = room[0, :, -1] = WALL
+    room[0, 3, 2] = AGENT_CODE + 0                       # x 2, y 3, facing right (+x)
+    room[0, 3, 4] = OBJECT_CODE + 5                      # two cells ahead
+    room[0, 4, 2] = OBJECT_CODE + 7                      # one cell to its right (+y when facing +x)
+    view = egocentric(room)[0]
+    assert view.shape == (EGOCENTRIC_SIZE, EGOCENTRIC_SIZE) == (9, 9)
+    assert view[4, 4] == AGENT_CODE + 3 and view[2, 4] == OBJECT_CODE + 5 and view[4, 5] == OBJECT_CODE + 7
+    assert view[5, 4] == EMPTY and view[6, 4] == WALL and (view[7:] == WALL).all()    # behind: x 1, then walls
+    assert view[4, 3] == view[4, 2] == EMPTY and view[4, 1] == WALL                  # left: y 2, 1, the wall
+    for turns in (1, 2, 3):                              # turning the room turns the agent: the same view
+        turned = torch.rot90(room, turns, dims=(1, 2)).clone()
+        at = turned >= AGENT_CODE
+        turned[at] = AGENT_CODE + (0 - turns) % 4        # rot90 is counter-clockwise on screen
+        assert torch.equal(egocentric(turned)[0], view)
+    obs, _ = PickUpVectorEnv(32).reset(seed=1)           # real rooms: every tile inside the walls is seen
+    codes = torch.from_numpy(FrameCodec().encode(obs["image"]))
+    views = egocentric(codes)
+    assert (views[:, 4, 4] >= AGENT_CODE).all()
+    for room_codes, seen in zip(codes, views):
+        inner = room_codes[1:-1, 1:-1]
+        assert sorted(inner[inner < AGENT_CODE].tolist()) == sorted(seen[(seen != WALL) & (seen < AGENT_CODE)].tolist())
+
+
+def tiny(out, steps, encoder="gru", tasks="all", resume=False, view="room"):
+    return BaselineConfig(encoder=encoder, tasks=tasks, steps=steps, out=str(out), view=view, channels=8, num_envs=8,
                           steps_per_update=8, batch_size=16, buffer_size=2_000, learning_starts=64,
                           eval_every=10**9, checkpoint_every=128, eval_episodes=1, resume=resume)
 
 
-def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path):
-    straight = BaselineTrainer(tiny(tmp_path / "a", 256))
+@pytest.mark.parametrize("view", ["room", "egocentric"])
+def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path, view):
+    straight = BaselineTrainer(tiny(tmp_path / "a", 256, view=view))
     summary = straight.run(progress=lambda _: None)
     assert summary["env_steps"] == 256 and 0.0 <= summary["train_mean"] <= 1.0
-    BaselineTrainer(tiny(tmp_path / "b", 128)).run(progress=lambda _: None)
-    resumed = BaselineTrainer(tiny(tmp_path / "b", 256, resume=True))
+    BaselineTrainer(tiny(tmp_path / "b", 128, view=view)).run(progress=lambda _: None)
+    other = "room" if view == "egocentric" else "egocentric"
+    with pytest.raises(CheckpointError, match="view"):
+        BaselineTrainer(tiny(tmp_path / "b", 256, resume=True, view=other)).run(progress=lambda _: None)
+    resumed = BaselineTrainer(tiny(tmp_path / "b", 256, resume=True, view=view))
     resumed.run(progress=lambda _: None)
     assert resumed.counter["train"] == 256 and resumed.updates == straight.updates
     for (name, p), q in zip(straight.online.state_dict().items(), resumed.online.state_dict().values()):

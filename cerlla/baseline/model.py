@@ -7,6 +7,10 @@ the instruction embedding with residual connections (``res``), a global max
 pool (``endpool``), then the head: BabyAI's actor shape (128 -> 64, tanh ->
 actions), here giving one action value per action (DQN, as the paper trains
 its baselines).  No memory: the room is fully observed.
+
+BabyAI's agent sees the world from where it stands, facing up; the paper's
+frames show the room from above.  :func:`egocentric` turns a frame's cell
+codes into the first (the same tiles, moved), and the network takes either.
 """
 
 from __future__ import annotations
@@ -15,11 +19,46 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cerlla.env.render import tile_table
+from cerlla.env.layout import GRID_SIZE
+from cerlla.env.render import AGENT_CODE, WALL, tile_table
+from cerlla.env.vector import DIR_TO_VEC
 from cerlla.wvf.network import NUM_ACTIONS
 
 IMAGE_DIM = 128
 """BabyAI's ``image_dim``: the channels of every convolution (``res`` needs them equal)."""
+
+
+EGOCENTRIC_SIZE = 2 * (GRID_SIZE - 2) - 1
+"""Cells per side of the egocentric view (9): every cell inside the walls, from any cell inside them."""
+FACING_UP = 3
+"""Minigrid's direction "up" (0 right, 1 down, 2 left, 3 up)."""
+
+
+def egocentric(codes: torch.Tensor) -> torch.Tensor:
+    """``(B, 7, 7)`` cell codes (row = y, column = x) -> ``(B, 9, 9)``: the room as the agent
+    sees it, standing in the centre cell and facing up (row 0 is four cells ahead, column 0
+    four to its left; its own tile shows it facing up); cells beyond the grid read
+    :data:`WALL`.  The same tiles, moved: what BabyAI's network was built to look at."""
+    b, side = codes.shape[0], codes.shape[-1]
+    flat = codes.long().flatten(1)                                              # (B, 49)
+    at = (flat >= AGENT_CODE).long().argmax(1)                                  # the agent's cell
+    direction = flat.gather(1, at[:, None]).squeeze(1) - AGENT_CODE
+    vec = torch.as_tensor(DIR_TO_VEC)
+    ahead, right = vec[direction], vec[(direction + 1) % 4]                     # (B, 2): (dx, dy)
+    offset = torch.arange(EGOCENTRIC_SIZE) - EGOCENTRIC_SIZE // 2
+    steps_ahead, steps_right = -offset[:, None], offset[None, :]               # (9, 1), (1, 9)
+    x = (at % side)[:, None, None] + steps_ahead * ahead[:, 0, None, None] + steps_right * right[:, 0, None, None]
+    y = (at // side)[:, None, None] + steps_ahead * ahead[:, 1, None, None] + steps_right * right[:, 1, None, None]
+    inside = (x >= 0) & (x < side) & (y >= 0) & (y < side)
+    cell = (y.clamp(0, side - 1) * side + x.clamp(0, side - 1)).flatten(1)
+    view = torch.where(inside, flat.gather(1, cell).view(b, EGOCENTRIC_SIZE, EGOCENTRIC_SIZE), WALL)
+    view[:, EGOCENTRIC_SIZE // 2, EGOCENTRIC_SIZE // 2] = AGENT_CODE + FACING_UP
+    return view
+
+
+VIEWS = {"room": lambda codes: codes, "egocentric": egocentric}
+"""What the network is shown of ``(B, 7, 7)`` cell codes: the room from above (the paper's
+frame) or :func:`egocentric`."""
 
 
 class FiLM(nn.Module):
@@ -80,7 +119,8 @@ class BabyAIQNetwork(nn.Module):
         return self.values(pixels, self.encoder(task))
 
     def from_codes(self, codes: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
-        """The action values of the frames that ``(B, 7, 7)`` cell codes render, given ``(B, dim)``
+        """The action values of the frames that ``(B, H, W)`` cell codes render (``(B, 7, 7)``
+        from above, or ``(B, 9, 9)``: :func:`egocentric`), given ``(B, dim)``
         instruction embeddings (``self.encoder(task)``) -> ``(B, 7)``.
 
         The ``pixels`` convolution (kernel = stride = one tile) sees one tile at a time, so it is

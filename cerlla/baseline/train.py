@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from cerlla.baseline.encoders import ENCODERS, make_encoder
-from cerlla.baseline.model import BabyAIQNetwork
+from cerlla.baseline.model import VIEWS, BabyAIQNetwork
 from cerlla.config import arg
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.render import FrameCodec
@@ -54,6 +54,9 @@ class BaselineConfig(LoopConfig):
     steps: int = arg(200_000, "environment steps of experience")
     seed: int = arg(0, "random seed (also the half split, as in `cerlla learn`)")
     out: str = arg("runs/baseline", "run directory: checkpoints, log.csv, curve.png")
+    view: str = arg("room", "what the network sees: 'room' (the paper's frame, from above) or 'egocentric' "
+                            "(the same tiles moved so the agent stands in the centre facing up, as BabyAI's agent "
+                            "sees the world)", choices=tuple(VIEWS))
     channels: int = arg(128, "channels of every convolution (BabyAI: 128; 32 makes an update ~10x cheaper on a CPU)")
     num_envs: int = arg(16, "rooms stepped together")
     steps_per_update: int = arg(4, "environment steps per gradient update")
@@ -89,7 +92,7 @@ class BaselineTrainer(OffPolicyTrainer):
     """The baseline agent's training loop, state and checkpoints (exact resume)."""
 
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
-    resume_keys = ("encoder", "tasks", "task_ids", "channels", "num_envs", "buffer_size", "seed")
+    resume_keys = ("encoder", "tasks", "task_ids", "view", "channels", "num_envs", "buffer_size", "seed")
     loop_arrays = ("frames", "task")
 
     def __init__(self, cfg: BaselineConfig):
@@ -108,6 +111,7 @@ class BaselineTrainer(OffPolicyTrainer):
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()                                  # batch norm: the online net's running statistics
         self.optimizer = torch.optim.Adam([p for p in self.online.parameters() if p.requires_grad], lr=cfg.lr)
+        self.view = VIEWS[cfg.view]
         self.replay = TransitionReplay(cfg.buffer_size)
         self.codec = FrameCodec()
         self.env = PickUpVectorEnv(cfg.num_envs, tasks=self.train_tasks)
@@ -121,11 +125,15 @@ class BaselineTrainer(OffPolicyTrainer):
 
     # ------------------------------------------------------------ acting and learning
 
+    def values(self, network: BabyAIQNetwork, codes: np.ndarray, instruction: torch.Tensor) -> torch.Tensor:
+        """``network``'s ``(n, 7)`` action values of ``(n, 7, 7)`` cell codes in the run's view."""
+        return network.from_codes(self.view(torch.from_numpy(codes)), instruction)
+
     @torch.no_grad()
     def action_values(self, frames: np.ndarray, task: np.ndarray) -> torch.Tensor:
         """``(n, 56, 56, 3) uint8`` frames, ``(n,)`` task indices -> ``(n, 7)`` online Q values."""
         self.online.eval()
-        values = self.online(torch.as_tensor(frames), torch.as_tensor(task))
+        values = self.values(self.online, self.codec.encode(frames), self.online.encoder(torch.as_tensor(task)))
         self.online.train()
         return values
 
@@ -148,14 +156,14 @@ class BaselineTrainer(OffPolicyTrainer):
         (:meth:`BabyAIQNetwork.from_codes`; a transition's two frames share its instruction)."""
         c = self.cfg
         b = self.replay.sample(self.rng, c.batch_size)
-        codes, next_codes = torch.from_numpy(b["obs"]), torch.from_numpy(b["next_obs"])
         task = torch.from_numpy(b["task"])
         instruction = self.online.encoder(task)
         with torch.no_grad():
-            best = self.online.from_codes(next_codes, instruction.detach()).argmax(-1, keepdim=True)
-            next_value = self.target.from_codes(next_codes, self.target.encoder(task)).gather(-1, best).squeeze(-1)
+            best = self.values(self.online, b["next_obs"], instruction.detach()).argmax(-1, keepdim=True)
+            next_value = self.values(self.target, b["next_obs"], self.target.encoder(task)).gather(-1, best).squeeze(-1)
             y = torch.from_numpy(b["reward"]) + c.gamma * next_value * torch.from_numpy(~b["terminated"])
-        q = self.online.from_codes(codes, instruction).gather(-1, torch.from_numpy(b["action"])[:, None]).squeeze(-1)
+        action = torch.from_numpy(b["action"])[:, None]
+        q = self.values(self.online, b["obs"], instruction).gather(-1, action).squeeze(-1)
         return self.apply_gradient(F.smooth_l1_loss(q, y))
 
     def success(self, tasks: list[Task], seed: int) -> np.ndarray:
