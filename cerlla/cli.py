@@ -278,6 +278,8 @@ class BenchBaselineConfig:
 
     encoder: str = arg("gru", "instruction encoder: 'gru' or 'mpnet'", choices=("gru", "mpnet"))
     channels: str = arg("32,128", "comma-separated widths to time (BabyAI: 128)")
+    view: str = arg("room", "what the network sees: 'room' (7x7 cells) or 'egocentric' (9x9)",
+                    choices=("room", "egocentric"))
     updates: int = arg(30, "updates timed at each width (the median is reported)")
     json: bool = arg(False, "print the result as JSON (one object per width, in a list)")
 
@@ -298,7 +300,8 @@ def median_seconds(step: Callable[[], object], repeats: int, warm_up: bool = Tru
     return float(np.median(times))
 
 
-def bench_updates(encoder: str = "gru", channels: int = 32, updates: int = 30, seed: int = 0) -> dict:
+def bench_updates(encoder: str = "gru", channels: int = 32, updates: int = 30, seed: int = 0,
+                  view: str = "room") -> dict:
     """Median milliseconds of one learner update (:meth:`BaselineTrainer.update`, batch 64) and of
     one acting step of the 16 rooms (:meth:`BaselineTrainer.collect`; its 64 timed steps fill the
     replay); nothing is written."""
@@ -309,20 +312,20 @@ def bench_updates(encoder: str = "gru", channels: int = 32, updates: int = 30, s
     from cerlla.baseline.train import BaselineConfig, BaselineTrainer
 
     with tempfile.TemporaryDirectory() as out:
-        trainer = BaselineTrainer(BaselineConfig(encoder=encoder, channels=channels, seed=seed, out=out))
+        trainer = BaselineTrainer(BaselineConfig(encoder=encoder, channels=channels, seed=seed, out=out, view=view))
         collect_ms = round(1000 * median_seconds(trainer.collect, 64, warm_up=False), 2)
-        return {"encoder": encoder, "channels": channels, "batch": trainer.cfg.batch_size,
+        return {"encoder": encoder, "channels": channels, "view": view, "batch": trainer.cfg.batch_size,
                 "update_ms": round(1000 * median_seconds(trainer.update, updates), 2), "collect_ms": collect_ms,
                 "num_envs": trainer.cfg.num_envs, "threads": torch.get_num_threads()}
 
 
 def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
-    results = [bench_updates(cfg.encoder, int(c), cfg.updates) for c in cfg.channels.split(",")]
+    results = [bench_updates(cfg.encoder, int(c), cfg.updates, view=cfg.view) for c in cfg.channels.split(",")]
     if cfg.json:
         print(json.dumps(results))
     else:
         for r in results:
-            print(f"{r['encoder']}, {r['channels']} channels: update {r['update_ms']} ms (batch {r['batch']}), "
+            print(f"{r['encoder']}, {r['channels']} channels, {r['view']} view: update {r['update_ms']} ms (batch {r['batch']}), "
                   f"acting step {r['collect_ms']} ms ({r['num_envs']} rooms), {r['threads']} threads")
 
 
