@@ -431,7 +431,8 @@ def plot_experiment(out: str | Path) -> dict:
         for name in series:
             s = summary[name]
             agent = name.split("/")[0]
-            line, = ax.plot(s["steps"], s["mean"], label=f"{LABELS.get(agent, agent)} ({trial_count(s['trials'])})")
+            line, = ax.plot(s["steps"], s["mean"], marker="o", ms=3,          # a point where a trial evaluated
+                            label=f"{LABELS.get(agent, agent)} ({trial_count(s['trials'])})")
             ax.fill_between(s["steps"], s["low"], s["high"], color=line.get_color(), alpha=0.2)
         if oracle in summary:
             ax.axhline(float(np.mean(summary[oracle]["mean"])), ls="--", c="k", label="oracle")
