@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -116,7 +116,8 @@ class OffPolicyTrainer:
         """Continue from the checkpoint in ``out``; a run with other ``resume_keys`` is refused."""
         tensors, meta = read_safetensors(self.out / self.state_file)
         saved = json.loads(meta["config"])
-        mismatched = {k for k in self.resume_keys if saved.get(k) != getattr(self.cfg, k)}   # absent: None
+        defaults = {f.name: f.default for f in fields(self.cfg)}    # a key newer than the run: its default then
+        mismatched = {k for k in self.resume_keys if saved.get(k, defaults[k]) != getattr(self.cfg, k)}
         if mismatched:
             raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
 

@@ -114,6 +114,23 @@ def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path, view):
     assert len((tmp_path / "b" / LOG_FILE).read_text().splitlines()) == 3         # header, 128, 256
 
 
+def test_a_run_saved_before_a_setting_existed_resumes_with_that_settings_default(tmp_path):
+    import json
+
+    from cerlla.wvf.checkpoint import atomic_save, read_safetensors
+
+    BaselineTrainer(tiny(tmp_path, 128)).run(progress=lambda _: None)
+    tensors, meta = read_safetensors(tmp_path / STATE_FILE)
+    saved = json.loads(meta["config"])
+    del saved["view"], saved["task_ids"]                 # as a checkpoint of the code before them
+    atomic_save(tensors, tmp_path / STATE_FILE, {**meta, "config": json.dumps(saved)})
+    with pytest.raises(CheckpointError, match="view"):
+        BaselineTrainer(tiny(tmp_path, 256, resume=True, view="egocentric")).run(progress=lambda _: None)
+    resumed = BaselineTrainer(tiny(tmp_path, 256, resume=True))
+    resumed.run(progress=lambda _: None)
+    assert resumed.counter["train"] == 256
+
+
 def test_held_out_run_trains_on_one_half_and_evaluates_both(tmp_path):
     trainer = BaselineTrainer(tiny(tmp_path, 128, encoder="mpnet", tasks="half"))
     trained = {TASKS[i].instruction for i in np.unique(trainer.task)}
