@@ -325,8 +325,8 @@ def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
         print(json.dumps(results))
     else:
         for r in results:
-            print(f"{r['encoder']}, {r['channels']} channels, {r['view']} view: update {r['update_ms']} ms (batch {r['batch']}), "
-                  f"acting step {r['collect_ms']} ms ({r['num_envs']} rooms), {r['threads']} threads")
+            print(f"{r['encoder']}, {r['channels']} channels, {r['view']} view: update {r['update_ms']} ms "
+                  f"(batch {r['batch']}), acting step {r['collect_ms']} ms ({r['num_envs']} rooms), {r['threads']} threads")
 
 
 def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:

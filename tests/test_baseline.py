@@ -81,6 +81,8 @@ def test_the_egocentric_view_puts_the_agent_in_the_centre_facing_up():
         at = turned >= AGENT_CODE
         turned[at] = AGENT_CODE + (0 - turns) % 4        # rot90 is counter-clockwise on screen
         assert torch.equal(egocentric(turned)[0], view)
+    with pytest.raises(ValueError, match="frame 1 of the batch shows no agent"):
+        egocentric(torch.stack([room[0], torch.full((7, 7), EMPTY)]))
     obs, _ = PickUpVectorEnv(32).reset(seed=1)           # real rooms: every tile inside the walls is seen
     codes = torch.from_numpy(FrameCodec().encode(obs["image"]))
     views = egocentric(codes)

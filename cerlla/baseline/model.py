@@ -41,7 +41,10 @@ def egocentric(codes: torch.Tensor) -> torch.Tensor:
     :data:`WALL`.  The same tiles, moved: what BabyAI's network was built to look at."""
     b, side = codes.shape[0], codes.shape[-1]
     flat = codes.long().flatten(1)                                              # (B, 49)
-    at = (flat >= AGENT_CODE).long().argmax(1)                                  # the agent's cell
+    agent = flat >= AGENT_CODE
+    if not agent.any(1).all():
+        raise ValueError(f"frame {int((~agent.any(1)).nonzero()[0])} of the batch shows no agent")
+    at = agent.long().argmax(1)                                                 # the agent's cell
     direction = flat.gather(1, at[:, None]).squeeze(1) - AGENT_CODE
     vec = torch.as_tensor(DIR_TO_VEC)
     ahead, right = vec[direction], vec[(direction + 1) % 4]                     # (B, 2): (dx, dy)
