@@ -89,7 +89,8 @@ def test_the_egocentric_view_puts_the_agent_in_the_centre_facing_up():
     assert (views[:, 4, 4] >= AGENT_CODE).all()
     for room_codes, seen in zip(codes, views):
         inner = room_codes[1:-1, 1:-1]
-        assert sorted(inner[inner < AGENT_CODE].tolist()) == sorted(seen[(seen != WALL) & (seen < AGENT_CODE)].tolist())
+        objects_and_floor = seen[(seen != WALL) & (seen < AGENT_CODE)]
+        assert sorted(inner[inner < AGENT_CODE].tolist()) == sorted(objects_and_floor.tolist())
 
 
 def tiny(out, steps, encoder="gru", tasks="all", resume=False, view="room"):

@@ -78,10 +78,10 @@ def test_bench_env_json():
 def test_bench_baseline_times_an_update_at_each_width():
     out = json.loads(cerlla("bench", "baseline", "--json", "--channels", "8,16", "--updates", "2").stdout)
     assert [r["channels"] for r in out] == [8, 16] and {r["view"] for r in out} == {"room"}
+    assert all(r["update_ms"] > 0 and r["collect_ms"] > 0 and r["batch"] == 64 for r in out)
     out = json.loads(cerlla("bench", "baseline", "--json", "--channels", "8", "--updates", "2", "--view",
                             "egocentric").stdout)
     assert out[0]["view"] == "egocentric" and out[0]["update_ms"] > 0
-    assert all(r["update_ms"] > 0 and r["collect_ms"] > 0 and r["batch"] == 64 for r in out)
 
 
 def test_bench_parse_times_the_beam_and_both_ways_of_fine_tuning():

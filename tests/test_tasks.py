@@ -1,8 +1,8 @@
 """The 162 tasks: templates, ground truth and goal sets."""
 
-from cerlla.domain.attributes import COLOURS, OBJECTS, TYPES
 import pytest
 
+from cerlla.domain.attributes import COLOURS, OBJECTS, TYPES
 from cerlla.domain.tasks import TASKS, task_by_instruction, tasks_by_numbers
 
 
