@@ -326,7 +326,8 @@ def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
     else:
         for r in results:
             print(f"{r['encoder']}, {r['channels']} channels, {r['view']} view: update {r['update_ms']} ms "
-                  f"(batch {r['batch']}), acting step {r['collect_ms']} ms ({r['num_envs']} rooms), {r['threads']} threads")
+                  f"(batch {r['batch']}), acting step {r['collect_ms']} ms ({r['num_envs']} rooms), "
+                  f"{r['threads']} threads")
 
 
 def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
