@@ -129,16 +129,21 @@ class BaselineTrainer(OffPolicyTrainer):
         """``network``'s ``(n, 7)`` action values of ``(n, 7, 7)`` cell codes in the run's view."""
         return network.from_codes(self.view(torch.from_numpy(codes)), instruction)
 
-    @torch.no_grad()
     def action_values(self, frames: np.ndarray, task: np.ndarray) -> torch.Tensor:
         """``(n, 56, 56, 3) uint8`` frames, ``(n,)`` task indices -> ``(n, 7)`` online Q values."""
+        return self.code_action_values(self.codec.encode(frames), task)
+
+    @torch.no_grad()
+    def code_action_values(self, codes: np.ndarray, task: np.ndarray) -> torch.Tensor:
+        """:meth:`action_values` of frames already as ``(n, 7, 7)`` cell codes."""
         self.online.eval()
-        values = self.values(self.online, self.codec.encode(frames), self.online.encoder(torch.as_tensor(task)))
+        values = self.values(self.online, codes, self.online.encoder(torch.as_tensor(task)))
         self.online.train()
         return values
 
     def collect(self) -> None:
-        greedy = self.action_values(self.frames, self.task).argmax(-1).numpy()
+        codes = self.codec.encode(self.frames)                   # acted on, then replayed
+        greedy = self.code_action_values(codes, self.task).argmax(-1).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon()
         actions = np.where(explore, self.rng.integers(0, NUM_ACTIONS, len(greedy)), greedy)
         obs, reward, terminated, truncated, info = self.env.step(actions)
@@ -146,7 +151,7 @@ class BaselineTrainer(OffPolicyTrainer):
         ended = terminated | truncated
         if ended.any():
             next_frames[ended] = info["final_obs"]["image"][ended]
-        self.replay.add(obs=self.codec.encode(self.frames), next_obs=self.codec.encode(next_frames),
+        self.replay.add(obs=codes, next_obs=self.codec.encode(next_frames),
                         task=self.task, action=actions, reward=reward.astype(np.float32), terminated=terminated)
         self.frames, self.task = obs["image"], self.task_index[self.env.task]
         self.counter.add("train", len(actions))
