@@ -56,6 +56,9 @@ class ExperimentConfig:
     cerlla_steps: int = arg(150_000, "CERLLA's budget of environment steps after pretraining")
     baseline_steps: int = arg(200_000, "each baseline's budget of environment steps (paper: 21M)")
     eval_every: int = arg(25_000, "environment steps between evaluations on all tasks, for every agent")
+    cerlla_eval_every: Optional[int] = arg(None, "CERLLA's own interval between evaluations (default: --eval-every): "
+                                                 "it learns in far fewer steps, so a finer one shows where it passes "
+                                                 "the baselines")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     learn_args: str = arg("", "more `cerlla learn` flags for every cerlla trial, after an '=': "
                               "--learn-args='--no-augment' or --learn-args='--llm openai:gpt-4o'")
@@ -99,7 +102,8 @@ def extra_args(cfg: ExperimentConfig, agent: str) -> list[str]:
 def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -> list[str]:
     """The ``cerlla`` command line of one trial."""
     tasks = "all" if cfg.kind == "simultaneous" else "half"
-    common = ["--tasks", tasks, "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(cfg.eval_every),
+    every = cfg.cerlla_eval_every if agent == "cerlla" and cfg.cerlla_eval_every else cfg.eval_every
+    common = ["--tasks", tasks, "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(every),
               "--eval-episodes", str(cfg.eval_episodes)] + (["--resume"] if cfg.resume else [])
     if agent == "cerlla":
         return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common + extra_args(cfg, agent)

@@ -134,6 +134,18 @@ def test_baseline_args_reach_every_baseline_trial_and_may_set_its_exploration(tm
     assert not (tmp_path / "baseline").exists()
 
 
+def test_cerlla_may_be_evaluated_more_often_than_the_baselines(tmp_path):
+    from cerlla.experiments import trial_command
+
+    def every(cfg, agent):
+        command = trial_command(cfg, agent, 0, tmp_path / agent)
+        return int(command[command.index("--eval-every") + 1])
+
+    cfg = tiny(tmp_path, cerlla_eval_every=32)
+    assert (every(cfg, "cerlla"), every(cfg, "baseline"), every(cfg, "lm-baseline")) == (32, 128, 128)
+    assert every(tiny(tmp_path), "cerlla") == 128
+
+
 def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
     cmd = [sys.executable, "-m", "cerlla.cli", "experiment", "simultaneous", "--agents", "baseline", "--trials", "1",
            "--baseline-steps", "768", "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8",
