@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
+from cerlla.baseline import ENCODERS, VIEWS
 from cerlla.config import add_config, arg, config_from_args
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 
@@ -276,10 +277,10 @@ class BenchBaselineConfig:
     """Cost of the baseline agent: one learner update (batch 64) and one acting step of its 16
     rooms, at each width."""
 
-    encoder: str = arg("gru", "instruction encoder: 'gru' or 'mpnet'", choices=("gru", "mpnet"))
+    encoder: str = arg("gru", "instruction encoder: 'gru' or 'mpnet'", choices=ENCODERS)
     channels: str = arg("32,128", "comma-separated widths to time (BabyAI: 128)")
     view: str = arg("room", "what the network sees: 'room' (7x7 cells) or 'egocentric' (9x9)",
-                    choices=("room", "egocentric"))
+                    choices=VIEWS)
     updates: int = arg(30, "updates timed at each width (the median is reported)")
     json: bool = arg(False, "print the result as JSON (one object per width, in a list)")
 

@@ -59,7 +59,7 @@ def egocentric(codes: torch.Tensor) -> torch.Tensor:
     return view
 
 
-VIEWS = {"room": lambda codes: codes, "egocentric": egocentric}
+VIEW_CODES = {"room": lambda codes: codes, "egocentric": egocentric}
 """What the network is shown of ``(B, 7, 7)`` cell codes: the room from above (the paper's
 frame) or :func:`egocentric`."""
 

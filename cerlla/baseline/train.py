@@ -23,8 +23,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cerlla.baseline.encoders import ENCODERS, make_encoder
-from cerlla.baseline.model import VIEWS, BabyAIQNetwork
+from cerlla.baseline import ENCODERS, VIEWS
+from cerlla.baseline.encoders import make_encoder
+from cerlla.baseline.model import VIEW_CODES, BabyAIQNetwork
 from cerlla.config import arg
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.render import FrameCodec
@@ -56,7 +57,7 @@ class BaselineConfig(LoopConfig):
     out: str = arg("runs/baseline", "run directory: checkpoints, log.csv, curve.png")
     view: str = arg("room", "what the network sees: 'room' (the paper's frame, from above) or 'egocentric' "
                             "(the same tiles moved so the agent stands in the centre facing up, as BabyAI's agent "
-                            "sees the world)", choices=tuple(VIEWS))
+                            "sees the world)", choices=VIEWS)
     channels: int = arg(128, "channels of every convolution (BabyAI: 128; 32 makes an update ~10x cheaper on a CPU)")
     num_envs: int = arg(16, "rooms stepped together")
     steps_per_update: int = arg(4, "environment steps per gradient update")
@@ -111,7 +112,7 @@ class BaselineTrainer(OffPolicyTrainer):
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()                                  # batch norm: the online net's running statistics
         self.optimizer = torch.optim.Adam([p for p in self.online.parameters() if p.requires_grad], lr=cfg.lr)
-        self.view = VIEWS[cfg.view]
+        self.view = VIEW_CODES[cfg.view]
         self.replay = TransitionReplay(cfg.buffer_size)
         self.codec = FrameCodec()
         self.env = PickUpVectorEnv(cfg.num_envs, tasks=self.train_tasks)
