@@ -114,19 +114,25 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
         extra_args(cfg, agent)                                               # last: they may override the decay
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: bool, progress=print) -> None:
     """Run ``(name, run_dir, cerlla arguments)`` trials as processes, ``jobs`` at a time.
 
     Each writes ``run_dir/stdout.log``; its last JSON line becomes ``run_dir/summary.json``
     (which marks the trial finished: finished trials are skipped).  A run directory with
     something in it but no summary is an unfinished trial: without ``resume`` it is an error,
-    raised before any trial starts.  Every process gets ``cores / jobs`` threads.
+    raised before any trial starts.  Every process gets ``cores / jobs`` threads, counting the
+    cores this process may run on (``taskset``, a batch system's CPU set), not the machine's.
     """
     queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
     for _, run_dir, _ in queue:
         if not resume and run_dir.exists() and any(run_dir.iterdir()):
             raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
-    threads = str(max(1, (os.cpu_count() or 1) // max(1, jobs)))
+    threads = str(max(1, usable_cores() // max(1, jobs)))
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
     total, running, done = len(queue), [], 0
     while queue or running:

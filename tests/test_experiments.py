@@ -187,3 +187,11 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     (tmp_path / "no-atoms" / "trial-0" / SUMMARY_FILE).unlink()       # unfinished: only --resume may touch it
     with pytest.raises(FileExistsError):
         run_ablation(cfg)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="CPU affinity is a Linux call")
+def test_usable_cores_are_those_the_process_may_run_on_not_the_machines():
+    """An experiment pinned to one core (as by ``taskset -c 0``) shares one core among its trials."""
+    code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+            "from cerlla.experiments import usable_cores; print(usable_cores())")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "1"
