@@ -34,6 +34,7 @@ from typing import Optional
 
 import numpy as np
 
+from cerlla.baseline import VIEWS
 from cerlla.config import arg
 
 AGENTS = ("cerlla", "oracle", "baseline", "lm-baseline")
@@ -65,6 +66,9 @@ class ExperimentConfig:
     baseline_args: str = arg("", "more `cerlla train-baseline` flags for every baseline trial, after an '=': "
                                  "--baseline-args='--lr 1e-3 --steps-per-update 8'")
     baseline_channels: int = arg(32, "channels of the baselines' convolutions (BabyAI: 128; see the README)")
+    baseline_view: str = arg("egocentric", "what the baselines see: 'egocentric', the room around the agent (the "
+                                           "frame CERLLA's WVF network reads it in), or 'room', the paper's frame "
+                                           "from above", choices=VIEWS)
     jobs: int = arg(2, "trials run at once (each gets cores / jobs threads)")
     out: Optional[str] = arg(None, "experiment directory: one run directory per agent and trial, figures "
                                    "(default: runs/experiment-KIND)")
@@ -75,7 +79,7 @@ TRIAL_FLAGS = {
     "learn": ("--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every", "--eval-episodes", "--json",
               "--resume"),
     "train-baseline": ("--encoder", "--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every",
-                       "--eval-episodes", "--channels", "--checkpoint-every", "--resume"),
+                       "--eval-episodes", "--channels", "--view", "--checkpoint-every", "--resume"),
 }
 """The flags of each trial command that the experiment sets itself, or whose task set it fixes
 (``--learn-args`` and ``--baseline-args`` may not; ``--epsilon-decay-steps`` is the
@@ -110,7 +114,8 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
     encoder = {"baseline": "gru", "lm-baseline": "mpnet"}[agent]
     return ["train-baseline", "--encoder", encoder, "--steps", str(cfg.baseline_steps),
             "--epsilon-decay-steps", str(max(1, cfg.baseline_steps // 2)),     # explore over the first half
-            "--channels", str(cfg.baseline_channels), "--checkpoint-every", str(cfg.eval_every)] + common + \
+            "--channels", str(cfg.baseline_channels), "--view", cfg.baseline_view,
+            "--checkpoint-every", str(cfg.eval_every)] + common + \
         extra_args(cfg, agent)                                               # last: they may override the decay
 
 
@@ -171,7 +176,13 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
         extra_args(cfg, agent)
     out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "experiment.json").write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials}))
+    record = out / "experiment.json"
+    before = json.loads(record.read_text()) if record.exists() else {}
+    if before.get("baseline_view", cfg.baseline_view) != cfg.baseline_view:
+        raise ValueError(f"{out}'s baselines see the {before['baseline_view']!r} view: pass --baseline-view "
+                         f"{before['baseline_view']}, or another --out")
+    record.write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
+                                  "baseline_view": cfg.baseline_view}))
     trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))   # seed by seed, so
               for seed in range(cfg.trials) for agent in agents if agent != "oracle"        # a cut run has every
               for run_dir in [out / agent / f"trial-{seed}"]]                               # agent's first trials

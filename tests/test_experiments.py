@@ -115,7 +115,7 @@ def test_learn_args_reach_every_cerlla_trial_and_bad_ones_stop_the_experiment(tm
     assert not (tmp_path / "cerlla").exists()
 
 
-def test_baseline_args_reach_every_baseline_trial_and_may_set_its_exploration(tmp_path):
+def test_baseline_args_reach_every_baseline_trial_and_the_view_is_the_experiments(tmp_path):
     from cerlla.baseline.train import BaselineConfig
     from cerlla.cli import build_parser
     from cerlla.config import config_from_args
@@ -126,9 +126,12 @@ def test_baseline_args_reach_every_baseline_trial_and_may_set_its_exploration(tm
         parsed = build_parser().parse_args(trial_command(cfg, agent, 0, tmp_path / agent))
         trial = config_from_args(parsed._config_cls, parsed)
         assert isinstance(trial, BaselineConfig) and trial.lr == 1e-3 and trial.epsilon_decay_steps == 64
-        assert trial.steps == 256 and trial.channels == 8
+        assert trial.steps == 256 and trial.channels == 8 and trial.view == "egocentric"
+    paper_view = build_parser().parse_args(trial_command(tiny(tmp_path, baseline_view="room"), "baseline", 0, tmp_path))
+    assert config_from_args(paper_view._config_cls, paper_view).view == "room"
     assert "--lr" not in trial_command(cfg, "cerlla", 0, tmp_path)
-    for bad, message in (("--beam 5", "`cerlla train-baseline` has no --beam"), ("--channels 64", "--channels is set")):
+    for bad, message in (("--beam 5", "`cerlla train-baseline` has no --beam"), ("--channels 64", "--channels is set"),
+                         ("--view room", "--view is set")):
         with pytest.raises(ValueError, match=message):
             run_experiment(tiny(tmp_path, baseline_args=bad), progress=lambda _: None)
     assert not (tmp_path / "baseline").exists()
@@ -195,3 +198,11 @@ def test_usable_cores_are_those_the_process_may_run_on_not_the_machines():
     code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
             "from cerlla.experiments import usable_cores; print(usable_cores())")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "1"
+
+
+def test_an_experiment_keeps_the_view_its_baselines_began_with(tmp_path):
+    (tmp_path / "experiment.json").write_text(json.dumps({"kind": "heldout", "agents": ["baseline"], "trials": 2,
+                                                          "baseline_view": "room"}))
+    with pytest.raises(ValueError, match="see the 'room' view: pass --baseline-view room"):
+        run_experiment(tiny(tmp_path), progress=lambda _: None)
+    assert not (tmp_path / "baseline").exists()
