@@ -476,6 +476,30 @@ def run_plot(cfg: PlotConfig) -> None:
     print(json.dumps(plot_experiment(cfg.out)))
 
 
+@dataclass
+class TasksConfig:
+    """A run's last evaluation task by task (a `cerlla learn` or `cerlla train-baseline` directory)."""
+
+    run: str = arg(None, "the run directory", positional=True)
+    json: bool = arg(False, "print the rows as JSON (a list of {task, instruction, right_objects, split, success})")
+
+
+def run_tasks(cfg: TasksConfig) -> None:
+    from cerlla.experiments import run_task_success
+
+    rows = run_task_success(cfg.run)
+    if cfg.json:
+        print(json.dumps(rows))
+        return
+    for split in dict.fromkeys(r["split"] for r in rows):
+        mine = [r for r in rows if r["split"] == split]
+        mean = sum(r["success"] for r in mine) / len(mine)
+        print(f"{split.replace('_', '-')} tasks: {len(mine)}, mean success {mean:.1%}")
+        print("  task  right objects  success  instruction")
+        for r in mine:
+            print(f"  {r['task']:>4}  {r['right_objects']:>13}  {r['success']:>7.1%}  {r['instruction']}")
+
+
 def _commands() -> dict[str, tuple[type, Callable]]:
     from cerlla.ablation import AblationConfig
     from cerlla.baseline.train import BaselineConfig
@@ -486,7 +510,7 @@ def _commands() -> dict[str, tuple[type, Callable]]:
     return {**COMMANDS, "pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
             "parse": (ParseConfig, run_parse), "train-baseline": (BaselineConfig, run_train_baseline),
             "experiment": (ExperimentConfig, run_experiment), "plot": (PlotConfig, run_plot),
-            "ablation": (AblationConfig, run_ablation)}
+            "tasks": (TasksConfig, run_tasks), "ablation": (AblationConfig, run_ablation)}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -276,6 +276,25 @@ def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
     return {split: result["success"] for split, result in last_eval.items()}
 
 
+def run_task_success(run_dir: str | Path) -> list[dict]:
+    """The last evaluation of one run (of ``cerlla learn`` or ``cerlla train-baseline``), one row a
+    task and split: ``{"task", "instruction", "right_objects", "split", "success"}``, in task order."""
+    from cerlla.baseline.train import STATE_FILE
+    from cerlla.domain.tasks import TASKS
+
+    run_dir = Path(run_dir)
+    agent = "cerlla" if (run_dir / "state.json").exists() else "baseline" if (run_dir / STATE_FILE).exists() else None
+    if agent is None:
+        raise FileNotFoundError(f"{run_dir} holds no run: expected the state.json of `cerlla learn` or the "
+                                f"{STATE_FILE} of `cerlla train-baseline`")
+    by_split = last_task_success(run_dir, agent)
+    if not by_split:
+        raise ValueError(f"{run_dir} has not been evaluated yet")
+    return [{"task": number, "instruction": task.instruction, "right_objects": len(task.goals), "split": split,
+             "success": rates[task.instruction]}
+            for split, rates in by_split.items() for number, task in enumerate(TASKS) if task.instruction in rates]
+
+
 def success_by_breadth(trial_dirs: dict[str, list[Path]]) -> dict[str, dict[int, dict]]:
     """Success against a task's breadth (how many of the 18 objects are right for it), from the
     last evaluation of each trial in ``trial_dirs`` (agent -> run directories):
