@@ -1,7 +1,7 @@
 """The paper's baselines: BabyAI's network, trained by DQN on every task at once (``train``).
 
-The names of the choices live here, apart from the torch modules, so that the command line
-offers them without importing torch.
+The names of the choices live here, apart from the torch modules: the trainer, the benchmark
+and the experiments offer the same ones.
 """
 
 ENCODERS = ("gru", "mpnet")
