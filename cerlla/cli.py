@@ -477,17 +477,17 @@ def run_plot(cfg: PlotConfig) -> None:
 
 
 @dataclass
-class TasksConfig:
+class TaskSuccessConfig:
     """A run's last evaluation task by task (a `cerlla learn` or `cerlla train-baseline` directory)."""
 
     run: str = arg(None, "the run directory", positional=True)
     json: bool = arg(False, "print the rows as JSON (a list of {task, instruction, right_objects, split, success})")
 
 
-def run_tasks(cfg: TasksConfig) -> None:
-    from cerlla.experiments import run_task_success
+def run_task_success(cfg: TaskSuccessConfig) -> None:
+    from cerlla.experiments import task_success_rows
 
-    rows = run_task_success(cfg.run)
+    rows = task_success_rows(cfg.run)
     if cfg.json:
         print(json.dumps(rows))
         return
@@ -507,10 +507,14 @@ def _commands() -> dict[str, tuple[type, Callable]]:
     from cerlla.parser.learn import LearnConfig
     from cerlla.wvf.pretrain import PretrainConfig
 
-    return {**COMMANDS, "pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
+    more = {"pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
             "parse": (ParseConfig, run_parse), "train-baseline": (BaselineConfig, run_train_baseline),
             "experiment": (ExperimentConfig, run_experiment), "plot": (PlotConfig, run_plot),
-            "tasks": (TasksConfig, run_tasks), "ablation": (AblationConfig, run_ablation)}
+            "task-success": (TaskSuccessConfig, run_task_success), "ablation": (AblationConfig, run_ablation)}
+    twice = sorted(COMMANDS.keys() & more.keys())
+    if twice:                                   # one name would silently hide the other command
+        raise RuntimeError(f"commands named twice: {', '.join(twice)}")
+    return {**COMMANDS, **more}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -276,7 +276,7 @@ def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
     return {split: result["success"] for split, result in last_eval.items()}
 
 
-def run_task_success(run_dir: str | Path) -> list[dict]:
+def task_success_rows(run_dir: str | Path) -> list[dict]:
     """The last evaluation of one run (of ``cerlla learn`` or ``cerlla train-baseline``), one row a
     task and split: ``{"task", "instruction", "right_objects", "split", "success"}``, in task order."""
     from cerlla.baseline.train import STATE_FILE

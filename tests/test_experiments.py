@@ -78,13 +78,13 @@ def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_
         assert sum(r["tasks"] for r in rows.values()) == 81 and max(r["trials"] for r in rows.values()) == 2
         assert set(rows) <= {len(t.goals) for t in TASKS} and all(0 <= r["mean"] <= 1 for r in rows.values())
     assert "| 17 | " in (tmp_path / "breadth.md").read_text()
-    trial = tmp_path / "baseline" / "trial-0"                       # `cerlla tasks`: one run, task by task
-    assert main(["tasks", str(trial), "--json"]) == 0
+    trial = tmp_path / "baseline" / "trial-0"                       # `cerlla task-success`: one run, task by task
+    assert main(["task-success", str(trial), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     saved = last_task_success(trial, "baseline")
     assert [sum(r["split"] == s for r in rows) for s in ("train", "held_out")] == [81, 81]
     assert all(r["success"] == saved[r["split"]][TASKS[r["task"]].instruction] for r in rows)
-    assert main(["tasks", str(tmp_path)]) == 2 and "holds no run" in capsys.readouterr().err
+    assert main(["task-success", str(tmp_path)]) == 2 and "holds no run" in capsys.readouterr().err
     for seed in (0, 1):
         run = tmp_path / "baseline" / f"trial-{seed}"
         assert json.loads((run / "summary.json").read_text())["env_steps"] == 256
