@@ -279,8 +279,8 @@ class BenchBaselineConfig:
 
     encoder: str = arg("gru", "instruction encoder: 'gru' or 'mpnet'", choices=ENCODERS)
     channels: str = arg("32,128", "comma-separated widths to time (BabyAI: 128)")
-    view: str = arg("room", "what the network sees: 'room' (7x7 cells) or 'egocentric' (9x9)",
-                    choices=VIEWS)
+    view: str = arg("room", "what the network sees: 'room', the paper's 7x7 cells from above, or 'egocentric', "
+                            "9x9 cells around the agent", choices=VIEWS)
     updates: int = arg(30, "updates timed at each width (the median is reported)")
     json: bool = arg(False, "print the result as JSON (one object per width, in a list)")
 
