@@ -265,7 +265,9 @@ def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
     """A trial's last evaluation, task by task: ``{split: {instruction: success}}`` (from a cerlla
     run's ``state.json``, a baseline's checkpoint; empty when the trial has none yet)."""
     if agent == "cerlla":
-        path = run_dir / "state.json"
+        from cerlla.parser.learn import STATE_FILE as LEARN_STATE
+
+        path = run_dir / LEARN_STATE
         last_eval = json.loads(path.read_text())["last_eval"] if path.exists() else {}
     else:
         from cerlla.baseline.train import STATE_FILE
@@ -281,11 +283,12 @@ def task_success_rows(run_dir: str | Path) -> list[dict]:
     task and split: ``{"task", "instruction", "right_objects", "split", "success"}``, in task order."""
     from cerlla.baseline.train import STATE_FILE
     from cerlla.domain.tasks import TASKS
+    from cerlla.parser.learn import STATE_FILE as LEARN_STATE
 
     run_dir = Path(run_dir)
-    agent = "cerlla" if (run_dir / "state.json").exists() else "baseline" if (run_dir / STATE_FILE).exists() else None
+    agent = "cerlla" if (run_dir / LEARN_STATE).exists() else "baseline" if (run_dir / STATE_FILE).exists() else None
     if agent is None:
-        raise FileNotFoundError(f"{run_dir} holds no run: expected the state.json of `cerlla learn` or the "
+        raise FileNotFoundError(f"{run_dir} holds no run: expected the {LEARN_STATE} of `cerlla learn` or the "
                                 f"{STATE_FILE} of `cerlla train-baseline`")
     by_split = last_task_success(run_dir, agent)
     if not by_split:
