@@ -38,6 +38,8 @@ from cerlla.baseline import VIEWS
 from cerlla.config import arg
 
 AGENTS = ("cerlla", "oracle", "baseline", "lm-baseline")
+BASELINE_ENCODERS = {"baseline": "gru", "lm-baseline": "mpnet"}
+"""The baseline agents and their instruction encoders (``train-baseline --encoder``)."""
 KINDS = ("simultaneous", "heldout")
 SUMMARY_FILE = "summary.json"
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
@@ -111,8 +113,7 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
               "--eval-episodes", str(cfg.eval_episodes)] + (["--resume"] if cfg.resume else [])
     if agent == "cerlla":
         return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common + extra_args(cfg, agent)
-    encoder = {"baseline": "gru", "lm-baseline": "mpnet"}[agent]
-    return ["train-baseline", "--encoder", encoder, "--steps", str(cfg.baseline_steps),
+    return ["train-baseline", "--encoder", BASELINE_ENCODERS[agent], "--steps", str(cfg.baseline_steps),
             "--epsilon-decay-steps", str(max(1, cfg.baseline_steps // 2)),     # explore over the first half
             "--channels", str(cfg.baseline_channels), "--view", cfg.baseline_view,
             "--checkpoint-every", str(cfg.eval_every)] + common + \
@@ -178,9 +179,10 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     record = out / "experiment.json"
     before = json.loads(record.read_text()) if record.exists() else {}
-    if before.get("baseline_view", cfg.baseline_view) != cfg.baseline_view:
-        raise ValueError(f"{out}'s baselines see the {before['baseline_view']!r} view: pass --baseline-view "
-                         f"{before['baseline_view']}, or another --out")
+    views = baseline_views(out, before)
+    if views and views != {cfg.baseline_view}:
+        view = sorted(views - {cfg.baseline_view})[0]
+        raise ValueError(f"{out}'s baselines see the {view!r} view: pass --baseline-view {view}, or another --out")
     record.write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
                                   "baseline_view": cfg.baseline_view}))
     trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))   # seed by seed, so
@@ -254,6 +256,19 @@ def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, fl
 
 
 LABELS = {"cerlla": "CERLLA", "baseline": "Baseline (GRU)", "lm-baseline": "LM Baseline (mpnet)"}
+
+
+def baseline_views(out: Path, record: dict) -> set[str]:
+    """The views an experiment's baselines were trained in: the one its ``experiment.json`` record
+    names or, for an experiment recorded before ``--baseline-view`` existed, those of its baseline
+    checkpoints (a checkpoint older than the view's flag saw the room, ``train-baseline``'s default)."""
+    if "baseline_view" in record:
+        return {record["baseline_view"]}
+    from cerlla.baseline.train import STATE_FILE, BaselineConfig
+    from cerlla.wvf.checkpoint import read_safetensors
+
+    return {json.loads(read_safetensors(path, tensors=False)[1]["config"]).get("view", BaselineConfig.view)
+            for agent in BASELINE_ENCODERS for path in sorted(out.glob(f"{agent}/trial-*/{STATE_FILE}"))}
 
 
 def trial_count(n: int) -> str:
@@ -371,7 +386,7 @@ def compare_at_budgets(curves: dict[str, list[dict]], split: str) -> list[dict]:
     """
     rows = []
     cerlla = [t[split] for t in curves.get("cerlla", []) if split in t]
-    for other in ("baseline", "lm-baseline"):
+    for other in BASELINE_ENCODERS:
         steps = [t[split][0] for t in curves.get(other, []) if split in t]
         if not steps or not cerlla:
             continue

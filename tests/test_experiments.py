@@ -214,3 +214,18 @@ def test_an_experiment_keeps_the_view_its_baselines_began_with(tmp_path):
     with pytest.raises(ValueError, match="see the 'room' view: pass --baseline-view room"):
         run_experiment(tiny(tmp_path), progress=lambda _: None)
     assert not (tmp_path / "baseline").exists()
+
+
+def test_an_experiment_recorded_before_the_view_flag_keeps_its_checkpoints_view(tmp_path):
+    """An ``experiment.json`` without ``baseline_view`` (written before the flag): the view is the one
+    its baseline checkpoints were trained in, and a resume in the other is refused before any trial runs."""
+    run_experiment(tiny(tmp_path, trials=1, baseline_view="room"), progress=lambda _: None)
+    record = tmp_path / "experiment.json"
+    record.write_text(json.dumps({k: v for k, v in json.loads(record.read_text()).items() if k != "baseline_view"}))
+    log = tmp_path / "baseline" / "trial-0" / "log.csv"
+    before = log.read_text()
+    with pytest.raises(ValueError, match="see the 'room' view: pass --baseline-view room"):
+        run_experiment(tiny(tmp_path, trials=1, resume=True), progress=lambda _: None)
+    assert log.read_text() == before and "baseline_view" not in json.loads(record.read_text())
+    assert run_experiment(tiny(tmp_path, trials=1, resume=True, baseline_view="room"),
+                          progress=lambda _: None)["baseline/train"]["trials"] == 1
