@@ -468,12 +468,15 @@ class PlotConfig:
     """Draw an experiment's figures (PNG) and summaries (JSON, CSV) from its saved logs."""
 
     out: str = arg(None, "the experiment directory of `cerlla experiment`", positional=True)
+    trials_from: Optional[str] = arg(None, "draw agents run in other experiment directories beside OUT's, e.g. "
+                                     "'cerlla=runs/exp-a,baseline=runs/exp-b' (OUT/AGENT is then not read; "
+                                     "saved in OUT/plot.json, so a later plot of OUT draws the same)")
 
 
 def run_plot(cfg: PlotConfig) -> None:
     from cerlla.experiments import plot_experiment
 
-    print(json.dumps(plot_experiment(cfg.out)))
+    print(json.dumps(plot_experiment(cfg.out, cfg.trials_from)))
 
 
 @dataclass

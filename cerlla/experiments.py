@@ -425,7 +425,34 @@ def comparison_markdown(rows: list[dict], split: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_experiment(out: str | Path) -> dict:
+PLOT_SOURCES_FILE = "plot.json"
+
+
+def trial_sources(out: Path, trials_from: str | dict | None = None) -> dict[str, Path]:
+    """Agent -> the directory holding its ``trial-N`` directories: ``out/AGENT``, except for the
+    agents ``trials_from`` takes from other experiment directories (``"cerlla=runs/a,baseline=runs/b"``,
+    or the mapping saved in ``out/plot.json`` by an earlier plot with it)."""
+    sources = {p.name: p for p in sorted(out.iterdir()) if p.is_dir()} if out.is_dir() else {}
+    if trials_from is None and (out / PLOT_SOURCES_FILE).exists():
+        trials_from = json.loads((out / PLOT_SOURCES_FILE).read_text())["trials_from"]
+    if isinstance(trials_from, str):
+        pairs = [item.partition("=") for item in trials_from.split(",") if item.strip()]
+        bad = [a for a, eq, d in pairs if not eq or not d.strip()]
+        if bad:
+            raise ValueError(f"--trials-from: {bad[0]!r} is not AGENT=EXPERIMENT_DIR")
+        trials_from = {a.strip(): d.strip() for a, _, d in pairs}
+    for agent, experiment in (trials_from or {}).items():
+        if agent not in AGENTS or agent == "oracle":
+            raise ValueError(f"--trials-from: unknown agent {agent!r}: choose among cerlla, "
+                             f"{', '.join(BASELINE_ENCODERS)} (the oracle comes with cerlla's trials)")
+        if not any(Path(experiment, agent).glob("trial-*")):
+            raise FileNotFoundError(f"--trials-from: no {agent} trials in {experiment} (expected "
+                                    f"{Path(experiment, agent, 'trial-N')})")
+        sources[agent] = Path(experiment, agent)
+    return sources
+
+
+def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> dict:
     """Figures and summaries of an experiment directory, from its saved logs alone.
 
     Writes ``success.png`` (train set; Figure 3, or Figure 4's left panel),
@@ -436,6 +463,8 @@ def plot_experiment(out: str | Path) -> dict:
     (:func:`compare_at_budgets`), and ``breadth.md`` (:func:`success_by_breadth`, from the
     trials' last evaluations where their state files are still there); these two count finished
     trials only (a trial still running has not shown what it does at the later budgets).
+    ``trials_from`` draws agents run in other experiment directories beside this one's
+    (:func:`trial_sources`; saved in ``plot.json``, so a later plot of ``out`` draws the same).
     Returns the summary's last points.
     """
     import matplotlib
@@ -443,21 +472,26 @@ def plot_experiment(out: str | Path) -> dict:
     import matplotlib.pyplot as plt
 
     out = Path(out)
+    sources = trial_sources(out, trials_from)
+    if trials_from:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / PLOT_SOURCES_FILE).write_text(json.dumps(
+            {"trials_from": {a: str(d.parent) for a, d in sources.items() if d.parent != out}}))
     summary: dict[str, dict] = {}
     finished: dict[str, list[Path]] = {}
     """Agent -> its finished trials (with their summary), the ones compared at every budget."""
     curves: dict[str, list[dict]] = {}
     """Agent -> its finished trials' curves."""
-    for agent_dir in sorted(p for p in out.iterdir() if p.is_dir()):
+    for agent, agent_dir in sorted(sources.items()):
         dirs = [d for d in sorted(agent_dir.glob("trial-*")) if (d / "log.csv").exists()]
-        trials = [agent_curves(d, agent_dir.name) for d in dirs]
+        trials = [agent_curves(d, agent) for d in dirs]
         if not trials:
             continue
         done = [(d / SUMMARY_FILE).exists() for d in dirs]
-        finished[agent_dir.name] = [d for d, ended in zip(dirs, done) if ended]
-        curves[agent_dir.name] = [t for t, ended in zip(trials, done) if ended]
+        finished[agent] = [d for d, ended in zip(dirs, done) if ended]
+        curves[agent] = [t for t, ended in zip(trials, done) if ended]
         for series in trials[0]:
-            name = series if agent_dir.name == "cerlla" and series.startswith("oracle") else f"{agent_dir.name}/{series}"
+            name = series if agent == "cerlla" and series.startswith("oracle") else f"{agent}/{series}"
             having = [(t, ended) for t, ended in zip(trials, done) if series in t]
             summary[name.replace("cerlla/oracle", "oracle")] = combine(
                 [t[series] for t, _ in having], None if series == "solved" else (0.0, 1.0),

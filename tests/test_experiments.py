@@ -93,6 +93,15 @@ def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_
     assert again == result
     for name in ("success.png", "held_out.png", "summary.csv", "summary.json"):
         assert (tmp_path / name).stat().st_size > 0
+    figures = tmp_path / "figures"                                  # agents of other experiments drawn together
+    (figures / "baseline" / "trial-0").mkdir(parents=True)          # an OUT/AGENT named elsewhere is not read
+    assert plot_experiment(figures, f"baseline={tmp_path}") == result
+    assert json.loads((figures / "plot.json").read_text()) == {"trials_from": {"baseline": str(tmp_path)}}
+    assert (figures / "held_out.png").stat().st_size > 0 and plot_experiment(figures) == result
+    for spec, error in (("baseline", "not AGENT=EXPERIMENT_DIR"), ("oracle=x", "unknown agent 'oracle'"),
+                        (f"lm-baseline={tmp_path}", "no lm-baseline trials")):
+        with pytest.raises((ValueError, FileNotFoundError), match=error):
+            plot_experiment(figures, spec)
     (tmp_path / "baseline" / "trial-1" / "summary.json").unlink()     # an unfinished trial is not overwritten
     with pytest.raises(FileExistsError, match="--resume"):
         run_experiment(tiny(tmp_path), progress=lambda _: None)
