@@ -155,6 +155,34 @@ def test_a_run_killed_after_its_last_evaluation_logs_it_on_resume_without_evalua
     assert float(rows[-1]["eval_mean"]) == summary["eval_mean"] == round(first.last_eval["train"]["eval_mean"], 4)
 
 
+def test_a_run_killed_before_an_evaluation_it_owed_makes_it_on_resume(tmp_path, local):
+    """Killed after a learning episode crossed an evaluation mark, before that evaluation (while
+    fine-tuning on the episode's example), the resumed run evaluates first, at the steps it was
+    killed at: the learning curve keeps a point at every mark."""
+    import csv
+
+    from cerlla.parser.learn import LOG_FILE, LearnConfig, Learner
+
+    def interrupt_while_fine_tuning(line):
+        if "fine-tuned on" in line:
+            raise KeyboardInterrupt
+
+    cfg = LearnConfig(task_ids="150,144", steps=30_000, seed=1, out=str(tmp_path), eval_every=100,
+                      eval_episodes=10, greedy_first=False)
+    first = Learner(cfg, progress=interrupt_while_fine_tuning, llm=local)
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    steps_then = first.counter["validate"]
+    assert steps_then >= cfg.eval_every and first.evaluated_at == 0      # a mark passed, not evaluated
+    cfg.resume = True
+    evaluations = []
+    resumed = Learner(cfg, progress=lambda m: evaluations.append(m) if m.startswith("eval at") else None, llm=local)
+    resumed.run()
+    assert evaluations[0].startswith(f"eval at {steps_then:,} steps")
+    rows = [int(r["env_steps"]) for r in csv.DictReader((tmp_path / LOG_FILE).open())]
+    assert rows[:2] == [0, steps_then] and rows == sorted(rows)
+
+
 @pytest.mark.parametrize("layers", [6, 0])
 def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, layers):
     """The cached path (frozen blocks run once per pair, the trained ones and the vocabulary

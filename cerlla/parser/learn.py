@@ -471,7 +471,12 @@ class Learner:
         c = self.cfg
         mark = time.perf_counter()
         wall0, steps0 = self.wall_s, self.counter["validate"]
-        next_eval = (steps0 // c.eval_every + 1) * c.eval_every
+
+        def mark_after(steps: int) -> int:
+            """The first evaluation mark (a multiple of ``eval_every`` validation steps) after ``steps``."""
+            return (max(steps, 0) // c.eval_every + 1) * c.eval_every
+
+        next_eval = mark_after(self.evaluated_at)     # a kill may have come between a mark and its evaluation
 
         def tick():
             nonlocal mark
@@ -481,6 +486,9 @@ class Learner:
         if self.eval_row:
             self.log_evaluation()                # resumed: a kill may have come between state and log
         elif not (self.out / LOG_FILE).exists():
+            self.eval_and_log()
+        if self.counter["validate"] >= next_eval:            # resumed past a mark it owes an evaluation
+            next_eval = mark_after(self.counter["validate"])
             self.eval_and_log()
         idle = 0
         while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
@@ -507,7 +515,7 @@ class Learner:
                               f"{len(self.store)}/{len(self.train_tasks)}  {sps:,.0f} steps/s  "
                               f"ETA {eta}  ({parts})  {last}")
             if steps >= next_eval:
-                next_eval += c.eval_every
+                next_eval = mark_after(steps)
                 self.eval_and_log()
                 tick()
             self.save()
