@@ -23,8 +23,8 @@ import torch
 
 from cerlla.config import arg
 from cerlla.steps import StepCounter
-from cerlla.wvf.checkpoint import (CheckpointError, append_csv_row, atomic_save, load_optimizer, optimizer_tensors,
-                                   read_safetensors)
+from cerlla.wvf.checkpoint import (CheckpointError, append_csv_row, atomic_save, atomic_write_text, load_optimizer,
+                                   optimizer_tensors, read_safetensors)
 
 
 @dataclass
@@ -150,11 +150,31 @@ class OffPolicyTrainer:
     def log(self, row: dict) -> None:
         append_csv_row(self.out / self.log_file, self.log_fields, row)
 
+    def forget_log_after(self, steps: int) -> None:
+        """Drop the log's rows beyond ``steps`` (the checkpoint's): a run killed between logging an
+        evaluation and its next checkpoint evaluates there again on resume, and logs it once."""
+        import csv
+        import io
+
+        path = self.out / self.log_file
+        if not path.exists():
+            return
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        kept = [r for r in rows if int(r["env_steps"]) <= steps]
+        if len(kept) < len(rows):
+            text = io.StringIO()
+            writer = csv.DictWriter(text, fieldnames=self.log_fields)
+            writer.writeheader()
+            writer.writerows(kept)
+            atomic_write_text(path, text.getvalue())
+
     def run(self, progress=print) -> dict:
         c = self.cfg
         self.out.mkdir(parents=True, exist_ok=True)
         if c.resume and (self.out / self.state_file).exists():
             self.load()
+            self.forget_log_after(self.counter["train"])
             progress(f"resumed {self.out} at {self.counter['train']:,} steps")
         elif (self.out / self.log_file).exists():
             (self.out / self.log_file).unlink()

@@ -105,6 +105,9 @@ def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path, view):
     summary = straight.run(progress=lambda _: None)
     assert summary["env_steps"] == 256 and 0.0 <= summary["train_mean"] <= 1.0
     BaselineTrainer(tiny(tmp_path / "b", 128, view=view)).run(progress=lambda _: None)
+    log = tmp_path / "b" / LOG_FILE
+    log.write_text(log.read_text() + log.read_text().splitlines()[-1].replace("128,", "256,", 1) + "\n")
+    # ^ as if a longer run had logged its 256-step evaluation and been killed before checkpointing it
     other = "room" if view == "egocentric" else "egocentric"
     with pytest.raises(CheckpointError, match="view"):
         BaselineTrainer(tiny(tmp_path / "b", 256, resume=True, view=other)).run(progress=lambda _: None)
