@@ -160,11 +160,12 @@ class OffPolicyTrainer:
         if not path.exists():
             return
         with path.open(newline="") as f:
-            rows = list(csv.DictReader(f))
+            reader = csv.DictReader(f)
+            rows = list(reader)
         kept = [r for r in rows if int(r["env_steps"]) <= steps]
         if len(kept) < len(rows):
             text = io.StringIO()
-            writer = csv.DictWriter(text, fieldnames=self.log_fields)
+            writer = csv.DictWriter(text, fieldnames=reader.fieldnames)     # the log's own columns
             writer.writeheader()
             writer.writerows(kept)
             atomic_write_text(path, text.getvalue())
