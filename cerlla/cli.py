@@ -470,7 +470,7 @@ class PlotConfig:
     out: str = arg(None, "the experiment directory of `cerlla experiment`", positional=True)
     trials_from: Optional[str] = arg(None, "draw agents run in other experiment directories beside OUT's, e.g. "
                                      "'cerlla=runs/exp-a,baseline=runs/exp-b' (OUT/AGENT is then not read; "
-                                     "saved in OUT/plot.json, so a later plot of OUT draws the same)")
+                                     "saved in OUT/plot.json, paths from OUT, so a later plot of OUT draws the same)")
 
 
 def run_plot(cfg: PlotConfig) -> None:

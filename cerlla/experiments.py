@@ -431,10 +431,15 @@ PLOT_SOURCES_FILE = "plot.json"
 def trial_sources(out: Path, trials_from: str | dict | None = None) -> dict[str, Path]:
     """Agent -> the directory holding its ``trial-N`` directories: ``out/AGENT``, except for the
     agents ``trials_from`` takes from other experiment directories (``"cerlla=runs/a,baseline=runs/b"``,
-    or the mapping saved in ``out/plot.json`` by an earlier plot with it)."""
+    paths from the working directory), or, without it, those an earlier plot saved in
+    ``out/plot.json`` (paths from ``out``, so ``cerlla plot OUT`` redraws the same from anywhere)."""
     sources = {p.name: p for p in sorted(out.iterdir()) if p.is_dir()} if out.is_dir() else {}
+    origin = "--trials-from"
     if trials_from is None and (out / PLOT_SOURCES_FILE).exists():
-        trials_from = json.loads((out / PLOT_SOURCES_FILE).read_text())["trials_from"]
+        saved = json.loads((out / PLOT_SOURCES_FILE).read_text())
+        base = out if saved.get("relative_to") == "plot directory" else Path()   # older files: from the cwd
+        trials_from = {agent: str(base / experiment) for agent, experiment in saved["trials_from"].items()}
+        origin = str(out / PLOT_SOURCES_FILE)
     if isinstance(trials_from, str):
         pairs = [item.partition("=") for item in trials_from.split(",") if item.strip()]
         bad = [a for a, eq, d in pairs if not eq or not d.strip()]
@@ -443,10 +448,10 @@ def trial_sources(out: Path, trials_from: str | dict | None = None) -> dict[str,
         trials_from = {a.strip(): d.strip() for a, _, d in pairs}
     for agent, experiment in (trials_from or {}).items():
         if agent not in AGENTS or agent == "oracle":
-            raise ValueError(f"--trials-from: unknown agent {agent!r}: choose among cerlla, "
+            raise ValueError(f"{origin}: unknown agent {agent!r}: choose among cerlla, "
                              f"{', '.join(BASELINE_ENCODERS)} (the oracle comes with cerlla's trials)")
         if not any(Path(experiment, agent).glob("trial-*")):
-            raise FileNotFoundError(f"--trials-from: no {agent} trials in {experiment} (expected "
+            raise FileNotFoundError(f"{origin}: no {agent} trials in {experiment} (expected "
                                     f"{Path(experiment, agent, 'trial-N')})")
         sources[agent] = Path(experiment, agent)
     return sources
@@ -475,8 +480,8 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> d
     sources = trial_sources(out, trials_from)
     if trials_from:
         out.mkdir(parents=True, exist_ok=True)
-        (out / PLOT_SOURCES_FILE).write_text(json.dumps(
-            {"trials_from": {a: str(d.parent) for a, d in sources.items() if d.parent != out}}))
+        (out / PLOT_SOURCES_FILE).write_text(json.dumps({"relative_to": "plot directory", "trials_from": {
+            a: os.path.relpath(d.parent, out) for a, d in sources.items() if d.parent != out}}))
     summary: dict[str, dict] = {}
     finished: dict[str, list[Path]] = {}
     """Agent -> its finished trials (with their summary), the ones compared at every budget."""

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -69,7 +70,7 @@ def tiny(out, **kw):
                                "out": str(out), **kw})
 
 
-def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_path, capsys):
+def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_path, capsys, monkeypatch):
     result = run_experiment(tiny(tmp_path), progress=lambda _: None)
     assert result["baseline/train"]["trials"] == result["baseline/held_out"]["trials"] == 2
     breadth = success_by_breadth({"baseline": sorted((tmp_path / "baseline").glob("trial-*"))})
@@ -96,8 +97,16 @@ def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_
     figures = tmp_path / "figures"                                  # agents of other experiments drawn together
     (figures / "baseline" / "trial-0").mkdir(parents=True)          # an OUT/AGENT named elsewhere is not read
     assert plot_experiment(figures, f"baseline={tmp_path}") == result
-    assert json.loads((figures / "plot.json").read_text()) == {"trials_from": {"baseline": str(tmp_path)}}
+    assert json.loads((figures / "plot.json").read_text()) == {"relative_to": "plot directory",
+                                                               "trials_from": {"baseline": ".."}}
     assert (figures / "held_out.png").stat().st_size > 0 and plot_experiment(figures) == result
+    monkeypatch.chdir(figures / "baseline")                          # the saved sources hold from any directory
+    assert plot_experiment(Path("..")) == result
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "baseline").rename(tmp_path / "gone")               # a source gone since: named with plot.json
+    with pytest.raises(FileNotFoundError, match=r"plot\.json: no baseline trials in"):
+        plot_experiment(figures)
+    (tmp_path / "gone").rename(tmp_path / "baseline")
     for spec, error in (("baseline", "not AGENT=EXPERIMENT_DIR"), ("oracle=x", "unknown agent 'oracle'"),
                         (f"lm-baseline={tmp_path}", "no lm-baseline trials")):
         with pytest.raises((ValueError, FileNotFoundError), match=error):
