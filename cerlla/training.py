@@ -4,7 +4,9 @@ A subclass collects one batched-environment step at a time (``collect``),
 takes one gradient update per ``steps_per_update`` environment steps once
 ``learning_starts`` steps are in (``update``), and evaluates every
 ``eval_every`` steps (``evaluation_row``: the metrics logged and the line
-shown).  Every ``checkpoint_every`` steps the loop writes one atomic
+shown), and between evaluations shows a progress line every
+``progress_every`` seconds (steps, steps/s, loss, exploration, the last
+evaluation, ETA).  Every ``checkpoint_every`` steps the loop writes one atomic
 safetensors file with everything needed to continue exactly: the online and
 target networks, the Adam state, the replay, the environment, the random
 generators, the counters and the ``loop_arrays`` (the in-flight state of
@@ -27,6 +29,11 @@ from cerlla.wvf.checkpoint import (CheckpointError, append_csv_row, atomic_save,
                                    optimizer_tensors, read_safetensors)
 
 
+def mean_loss(losses: list[float]) -> float:
+    """The mean of the losses of some updates; NaN before the first."""
+    return float(np.mean(losses)) if losses else float("nan")
+
+
 @dataclass
 class LoopConfig:
     """The loop's own settings, shared by every off-policy trainer's config (which adds
@@ -40,6 +47,7 @@ class LoopConfig:
     eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
+    progress_every: float = arg(30.0, "seconds between progress lines between evaluations")
     resume: bool = arg(False, "continue the run in --out from its last checkpoint")
 
 
@@ -141,6 +149,15 @@ class OffPolicyTrainer:
         self.updates, self.wall_s = int(meta["updates"]), float(meta["wall_s"])
         self.last_eval = json.loads(meta["last_eval"])
 
+    def progress_line(self, new_steps: int, seconds: float, losses: list[float], text: str) -> str:
+        """One line of progress: steps, the rate of ``new_steps`` in ``seconds``, updates, the mean
+        of ``losses`` (those since the last evaluation), exploration, ``text`` and the ETA."""
+        c, steps = self.cfg, self.counter["train"]
+        steps_per_s = new_steps / max(seconds, 1e-9)
+        eta_min = (c.steps - steps) / max(steps_per_s, 1e-9) / 60
+        return (f"steps {steps:,}/{c.steps:,}  {steps_per_s:,.0f} steps/s  updates {self.updates:,}  "
+                f"loss {mean_loss(losses):.4f}  eps {self.epsilon():.2f}  {text}  ETA {eta_min:.1f} min")
+
     def plot(self) -> None:
         """Redraw the run's curve from its log."""
 
@@ -182,7 +199,7 @@ class OffPolicyTrainer:
         start, start_steps, losses = time.perf_counter(), self.counter["train"], []
         next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
         next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every
-        debt = 0
+        debt, shown_at, last_text = 0, start, "not evaluated since start"
         while self.counter["train"] < c.steps:
             self.collect()
             debt += c.num_envs
@@ -195,17 +212,17 @@ class OffPolicyTrainer:
             steps = self.counter["train"]
             if steps >= next_eval or steps >= c.steps:
                 next_eval += c.eval_every
-                metrics, text = self.evaluation_row()
+                metrics, last_text = self.evaluation_row()
                 elapsed = time.perf_counter() - start
-                sps = (steps - start_steps) / max(elapsed, 1e-9)
-                eta = (c.steps - steps) / max(sps, 1e-9)
-                loss = float(np.mean(losses)) if losses else float("nan")
-                losses = []
                 row = {"env_steps": steps, "updates": self.updates, "wall_s": round(self.wall_s + elapsed, 1),
-                       "loss": round(loss, 5), "epsilon": round(self.epsilon(), 3), **metrics}
+                       "loss": round(mean_loss(losses), 5), "epsilon": round(self.epsilon(), 3), **metrics}
                 self.log(row)
-                progress(f"steps {steps:,}/{c.steps:,}  {sps:,.0f} steps/s  updates {self.updates:,}  "
-                         f"loss {loss:.4f}  eps {row['epsilon']:.2f}  {text}  ETA {eta / 60:.1f} min")
+                progress(self.progress_line(steps - start_steps, elapsed, losses, last_text))
+                losses, shown_at = [], time.perf_counter()
+            elif time.perf_counter() - shown_at >= c.progress_every:
+                shown_at = time.perf_counter()
+                progress(self.progress_line(steps - start_steps, shown_at - start, losses,
+                                            f"last evaluation: {last_text}"))
             if steps >= next_ckpt or steps >= c.steps:
                 next_ckpt += c.checkpoint_every
                 self.wall_s += time.perf_counter() - start

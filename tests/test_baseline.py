@@ -120,6 +120,20 @@ def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path, view):
     assert len((tmp_path / "b" / LOG_FILE).read_text().splitlines()) == 3         # header, 128, 256
 
 
+def test_progress_shows_between_evaluations_every_progress_every_seconds(tmp_path):
+    cfg = tiny(tmp_path / "a", 128)
+    cfg.eval_every, cfg.progress_every = 64, 0.0              # a line after every batched step
+    lines = []
+    BaselineTrainer(cfg).run(progress=lines.append)
+    between = [line for line in lines if "last evaluation" in line]
+    assert len(lines) == 128 // 8 and len(between) == 128 // 8 - 2     # 8 envs; evaluations at 64, 128
+    assert between[0].startswith("steps 8/128 ") and "last evaluation: not evaluated since start" in between[0]
+    assert "last evaluation: success" in between[-1] and "ETA" in between[-1] and "steps/s" in between[-1]
+    quiet = []
+    BaselineTrainer(tiny(tmp_path / "b", 128)).run(progress=quiet.append)    # 30 s apart: the last step's line
+    assert len(quiet) == 1 and quiet[0].startswith("steps 128/128 ") and "last evaluation" not in quiet[0]
+
+
 def test_a_run_saved_before_a_setting_existed_resumes_with_that_settings_default(tmp_path):
     import json
 
