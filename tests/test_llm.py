@@ -242,3 +242,34 @@ def test_augmented_fine_tuning_trains_on_pairs_made_by_substitution(tmp_path):
     store.add(Example("pick up a blue ball", "Symbol_2 & Symbol_3", 1.0, 0))
     assert parser.made_pairs() == [("pick up a blue key", "Symbol_2 & Symbol_4"),
                                    ("pick up a red key", "Symbol_1 & Symbol_4")]
+
+
+def test_a_stuck_task_gets_the_unused_symbols_joined_with_those_its_words_tie_to(tmp_path, local):
+    """'pick up a yellow box' when the store ties "box" to its symbol but no verified example uses
+    yellow's (its one yellow task passed with the broader "a box"): the atoms alone and their
+    recombination never select its goals; with ``atom_pairs`` the loop offers "yellow & box"
+    once the task has taken more than STUCK_ATTEMPTS learning episodes."""
+    from cerlla.domain.expression import evaluate
+    from cerlla.domain.tasks import TASKS
+    from cerlla.parser.learn import STUCK_ATTEMPTS, LearnConfig, Learner
+    from cerlla.parser.store import Example
+
+    learner = Learner(LearnConfig(out=str(tmp_path), atom_pairs=True), progress=lambda m: None, llm=local)
+    symbol = {attribute: s for s, attribute in learner.wvf.symbol_map.items()}
+    for attribute in ("red", "green", "blue", "grey", "ball", "key", "box"):
+        noun = attribute if attribute in ("ball", "key", "box") else f"{attribute} object"
+        learner.store.add(Example(f"pick up a {noun}", symbol[attribute], 1.0, 0))
+    learner.store.add(Example("pick up a box or a yellow object", symbol["box"], 0.97, 0))
+    task = next(t for t in TASKS if t.instruction == "pick up a yellow box")
+
+    def goal_sets():
+        return {evaluate(parse(text), learner.wvf.symbol_map) for text in learner.loop_candidates(task)}
+
+    learner.attempts[task.instruction] = STUCK_ATTEMPTS
+    assert {symbol["yellow"], symbol["purple"]} <= set(learner.loop_candidates(task))
+    assert task.goal_mask not in goal_sets()
+    learner.attempts[task.instruction] = STUCK_ATTEMPTS + 1
+    assert task.goal_mask in goal_sets()
+    assert f"{symbol['yellow']} & {symbol['box']}" in learner.loop_candidates(task)
+    learner.cfg.atom_pairs = False
+    assert task.goal_mask not in goal_sets()

@@ -63,6 +63,9 @@ REFIT_CHECKS = 15
 """Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
 CHALLENGERS = 16
 """Untried candidates of a beam that may challenge the one that passed (``challenge``)."""
+STUCK_ATTEMPTS = 2
+"""Learning episodes an unsolved task may take before its beam also pairs the unused symbols
+with those its words tie to (``atom_pairs``)."""
 STALLED_EPISODES = 50
 """Learning episodes in a row without a valid candidate (no step taken) that end a run."""
 LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
@@ -119,6 +122,9 @@ class LearnConfig:
                                 "tie to its words with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
+    atom_pairs: bool = arg(False, f"cerlla: with atoms, a task still unsolved after {STUCK_ATTEMPTS} learning episodes "
+                                  "also gets each unused symbol joined with the two its words tie to (&, |, ~): a "
+                                  "colour seen only in tasks that a broader expression passes stays unused otherwise")
     challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
                                 "the same episodes; one that loses fewer of them is kept instead")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
@@ -263,12 +269,7 @@ class Learner:
         tried goal sets are forgotten and the last beam is tried again on fresh episodes: a right
         expression can fail one validation by chance (a basis WVF near 96% can win fewer
         than 92 of 100 episodes), and a task must never be left with no candidate at all."""
-        extras = []                                        # the loop's own candidates, beside the model's
-        if self.cfg.atoms and task.instruction not in self.store:
-            used = set().union(*(e.symbols for e in self.store.examples.values()))
-            extras = [symbol for symbol in SYMBOLS if symbol not in used]
-        if self.cfg.recombine and task.instruction not in self.store:
-            extras += recombinations(self.store.associated_symbols(task.instruction))
+        extras = self.loop_candidates(task)
         leading = int(self.cfg.greedy_first)               # the T=0 parse leads the beam, unsorted
         beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
                                    greedy_first=self.cfg.greedy_first)
@@ -285,6 +286,25 @@ class Learner:
             return keep
         self.tried[task.instruction] = set()
         return self.filtered(task, first) + self.filtered(task, beam)
+
+    def loop_candidates(self, task: Task) -> list[str]:
+        """The loop's own candidates for an unsolved task, beside the model's: the symbols no
+        verified example uses (``atoms``), those joined with the two symbols the store ties to
+        the task's words once it has taken more than ``STUCK_ATTEMPTS`` learning episodes
+        (``atom_pairs``), and the Boolean combinations of those two (``recombine``)."""
+        if task.instruction in self.store:
+            return []
+        tied, extras = self.store.associated_symbols(task.instruction), []
+        if self.cfg.atoms:
+            used = set().union(*(e.symbols for e in self.store.examples.values()))
+            unused = [symbol for symbol in SYMBOLS if symbol not in used]
+            extras += unused
+            if self.cfg.atom_pairs and self.attempts.get(task.instruction, 0) > STUCK_ATTEMPTS:
+                extras += [text for symbol in unused for other in tied
+                           for text in recombinations([symbol, other]) if symbol in text and text != symbol]
+        if self.cfg.recombine:
+            extras += recombinations(tied)
+        return extras
 
     def filtered(self, task: Task, texts: list[str]) -> list[str]:
         """Valid candidates that could still change the store, new goal sets only (``dedupe``), shortest first (``sequential``)."""
