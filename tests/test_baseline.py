@@ -129,8 +129,9 @@ def test_progress_shows_between_evaluations_every_progress_every_seconds(tmp_pat
     assert len(lines) == 128 // 8 and len(between) == 128 // 8 - 2     # 8 envs; evaluations at 64, 128
     assert between[0].startswith("steps 8/128 ") and "last evaluation: not evaluated since start" in between[0]
     assert "last evaluation: success" in between[-1] and "ETA" in between[-1] and "steps/s" in between[-1]
-    quiet = []
-    BaselineTrainer(tiny(tmp_path / "b", 128)).run(progress=quiet.append)    # 30 s apart: the last step's line
+    quiet, cfg = [], tiny(tmp_path / "b", 128)
+    cfg.progress_every = 3600.0                                   # none between: the last step's line only
+    BaselineTrainer(cfg).run(progress=quiet.append)
     assert len(quiet) == 1 and quiet[0].startswith("steps 128/128 ") and "last evaluation" not in quiet[0]
 
 
