@@ -26,11 +26,11 @@ from cerlla.parser.learn import CERLLA_ADDITIONS, PAPER_THRESHOLD, STATE_FILE
 
 def variant_flags() -> dict[str, list[str]]:
     """``{variant: extra cerlla learn flags}``: the full cerlla protocol, the paper protocol,
-    cerlla with the paper's 92-of-100 threshold, cerlla with ``--atom-pairs`` (off by default),
-    and cerlla with each addition off.  The curriculum draws among unsolved tasks too, so
-    ``no-focus-unsolved`` turns both off (uniform draws over the training set, as the paper)."""
+    cerlla with the paper's 92-of-100 threshold, and cerlla with each addition off.  The
+    curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns both off (uniform
+    draws over the training set, as the paper)."""
     variants = {"cerlla": [], "paper": ["--protocol", "paper"],
-                "paper-threshold": ["--threshold", str(PAPER_THRESHOLD)], "atom-pairs": ["--atom-pairs"]}
+                "paper-threshold": ["--threshold", str(PAPER_THRESHOLD)]}
     for name in CERLLA_ADDITIONS:
         variants[f"no-{name.replace('_', '-')}"] = [f"--no-{name.replace('_', '-')}"]
     variants["no-focus-unsolved"].append("--no-curriculum")

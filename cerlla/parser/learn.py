@@ -73,7 +73,7 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
 
 
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "recombine", "challenge")
+                    "curriculum", "greedy_first", "atoms", "atom_pairs", "recombine", "challenge")
 """The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
 PAPER_THRESHOLD = 0.92
 CERLLA_THRESHOLD = 0.96
@@ -122,7 +122,7 @@ class LearnConfig:
                                 "tie to its words with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
-    atom_pairs: bool = arg(False, f"cerlla: with atoms, a task still unsolved after {STUCK_ATTEMPTS} learning episodes "
+    atom_pairs: bool = arg(True, f"cerlla: with atoms, a task still unsolved after {STUCK_ATTEMPTS} learning episodes "
                                   "also gets each unused symbol joined with the two its words tie to (&, |, ~): a "
                                   "colour seen only in tasks that a broader expression passes stays unused otherwise")
     challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
