@@ -45,6 +45,7 @@ class AblationConfig:
     task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to learn (default: all 162)")
     steps: int = arg(150_000, "each run's budget of validation steps")
     trials: int = arg(1, "seeds per variant (0..N-1)")
+    seeds: Optional[str] = arg(None, "comma-separated seeds to run instead of 0..trials-1 (adds seeds to a table)")
     eval_episodes: int = arg(100, "episodes per task at the start and end evaluations")
     jobs: int = arg(1, "runs at once (each gets cores / jobs threads)")
     out: str = arg("runs/ablation", "directory: one run per variant and seed, ablation.md, ablation.json")
@@ -58,10 +59,11 @@ def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
     unknown = sorted(set(names) - set(flags))
     if unknown:
         raise ValueError(f"unknown variants {', '.join(unknown)}: choose among {', '.join(flags)}")
+    seeds = [int(s) for s in cfg.seeds.split(",")] if cfg.seeds else list(range(cfg.trials))
     out = Path(cfg.out)
     trials = []
     for name in names:
-        for seed in range(cfg.trials):
+        for seed in seeds:
             run_dir = out / name / f"trial-{seed}"
             args = ["learn", "--steps", str(cfg.steps), "--seed", str(seed), "--out", str(run_dir),
                     "--eval-every", str(cfg.steps), "--eval-episodes", str(cfg.eval_episodes), "--json",

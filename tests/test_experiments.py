@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -216,6 +217,10 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     (tmp_path / "no-atoms" / "trial-0" / SUMMARY_FILE).unlink()       # unfinished: only --resume may touch it
     with pytest.raises(FileExistsError):
         run_ablation(cfg)
+    one_more = replace(cfg, variants="cerlla", seeds="1")                # a seed added to the table
+    assert [r["trials"] for r in run_ablation(one_more, progress=lambda line: None)] == [2]
+    seed = json.loads((tmp_path / "cerlla" / "trial-1" / "state.json").read_text())["config"]["seed"]
+    assert seed == 1 and not (tmp_path / "cerlla" / "trial-2").exists()
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="CPU affinity is a Linux call")
