@@ -25,7 +25,10 @@ Protocols:
   yet), and the two symbols the verified examples tie to the instruction's
   words (``ExampleStore.associated_symbols``: "red" and "key" for "a key that
   is not red") joined by & and | with and without ~, before the model has
-  learnt to say so.  Each addition has its own ``--no-...`` switch.
+  learnt to say so; for a task with exactly one word that no verified
+  instruction holds (or one stuck for a few episodes), each unused symbol
+  joined with those (``atom_pairs``: "key" in "a red key" is learnt there).
+  Each addition has its own ``--no-...`` switch.
 
 Shortest first favours expressions that mostly work ("a key" for "a key or a
 green object" wins 95 of 100, the right one 99).  So the candidate that passes
@@ -122,9 +125,11 @@ class LearnConfig:
                                 "tie to its words with &, | and ~")
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
-    atom_pairs: bool = arg(True, f"cerlla: with atoms, a task still unsolved after {STUCK_ATTEMPTS} learning episodes "
-                                  "also gets each unused symbol joined with the two its words tie to (&, |, ~): a "
-                                  "colour seen only in tasks that a broader expression passes stays unused otherwise")
+    atom_pairs: bool = arg(True, "cerlla: with atoms, an unsolved task whose instruction holds exactly one word that no "
+                                  f"verified instruction holds, or that is still unsolved after {STUCK_ATTEMPTS} "
+                                  "learning episodes, also gets each unused symbol joined with the two its words tie "
+                                  "to (&, |, ~): a word first met beside known ones ('key' in 'a red key') is learnt "
+                                  "there, and a colour seen only in tasks that a broader expression passes gets used")
     challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
                                 "the same episodes; one that loses fewer of them is kept instead")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
@@ -290,8 +295,11 @@ class Learner:
     def loop_candidates(self, task: Task) -> list[str]:
         """The loop's own candidates for an unsolved task, beside the model's: the symbols no
         verified example uses (``atoms``), those joined with the two symbols the store ties to
-        the task's words once it has taken more than ``STUCK_ATTEMPTS`` learning episodes
-        (``atom_pairs``), and the Boolean combinations of those two (``recombine``)."""
+        the task's words (``atom_pairs``) when exactly one of its words is new to the store or
+        once it has taken more than ``STUCK_ATTEMPTS`` learning episodes, and the Boolean
+        combinations of those two (``recombine``).  One new word: it most likely names an
+        unused symbol, the known words the rest; two new words make too many pairs to try
+        (split 2 of the held-out experiment: README)."""
         if task.instruction in self.store:
             return []
         tied, extras = self.store.associated_symbols(task.instruction), []
@@ -299,7 +307,10 @@ class Learner:
             used = set().union(*(e.symbols for e in self.store.examples.values()))
             unused = [symbol for symbol in SYMBOLS if symbol not in used]
             extras += unused
-            if self.cfg.atom_pairs and self.attempts.get(task.instruction, 0) > STUCK_ATTEMPTS:
+            known = {word for instruction in self.store.examples for word in instruction.split()}
+            new_words = set(task.instruction.split()) - known
+            stuck = self.attempts.get(task.instruction, 0) > STUCK_ATTEMPTS
+            if self.cfg.atom_pairs and (stuck or len(new_words) == 1):
                 extras += [text for symbol in unused for other in tied
                            for text in recombinations([symbol, other]) if symbol in text and text != symbol]
         if self.cfg.recombine:
