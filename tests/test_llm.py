@@ -273,3 +273,34 @@ def test_a_stuck_task_gets_the_unused_symbols_joined_with_those_its_words_tie_to
     assert f"{symbol['yellow']} & {symbol['box']}" in learner.loop_candidates(task)
     learner.cfg.atom_pairs = False
     assert task.goal_mask not in goal_sets()
+
+
+def test_a_task_with_one_word_new_to_the_store_gets_the_atom_pairs_at_once(tmp_path, local):
+    """"a red key" when "red" and "box" are known but no verified instruction holds "key": its
+    first learning episode already offers "key & red"; "a blue key", two new words, gets no
+    pairs until it has taken more than STUCK_ATTEMPTS episodes (they would be too many)."""
+    import re
+
+    from cerlla.domain.expression import evaluate
+    from cerlla.domain.tasks import TASKS
+    from cerlla.parser.learn import STUCK_ATTEMPTS, LearnConfig, Learner
+    from cerlla.parser.store import Example
+
+    learner = Learner(LearnConfig(out=str(tmp_path)), progress=lambda m: None, llm=local)
+    symbol = {attribute: s for s, attribute in learner.wvf.symbol_map.items()}
+    learner.store.add(Example("pick up a red object", symbol["red"], 1.0, 0))
+    learner.store.add(Example("pick up a box", symbol["box"], 1.0, 0))
+    unused = set(symbol.values()) - {symbol["red"], symbol["box"]}
+    red_key, blue_key = (next(t for t in TASKS if t.instruction == f"pick up a {c} key") for c in ("red", "blue"))
+
+    def pairs(task):
+        return [text for text in learner.loop_candidates(task)
+                if text not in unused and set(re.findall(r"Symbol_\d", text)) & unused]
+
+    assert f"{symbol['key']} & {symbol['red']}" in pairs(red_key)
+    assert red_key.goal_mask in {evaluate(parse(text), learner.wvf.symbol_map) for text in pairs(red_key)}
+    assert pairs(blue_key) == []
+    learner.attempts[blue_key.instruction] = STUCK_ATTEMPTS + 1
+    assert pairs(blue_key)
+    learner.cfg.atom_pairs = False
+    assert pairs(red_key) == []
