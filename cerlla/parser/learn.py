@@ -307,8 +307,7 @@ class Learner:
             used = set().union(*(e.symbols for e in self.store.examples.values()))
             unused = [symbol for symbol in SYMBOLS if symbol not in used]
             extras += unused
-            known = {word for instruction in self.store.examples for word in instruction.split()}
-            new_words = set(task.instruction.split()) - known
+            new_words = set(task.instruction.split()) - self.store.vocabulary()
             stuck = self.attempts.get(task.instruction, 0) > STUCK_ATTEMPTS
             if self.cfg.atom_pairs and (stuck or len(new_words) == 1):
                 extras += [text for symbol in unused for other in tied

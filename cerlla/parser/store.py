@@ -123,11 +123,14 @@ class ExampleStore:
             strength[symbol] = max(strength.get(symbol, 0.0), value)
         return sorted(strength, key=lambda symbol: (-strength[symbol], symbol))[:k]
 
+    def vocabulary(self) -> set[str]:
+        """The words of the stored instructions."""
+        return {w for e in self.examples.values() for w in e.instruction.split()}
+
     def word_symbols(self) -> dict[str, str]:
         """``{word: symbol}`` for the words and symbols of the store that are each other's strongest
         association (:meth:`associations`): "red" and the red symbol, once verified red tasks use it."""
-        vocabulary = {w for e in self.examples.values() for w in e.instruction.split()}
-        strength = self.associations(vocabulary)
+        strength = self.associations(self.vocabulary())
         best_symbol, best_word = {}, {}
         for (word, symbol), value in sorted(strength.items()):
             if value > strength.get((word, best_symbol.get(word)), -1.0):
