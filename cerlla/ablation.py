@@ -21,16 +21,18 @@ import numpy as np
 
 from cerlla.config import arg
 from cerlla.experiments import SUMMARY_FILE, run_trials
-from cerlla.parser.learn import CERLLA_ADDITIONS, PAPER_THRESHOLD, STATE_FILE
+from cerlla.parser.learn import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD, STATE_FILE
 
 
 def variant_flags() -> dict[str, list[str]]:
     """``{variant: extra cerlla learn flags}``: the full cerlla protocol, the paper protocol,
-    cerlla with the paper's 92-of-100 threshold, and cerlla with each addition off.  The
+    cerlla with the paper's 92% threshold, cerlla with the paper's 100 validation episodes a
+    candidate, and cerlla with each addition off.  The
     curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns both off (uniform
     draws over the training set, as the paper)."""
     variants = {"cerlla": [], "paper": ["--protocol", "paper"],
-                "paper-threshold": ["--threshold", str(PAPER_THRESHOLD)]}
+                "paper-threshold": ["--threshold", str(PAPER_THRESHOLD)],
+                "paper-rollouts": ["--rollouts", str(PAPER_ROLLOUTS)]}
     for name in CERLLA_ADDITIONS:
         variants[f"no-{name.replace('_', '-')}"] = [f"--no-{name.replace('_', '-')}"]
     variants["no-focus-unsolved"].append("--no-curriculum")

@@ -200,7 +200,7 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     from cerlla.ablation import AblationConfig, ablation_table, run_ablation, variant_flags
     from cerlla.parser.learn import CERLLA_ADDITIONS
 
-    assert set(variant_flags()) == {"cerlla", "paper", "paper-threshold"} | {
+    assert set(variant_flags()) == {"cerlla", "paper", "paper-threshold", "paper-rollouts"} | {
         "no-" + a.replace("_", "-") for a in CERLLA_ADDITIONS}
     cfg = AblationConfig(variants="cerlla,no-atoms", task_ids="150", steps=3_000, eval_episodes=5,
                          out=str(tmp_path))

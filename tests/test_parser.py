@@ -165,14 +165,17 @@ def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path
     assert all(len(learner.draw_task().instruction.split()) == 8 for _ in range(20))
 
 
-def test_each_protocol_has_its_threshold_and_an_explicit_one_wins():
-    from cerlla.parser.learn import CERLLA_ADDITIONS, CERLLA_THRESHOLD, PAPER_THRESHOLD, LearnConfig
+def test_each_protocol_has_its_threshold_and_rollouts_and_explicit_ones_win():
+    from cerlla.parser.learn import (CERLLA_ADDITIONS, CERLLA_ROLLOUTS, CERLLA_THRESHOLD, PAPER_ROLLOUTS,
+                                     PAPER_THRESHOLD, LearnConfig)
 
-    assert LearnConfig().effective().threshold == CERLLA_THRESHOLD == 0.96
+    cerlla = LearnConfig().effective()
+    assert (cerlla.threshold, cerlla.rollouts) == (CERLLA_THRESHOLD, CERLLA_ROLLOUTS) == (0.96, 50)
     paper = LearnConfig(protocol="paper").effective()
-    assert paper.threshold == PAPER_THRESHOLD == 0.92
+    assert (paper.threshold, paper.rollouts) == (PAPER_THRESHOLD, PAPER_ROLLOUTS) == (0.92, 100)
     assert not any(getattr(paper, name) for name in CERLLA_ADDITIONS)
-    assert LearnConfig(protocol="paper", threshold=0.5).effective().threshold == 0.5
+    explicit = LearnConfig(protocol="paper", threshold=0.5, rollouts=20).effective()
+    assert (explicit.threshold, explicit.rollouts) == (0.5, 20)
 
 
 def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its_episodes(wvf, tmp_path):
@@ -186,7 +189,7 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
     narrow, right, wrong = (parse(e) for e in (inverse["red"], f"~{inverse['grey']}",
                                                f"{inverse['red']} & {inverse['ball']}"))
     learner = Learner.__new__(Learner)
-    learner.cfg = LearnConfig(out=str(tmp_path), challenge=True).effective()
+    learner.cfg = LearnConfig(out=str(tmp_path), challenge=True, rollouts=100).effective()
     learner.wvf, learner.counter, learner.seconds = wvf, StepCounter(), {"rollouts": 0.0}
     learner.progress, learner.challenges = (lambda line: None), {"steps": 0, "replaced": 0}
 

@@ -2,8 +2,8 @@
 
 Each learning episode draws a task from the training set, asks the parser for
 a beam of candidate expressions at temperature 1, composes each into a WVF
-and runs it; a candidate that succeeds in at least 92 of 100 episodes (96 in
-the ``cerlla`` protocol) becomes a verified example (the shorter expression wins for an instruction).  Every
+and runs it; a candidate that succeeds in at least 92 of 100 episodes (48 of
+50 in the ``cerlla`` protocol) becomes a verified example (the shorter expression wins for an instruction).  Every
 environment step counts (``validate`` in the step counter); the periodic
 temperature-0 evaluation on all tasks of the set is counted apart (``eval``).
 
@@ -85,6 +85,14 @@ wins at least 97% of its episodes (``cerlla evaluate --oracle --episodes 1000``)
 narrower or broader one that mostly works ("a ball" for "a ball or a green object", "a box"
 for "a box that is not red") wins less and, tried first for being shorter, can pass the
 paper's test and be kept for good (`cerlla parse --examples` audits a run's store)."""
+PAPER_ROLLOUTS = 100
+CERLLA_ROLLOUTS = 50
+"""Validation episodes per candidate.  The cerlla protocol's pass, 96% of 50 (48 wins), costs
+half the steps of 96 of 100, and the right expression, at 97-99%, passes about as often
+(P(at most 2 of 50 lost) = 0.81 at 97%, 0.92 at 98%, against P(at most 4 of 100 lost) = 0.82,
+0.95); a candidate at 90% slips through more often (11% against 2%; a challenger that loses
+fewer of its episodes still replaces it).  On the held-out splits it doubles the verified examples by
+20k steps (README, Held-out tasks)."""
 
 
 @dataclass
@@ -104,7 +112,8 @@ class LearnConfig:
     base_url: Optional[str] = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
     beam: int = arg(10, "candidates sampled per learning episode")
     temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
-    rollouts: int = arg(100, "validation episodes per candidate")
+    rollouts: Optional[int] = arg(None, "validation episodes per candidate "
+                                        f"(default: {PAPER_ROLLOUTS} paper, {CERLLA_ROLLOUTS} cerlla)")
     threshold: Optional[float] = arg(None, "success rate that makes a candidate a verified example "
                                            f"(default: {PAPER_THRESHOLD} paper, {CERLLA_THRESHOLD} cerlla)")
     eval_every: int = arg(25_000, "learning steps between temperature-0 evaluations on all tasks of the set")
@@ -137,11 +146,14 @@ class LearnConfig:
     resume: bool = arg(False, "continue the run in --out")
 
     def effective(self) -> "LearnConfig":
-        """The paper protocol turns every cerlla addition off; the threshold gets its protocol's default."""
+        """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
+        their protocol's defaults."""
         paper = self.protocol == "paper"
         changes = dict.fromkeys(CERLLA_ADDITIONS, False) if paper else {}
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
+        if self.rollouts is None:
+            changes["rollouts"] = PAPER_ROLLOUTS if paper else CERLLA_ROLLOUTS
         return replace(self, **changes)
 
 
