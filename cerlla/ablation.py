@@ -36,6 +36,8 @@ def variant_flags() -> dict[str, list[str]]:
     for name in CERLLA_ADDITIONS:
         variants[f"no-{name.replace('_', '-')}"] = [f"--no-{name.replace('_', '-')}"]
     variants["no-focus-unsolved"].append("--no-curriculum")
+    variants["no-search"] = ["--search", "off"]
+    variants["template-search"] = ["--search", "templates"]
     return variants
 
 
@@ -44,7 +46,9 @@ class AblationConfig:
     """Run the ablation table's learning runs (paper protocol, cerlla, cerlla minus each addition)."""
 
     variants: Optional[str] = arg(None, "comma-separated variants (default: all of " + ", ".join(variant_flags()) + ")")
-    task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to learn (default: all 162)")
+    family: str = arg("paper", "task family: 'paper', 'extended' or a JSON/JSONL task file")
+    task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks --family F`) to learn "
+                                        "(default: every task of the family)")
     steps: int = arg(150_000, "each run's budget of validation steps")
     trials: int = arg(1, "seeds per variant (0..N-1)")
     seeds: Optional[str] = arg(None, "comma-separated seeds to run instead of 0..trials-1 (adds seeds to a table)")
@@ -67,7 +71,7 @@ def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
     for name in names:
         for seed in seeds:
             run_dir = out / name / f"trial-{seed}"
-            args = ["learn", "--steps", str(cfg.steps), "--seed", str(seed), "--out", str(run_dir),
+            args = ["learn", "--family", cfg.family, "--steps", str(cfg.steps), "--seed", str(seed), "--out", str(run_dir),
                     "--eval-every", str(cfg.steps), "--eval-episodes", str(cfg.eval_episodes), "--json",
                     *(["--task-ids", cfg.task_ids] if cfg.task_ids else []), *flags[name],
                     *(["--resume"] if cfg.resume else [])]

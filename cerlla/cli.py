@@ -16,23 +16,31 @@ from cerlla.env.loop_guard import LOOP_GUARD_HELP
 
 # ---------------------------------------------------------------- tasks
 
+FAMILY_HELP = ("task family: 'paper' (the 162), 'extended' (the generated English family) or a JSON/JSONL file "
+               "of {\"instruction\", \"goals\": [[colour, type], ...]} or {\"instruction\", \"expression\"}")
+
+
 @dataclass
 class TasksConfig:
-    """List the 162 language tasks with their ground-truth expressions and goal sets."""
+    """List a task family: instructions, ground-truth expressions and goal sets."""
 
+    family: str = arg("paper", FAMILY_HELP)
     json: bool = arg(False, "print a JSON list of {instruction, expression, goals}")
 
 
 def run_tasks(cfg: TasksConfig) -> None:
-    from cerlla.domain.tasks import TASKS
+    from cerlla.domain.families import family_tasks
 
+    tasks = family_tasks(cfg.family)
     if cfg.json:
-        print(json.dumps([t.to_json() for t in TASKS]))
+        print(json.dumps([t.to_json() for t in tasks]))
         return
-    width = max(len(t.instruction) for t in TASKS)
-    print(f"{'#':>3}  {'instruction':<{width}}  {'expression':<16}  goals")
-    for i, t in enumerate(TASKS):
-        print(f"{i:>3}  {t.instruction:<{width}}  {t.expression:<16}  {len(t.goals):>2} objects")
+    width = max(len(t.instruction) for t in tasks)
+    shown = [t.expression or "(goals)" for t in tasks]
+    column = max(len(e) for e in shown)
+    print(f"{'#':>4}  {'instruction':<{width}}  {'expression':<{column}}  goals")
+    for i, (t, expression) in enumerate(zip(tasks, shown)):
+        print(f"{i:>4}  {t.instruction:<{width}}  {expression:<{column}}  {len(t.goals):>2} objects")
 
 
 # ---------------------------------------------------------------- episode
@@ -87,7 +95,8 @@ class EvaluateConfig:
     """Success of the basis WVFs (and, with --oracle, of the oracle on every task), batched."""
 
     wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
-    oracle: bool = arg(False, "also run the oracle agent (ground-truth expressions) on all 162 tasks")
+    oracle: bool = arg(False, "also run the oracle agent (ground-truth expressions) on every task of the family")
+    family: str = arg("paper", FAMILY_HELP)
     episodes: int = arg(100, "episodes per task")
     seed: int = arg(0, "random seed of the layouts")
     json: bool = arg(False, "print the result as JSON")
@@ -101,6 +110,7 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
 
     import numpy as np
 
+    from cerlla.domain.families import family_tasks
     from cerlla.steps import StepCounter
     from cerlla.wvf.checkpoint import load_wvf
     from cerlla.wvf.evaluate import basis_success, oracle_success
@@ -117,8 +127,8 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
         q_values = partial(optimal_q, gamma=train["gamma"], penalty=train["penalty"])
     counter, start = StepCounter(), time.perf_counter()
     basis = basis_success(q_values, cfg.episodes, cfg.seed, counter, loop_guard=cfg.loop_guard)
-    tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, loop_guard=cfg.loop_guard)
-             if cfg.oracle else {})
+    tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, family_tasks(cfg.family),
+                            loop_guard=cfg.loop_guard) if cfg.oracle else {})
     scores = list((tasks or basis).values())
     result = {"basis": basis, "tasks": tasks, "mean": float(np.mean(scores)),
               "pretrain_steps": wvf.pretrain_steps, "eval_steps": counter["eval"], "loop_guard": cfg.loop_guard,
@@ -157,7 +167,7 @@ def run_render(cfg: RenderConfig) -> None:
     from cerlla.env.pickup import PickUpObjectEnv
     from cerlla.env.render import caption_frame, save_gif
     from cerlla.wvf.checkpoint import load_wvf
-    from cerlla.wvf.compose import action_values, compose
+    from cerlla.wvf.compose import action_values
 
     wvf = load_wvf(cfg.wvf)
     tree = parse(cfg.expression)
@@ -169,7 +179,7 @@ def run_render(cfg: RenderConfig) -> None:
     while True:
         view = obs["image"][None]
         q_min, q_max = wvf.q_values(view)
-        action = int(guard.act(only, view, action_values(compose(tree, q_min, q_max, wvf.symbol_map)))[0])
+        action = int(guard.act(only, view, action_values(wvf.compose(tree, q_min, q_max)))[0])
         obs, _, terminated, truncated, info = env.step(action)
         if terminated:
             outcome = f"picked the {' '.join(OBJECTS[info['picked']])}: {'success' if info['success'] else 'failure'}"
@@ -401,37 +411,45 @@ def run_learn(cfg) -> None:
 
 @dataclass
 class ParseConfig:
-    """Parse instructions with a learning run's parser; goals come from the WVF's hidden map."""
+    """Parse instructions with a learning run's parser; goals are read off the composed WVF's values."""
 
     instructions: list[str] = arg((), "instructions to parse", positional=True)
     run: str = arg("runs/learn", "the run directory of `cerlla learn`")
-    all: bool = arg(False, "parse all 162 task instructions and count the parses that select exactly the task's goals")
+    all: bool = arg(False, "parse every task of the run's family and count the parses that select exactly the "
+                           "task's goals")
     examples: bool = arg(False, "audit the run's verified examples instead of parsing: which select exactly "
                                 "their task's goals")
-    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, relation, right}")
+    beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence (0: none)")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right}")
 
 
 def run_parse(cfg: ParseConfig) -> None:
     from collections import Counter
 
-    from cerlla.domain.tasks import TASKS
-    from cerlla.parser.learn import audit_examples, judged, load_run_parser
+    from cerlla.domain.families import family_tasks
+    from cerlla.parser.learn import audit_examples, judged, load_run_parser, run_config
 
     if cfg.examples:
         rows = audit_examples(cfg.run)
     else:
-        instructions = [t.instruction for t in TASKS] if cfg.all else list(cfg.instructions)
+        tasks = {t.instruction: t for t in family_tasks(run_config(cfg.run).family)}
+        instructions = list(tasks) if cfg.all else list(cfg.instructions)
         if not instructions:
             raise SystemExit("cerlla parse: give instructions, or --all, or --examples")
         parser, wvf = load_run_parser(cfg.run)
-        rows = [{**row, **judged(row["instruction"], row["goals"])} for row in parser.parse(instructions, wvf)]
+        rows = [{**row, **judged(row["goals"], tasks.get(row["instruction"]))}
+                for row in parser.parse(instructions, wvf, beam=0 if cfg.all else cfg.beam)]
     if cfg.json:
         print(json.dumps(rows))
         return
     for row in rows:
+        if row["expression"] is None and "note" in row:
+            print(f"{row['instruction']!r} -> no answer: {row['note']}")
+            continue
         verdict = "" if row["relation"] is None else "  (right)" if row["right"] else f"  (WRONG goals: {row['relation']})"
+        sure = f"  confidence {row['confidence']:.0%}" if row.get("confidence") is not None else ""
         print(f"{row['instruction']!r} -> {row['expression']}  goals: "
-              f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{verdict}")
+              f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{sure}{verdict}")
     relations = Counter(r["relation"] for r in rows if r["relation"] is not None)
     if relations:
         wrong = ", ".join(f"{relations[k]} {k}" for k in ("narrower", "broader", "other"))

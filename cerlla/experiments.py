@@ -55,6 +55,7 @@ class ExperimentConfig:
     kind: str = arg("simultaneous", "'simultaneous' (all 162 tasks) or 'heldout' (a fresh 81/81 split per trial)",
                     positional=True, choices=KINDS)
     agents: str = arg(",".join(AGENTS), "comma-separated agents: " + ", ".join(AGENTS))
+    family: str = arg("paper", "task family of every agent: 'paper', 'extended' or a JSON/JSONL task file")
     trials: int = arg(3, "trials per agent (seeds 0..N-1)")
     cerlla_steps: int = arg(150_000, "CERLLA's budget of environment steps after pretraining")
     baseline_steps: int = arg(200_000, "each baseline's budget of environment steps (paper: 21M)")
@@ -78,9 +79,9 @@ class ExperimentConfig:
 
 
 TRIAL_FLAGS = {
-    "learn": ("--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every", "--eval-episodes", "--json",
+    "learn": ("--steps", "--family", "--tasks", "--task-ids", "--seed", "--out", "--eval-every", "--eval-episodes", "--json",
               "--resume"),
-    "train-baseline": ("--encoder", "--steps", "--tasks", "--task-ids", "--seed", "--out", "--eval-every",
+    "train-baseline": ("--encoder", "--steps", "--family", "--tasks", "--task-ids", "--seed", "--out", "--eval-every",
                        "--eval-episodes", "--channels", "--view", "--checkpoint-every", "--resume"),
 }
 """The flags of each trial command that the experiment sets itself, or whose task set it fixes
@@ -109,7 +110,7 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
     """The ``cerlla`` command line of one trial."""
     tasks = "all" if cfg.kind == "simultaneous" else "half"
     every = cfg.cerlla_eval_every if agent == "cerlla" and cfg.cerlla_eval_every else cfg.eval_every
-    common = ["--tasks", tasks, "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(every),
+    common = ["--family", cfg.family, "--tasks", tasks, "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(every),
               "--eval-episodes", str(cfg.eval_episodes)] + (["--resume"] if cfg.resume else [])
     if agent == "cerlla":
         return ["learn", "--steps", str(cfg.cerlla_steps), "--json"] + common + extra_args(cfg, agent)

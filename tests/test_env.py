@@ -90,3 +90,28 @@ def test_goal_object_is_drawn_from_the_goal_set():
 def test_unknown_task_is_a_clear_error():
     with pytest.raises(KeyError, match="cerlla tasks"):
         PickUpObjectEnv(task="pick up a unicorn")
+
+
+def test_any_mission_and_goal_set_through_make_and_reset_options():
+    """gymnasium.make takes any instruction with any non-empty goal set, reset options too, and
+    success follows the given goals, not the paper's task list."""
+    goals = [["red", "key"], ["blue", "key"]]
+    env = gym.make(cerlla.ENV_ID, mission="grab a red or blue key", goals=goals)
+    obs, _ = env.reset(seed=3)
+    assert obs["mission"] == "grab a red or blue key"
+    base = env.unwrapped
+    assert base.task.goals == [("red", "key"), ("blue", "key")]
+    check_env(base, skip_render_check=True)
+    for seed in range(20):                                 # every room holds one of the goals
+        base.reset(seed=seed)
+        held = {(o.color, o.type) for o in base.grid.grid if o is not None and o.type != "wall"}
+        assert held & {("red", "key"), ("blue", "key")}
+    obs, _ = base.reset(seed=4, options={"mission": "anything but a ball", "goals": [
+        [c, t] for c in ("red", "green", "blue", "purple", "yellow", "grey") for t in ("key", "box")]})
+    assert obs["mission"] == "anything but a ball" and len(base.task.goals) == 12
+    with pytest.raises(ValueError, match="unknown colour 'pink'"):
+        base.reset(options={"mission": "a pink key", "goals": [["pink", "key"]]})
+    with pytest.raises(ValueError, match="non-empty list"):
+        gym.make(cerlla.ENV_ID, mission="nothing", goals=[])
+    with pytest.raises(ValueError, match="both mission and goals"):
+        PickUpObjectEnv(mission="a red key")

@@ -4,6 +4,7 @@ from cerlla.domain.expression import parse
 from cerlla.domain.tasks import task_by_instruction
 from cerlla.steps import StepCounter
 from cerlla.wvf.evaluate import rollout_success
+from cerlla.wvf.compose import symbol_basis
 from cerlla.wvf.exact import optimal_q
 
 
@@ -37,7 +38,7 @@ def test_symbols_go_through_the_map():
     task = task_by_instruction("pick up a box that is not yellow")
     smap = {f"Symbol_{i}": a for i, a in enumerate(["box", "yellow", "red", "green", "blue", "purple", "grey", "key", "ball"])}
     rates = rollout_success(exact, [task], [parse("Symbol_0 & ~Symbol_1")], episodes=4, seed=2,
-                            counter=StepCounter(), symbol_map=smap)
+                            counter=StepCounter(), symbols=symbol_basis(smap))
     assert rates[0] >= 0.75
 
 

@@ -200,8 +200,9 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     from cerlla.ablation import AblationConfig, ablation_table, run_ablation, variant_flags
     from cerlla.parser.learn import CERLLA_ADDITIONS
 
-    assert set(variant_flags()) == {"cerlla", "paper", "paper-threshold", "paper-rollouts"} | {
-        "no-" + a.replace("_", "-") for a in CERLLA_ADDITIONS}
+    assert set(variant_flags()) == {"cerlla", "paper", "paper-threshold", "paper-rollouts", "no-search",
+                                    "template-search"} | {"no-" + a.replace("_", "-") for a in CERLLA_ADDITIONS}
+    assert variant_flags()["template-search"] == ["--search", "templates"]
     cfg = AblationConfig(variants="cerlla,no-atoms", task_ids="150", steps=3_000, eval_episodes=5,
                          out=str(tmp_path))
     rows = run_ablation(cfg, progress=lambda line: None)
@@ -213,7 +214,7 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     table = (tmp_path / "ablation.md").read_text()
     assert table.count("\n") == 4 and "| no-atoms | 1 |" in table
     state = json.loads((tmp_path / "no-atoms" / "trial-0" / "state.json").read_text())
-    assert state["config"]["atoms"] is False and state["config"]["recombine"] is True
+    assert state["config"]["atoms"] is False and state["config"]["search"] == "grammar"
     (tmp_path / "no-atoms" / "trial-0" / SUMMARY_FILE).unlink()       # unfinished: only --resume may touch it
     with pytest.raises(FileExistsError):
         run_ablation(cfg)

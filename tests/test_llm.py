@@ -100,6 +100,56 @@ def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     assert sorted(goals) == [["red", "ball"], ["red", "box"], ["red", "key"]]
 
 
+class HiddenMap:
+    """A symbol map that fails on any access: what a learner that reads it would meet."""
+
+    def _read(self, *args):
+        raise AssertionError("the learner read the hidden symbol map")
+
+    __getitem__ = __iter__ = __len__ = __contains__ = __eq__ = __bool__ = _read
+
+    def __getattr__(self, name):
+        self._read()
+
+
+def test_learning_never_reads_the_hidden_symbol_map(tmp_path, local):
+    """The same run with the WVF's symbol map replaced by one that raises on any access verifies
+    the same examples after the same steps; its parse of a new sentence says how sure it is,
+    and a sentence with no word the run has learnt gets no expression."""
+    from cerlla.parser.learn import LearnConfig, Learner, load_run_parser
+
+    start = {k: v.clone() for k, v in local.model.state_dict().items()}
+
+    def run(out, hide: bool):
+        local.model.load_state_dict(start)
+        cfg = LearnConfig(task_ids="150,144,0", steps=30_000, seed=0, out=str(out), eval_every=10**9,
+                          eval_episodes=10)
+        learner = Learner(cfg, progress=lambda m: None, llm=local)
+        if hide:
+            learner.wvf.symbol_map = HiddenMap()
+        return learner.run(), learner.store.pairs()
+
+    (seen, seen_pairs), (hidden, hidden_pairs) = run(tmp_path / "a", False), run(tmp_path / "b", True)
+    local.model.load_state_dict(start)
+    assert hidden["solved"] == 3 and hidden_pairs == seen_pairs
+    assert hidden["env_steps"] == seen["env_steps"]
+    parser, wvf = load_run_parser(tmp_path / "b")
+    wvf.symbol_map = HiddenMap()
+    known, unknown = parser.parse(["pick up a red key", "zorp the quux"], wvf, beam=4)
+    assert sorted(known["goals"]) == [["red", "key"]] and 0 < known["confidence"] <= 1   # some samples agree
+    assert unknown["expression"] is None and unknown["goals"] == [] and "no word" in unknown["note"]
+
+
+def test_the_parser_package_never_names_the_symbol_map():
+    """Nothing under cerlla/parser/ reads the WVF's hidden map (evaluation reads goals off values)."""
+    from pathlib import Path
+
+    import cerlla.parser
+
+    for path in Path(cerlla.parser.__file__).parent.glob("*.py"):
+        assert "symbol_map" not in path.read_text(), path
+
+
 def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path, local):
     """Interrupted (as by Ctrl-C) right after its first verified example, the run resumes
     with that example, its step count and its parser, and goes on to solve the rest."""
@@ -247,8 +297,8 @@ def test_augmented_fine_tuning_trains_on_pairs_made_by_substitution(tmp_path):
 def test_a_stuck_task_gets_the_unused_symbols_joined_with_those_its_words_tie_to(tmp_path, local):
     """'pick up a yellow box' when the store ties "box" to its symbol but no verified example uses
     yellow's (its one yellow task passed with the broader "a box"): the atoms alone and their
-    recombination never select its goals; with ``atom_pairs`` the loop offers "yellow & box"
-    once the task has taken more than STUCK_ATTEMPTS learning episodes."""
+    search over the symbols its words tie to never select its goals; with ``atom_pairs`` the search
+    takes in the unused symbols once the task has taken more than STUCK_ATTEMPTS learning episodes."""
     from cerlla.domain.expression import evaluate
     from cerlla.domain.tasks import TASKS
     from cerlla.parser.learn import STUCK_ATTEMPTS, LearnConfig, Learner
@@ -263,21 +313,22 @@ def test_a_stuck_task_gets_the_unused_symbols_joined_with_those_its_words_tie_to
     task = next(t for t in TASKS if t.instruction == "pick up a yellow box")
 
     def goal_sets():
-        return {evaluate(parse(text), learner.wvf.symbol_map) for text in learner.loop_candidates(task)}
+        atoms, search = learner.loop_candidates(task)
+        return {evaluate(parse(text), hidden) for text in atoms + list(search)}
 
+    hidden = learner.wvf.symbol_map
     learner.attempts[task.instruction] = STUCK_ATTEMPTS
-    assert {symbol["yellow"], symbol["purple"]} <= set(learner.loop_candidates(task))
+    assert {symbol["yellow"], symbol["purple"]} <= set(learner.loop_candidates(task)[0])
     assert task.goal_mask not in goal_sets()
     learner.attempts[task.instruction] = STUCK_ATTEMPTS + 1
     assert task.goal_mask in goal_sets()
-    assert f"{symbol['yellow']} & {symbol['box']}" in learner.loop_candidates(task)
     learner.cfg.atom_pairs = False
     assert task.goal_mask not in goal_sets()
 
 
 def test_a_task_with_one_word_new_to_the_store_gets_the_atom_pairs_at_once(tmp_path, local):
     """"a red key" when "red" and "box" are known but no verified instruction holds "key": its
-    first learning episode already offers "key & red"; "a blue key", two new words, gets no
+    first learning episode already offers "red & key"; "a blue key", two new words, gets no
     pairs until it has taken more than STUCK_ATTEMPTS episodes (they would be too many)."""
     import re
 
@@ -294,10 +345,10 @@ def test_a_task_with_one_word_new_to_the_store_gets_the_atom_pairs_at_once(tmp_p
     red_key, blue_key = (next(t for t in TASKS if t.instruction == f"pick up a {c} key") for c in ("red", "blue"))
 
     def pairs(task):
-        return [text for text in learner.loop_candidates(task)
+        return [text for text in learner.loop_candidates(task)[1]
                 if text not in unused and set(re.findall(r"Symbol_\d", text)) & unused]
 
-    assert f"{symbol['key']} & {symbol['red']}" in pairs(red_key)
+    assert f"{symbol['red']} & {symbol['key']}" in pairs(red_key)
     assert red_key.goal_mask in {evaluate(parse(text), learner.wvf.symbol_map) for text in pairs(red_key)}
     assert pairs(blue_key) == []
     learner.attempts[blue_key.instruction] = STUCK_ATTEMPTS + 1

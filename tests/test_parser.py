@@ -8,7 +8,8 @@ import pytest
 
 from cerlla.domain.expression import evaluate, parse
 from cerlla.domain.tasks import TASKS, task_by_instruction
-from cerlla.parser.learn import recombinations, split_tasks
+from cerlla.domain.families import split_tasks
+from cerlla.parser.learn import grammar_search
 from cerlla.parser.parsers import top_level_prefixes
 from cerlla.parser.prompt import SYSTEM_PROMPT, paper_messages
 from cerlla.parser.store import Example, ExampleStore
@@ -60,10 +61,10 @@ def over_symbols(expression: str, symbol_of: dict[str, str]) -> str:
     return re.sub(r"[a-z]+", lambda m: symbol_of[m.group()], expression)
 
 
-def test_associated_symbols_tie_a_task_to_its_attributes_and_recombinations_reach_its_goals():
+def test_associated_symbols_tie_a_task_to_its_attributes_and_the_search_reaches_its_goals():
     """With the right examples of the 1- and 2-attribute tasks written over hidden symbols,
-    every longer task's words tie to its colour's and type's symbols, and one of their
-    recombinations selects exactly its goals; words spread over all symbols tie to none."""
+    every longer task's words tie to its colour's and type's symbols, and an expression of the
+    grammar search over them selects exactly its goals; words spread over all symbols tie to none."""
     symbol_of = {attribute: symbol for symbol, attribute in random_symbol_map(3).items()}
     hidden = {symbol: attribute for attribute, symbol in symbol_of.items()}
     store = ExampleStore()
@@ -75,12 +76,32 @@ def test_associated_symbols_tie_a_task_to_its_attributes_and_recombinations_reac
     for t in longer:
         symbols = store.associated_symbols(t.instruction)
         assert {hidden[s] for s in symbols} == {a for a in t.expression.replace("~", " ").split() if a not in "&|"}
-        assert t.goal_mask in {evaluate(parse(c), hidden) for c in recombinations(symbols)}, t.instruction
+        assert t.goal_mask in {evaluate(parse(c), hidden) for c in grammar_search(symbols)}, t.instruction
     assert store.associated_symbols("pick up an object that is not") == []
-    assert recombinations(["Symbol_1"]) == ["Symbol_1", "~Symbol_1"]
-    compound = recombinations(["Symbol_1", "Symbol_2 & Symbol_3"])
-    assert len(set(compound)) == 12 and all(parse(c) for c in compound)
-    assert "~(Symbol_2 & Symbol_3)" in compound and "Symbol_1 | ~(Symbol_2 & Symbol_3)" in compound
+
+
+def test_the_grammar_search_reaches_every_extended_task_from_its_own_symbols_fewest_literals_first():
+    """No template: over the symbols of any task of the extended family (one to four of them, in
+    any order), some expression of the search selects exactly its goals; expressions come with
+    fewest literals first, and stronger symbols (earlier in the list) first within a size."""
+    from cerlla.domain.expression import operands_of
+    from cerlla.domain.extended import generate
+
+    symbol_of = {attribute: symbol for symbol, attribute in random_symbol_map(7).items()}
+    hidden = {symbol: attribute for attribute, symbol in symbol_of.items()}
+    rng = np.random.default_rng(0)
+    for g in generate()[::5]:
+        symbols = sorted(operands_of(parse(over_symbols(g.task.expression, symbol_of))))
+        symbols = [symbols[i] for i in rng.permutation(len(symbols))]
+        assert g.task.goal_mask in {evaluate(parse(c), hidden) for c in grammar_search(symbols)}, g.task.instruction
+    assert list(grammar_search(["Symbol_1"])) == ["Symbol_1", "~Symbol_1"]
+    found = list(grammar_search(["Symbol_1", "Symbol_2", "Symbol_3", "Symbol_4", "Symbol_5"]))
+    leaves = [len(operands_of(parse(c))) for c in found]
+    assert leaves == sorted(leaves) and max(leaves) == 4
+    pairs = [c for c, n in zip(found, leaves) if n == 2]
+    assert pairs[0] == "Symbol_1 & Symbol_2" and pairs[-1].startswith("~Symbol_4") and "Symbol_5" in pairs[-1]
+    assert not any("Symbol_5" in c for c, n in zip(found, leaves) if n > 2)    # wide: the first four only
+    assert "~Symbol_1 & ~Symbol_2" in found and "(Symbol_1 & Symbol_2) | (Symbol_3 & ~Symbol_4)" in found
 
 
 def test_substitutions_make_the_unseen_half_from_the_right_examples_of_the_other():
@@ -91,7 +112,7 @@ def test_substitutions_make_the_unseen_half_from_the_right_examples_of_the_other
 
     symbol_of = {attribute: symbol for symbol, attribute in random_symbol_map(5).items()}
     hidden = {symbol: attribute for attribute, symbol in symbol_of.items()}
-    train, held_out = split_tasks("half", 0)
+    train, held_out = split_tasks("paper", "half", 0)
     store = ExampleStore()
     for t in train:
         store.add(Example(t.instruction, over_symbols(t.expression, symbol_of), 1.0, 0))
@@ -110,10 +131,10 @@ def test_top_level_prefixes():
 
 
 def test_half_split_is_seeded_and_disjoint():
-    train, held = split_tasks("half", 3)
+    train, held = split_tasks("paper", "half", 3)
     assert len(train) == len(held) == 81
     assert not {t.instruction for t in train} & {t.instruction for t in held}
-    assert split_tasks("half", 3) == (train, held) and split_tasks("half", 4) != (train, held)
+    assert split_tasks("paper", "half", 3) == (train, held) and split_tasks("paper", "half", 4) != (train, held)
 
 
 @pytest.fixture(scope="module")
@@ -130,19 +151,19 @@ def test_sequential_validation_gives_the_full_verdict_for_fewer_steps(wvf):
     wrong = parse(f"{inverse['red']}")
     for tree in (right, wrong):
         full = StepCounter()
-        _, wins, played, _ = validate(wvf.q_values, task, tree, 100, 0.0, 5, full, wvf.symbol_map, stop_early=False)
+        _, wins, played, _ = validate(wvf.q_values, task, tree, 100, 0.0, 5, full, wvf.basis, stop_early=False)
         assert played == 100
         for threshold in (wins / 100, wins / 100 + 0.01, 0.92):
             quick, slow = StepCounter(), StepCounter()
-            fast_verdict = validate(wvf.q_values, task, tree, 100, threshold, 5, quick, wvf.symbol_map, stop_early=True)[0]
-            full_verdict = validate(wvf.q_values, task, tree, 100, threshold, 5, slow, wvf.symbol_map, stop_early=False)[0]
+            fast_verdict = validate(wvf.q_values, task, tree, 100, threshold, 5, quick, wvf.basis, stop_early=True)[0]
+            full_verdict = validate(wvf.q_values, task, tree, 100, threshold, 5, slow, wvf.basis, stop_early=False)[0]
             assert fast_verdict == full_verdict == (wins >= np.ceil(threshold * 100 - 1e-9))
             assert quick["validate"] <= slow["validate"] == full["validate"]
     hopeless, quick, full = parse(f"~{inverse['red']}"), StepCounter(), StepCounter()
-    assert validate(wvf.q_values, task, hopeless, 100, 0.92, 5, quick, wvf.symbol_map)[:3] == (False, 0, 9)
-    validate(wvf.q_values, task, hopeless, 100, 0.92, 5, full, wvf.symbol_map, stop_early=False)
+    assert validate(wvf.q_values, task, hopeless, 100, 0.92, 5, quick, wvf.basis)[:3] == (False, 0, 9)
+    validate(wvf.q_values, task, hopeless, 100, 0.92, 5, full, wvf.basis, stop_early=False)
     assert quick["validate"] < full["validate"] / 5      # rejected by its first 9 losses
-    assert validate(wvf.q_values, task, right, 100, 1.01, 5, StepCounter(), wvf.symbol_map)[:3] == (False, 0, 0)
+    assert validate(wvf.q_values, task, right, 100, 1.01, 5, StepCounter(), wvf.basis)[:3] == (False, 0, 0)
 
 
 def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path):
@@ -195,7 +216,7 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
 
     def full(tree):
         counter = StepCounter()
-        return validate(wvf.q_values, task, tree, 100, 0.0, 7, counter, wvf.symbol_map, stop_early=False), counter
+        return validate(wvf.q_values, task, tree, 100, 0.0, 7, counter, wvf.basis, stop_early=False), counter
 
     (narrow_full, _), (right_full, _), (wrong_full, wrong_steps) = full(narrow), full(right), full(wrong)
     assert wrong_full.wins < narrow_full.wins < right_full.wins

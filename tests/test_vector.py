@@ -10,11 +10,11 @@ from cerlla.env.vector import PickUpVectorEnv
 ACTION_PROBS = np.array([0.15, 0.15, 0.4, 0.2, 0.025, 0.05, 0.025])  # favour moves and pickups
 
 
-def replay_against_minigrid(num_envs, steps, seed, pinned=None, probs=ACTION_PROBS):
+def replay_against_minigrid(num_envs, steps, seed, pinned=None, probs=ACTION_PROBS, options=None):
     """Step the twin with auto-reset; a Minigrid env per slot replays every episode's layout."""
     vec = PickUpVectorEnv(num_envs)
-    obs, _ = vec.reset(seed=seed, options=None if pinned is None else {"task": pinned})
-    refs = [PickUpObjectEnv() for _ in range(num_envs)]
+    obs, _ = vec.reset(seed=seed, options=options or (None if pinned is None else {"task": pinned}))
+    refs = [PickUpObjectEnv(tasks=vec.tasks) for _ in range(num_envs)]
     for i, ref in enumerate(refs):
         ref_obs, _ = ref.reset(options={"layout": vec.layouts[i]})
         assert np.array_equal(ref_obs["image"], obs["image"][i])
@@ -45,6 +45,18 @@ def test_every_task_frame_for_frame():
     compared, pickups, successes = replay_against_minigrid(len(TASKS), 30, seed=0, pinned=np.arange(len(TASKS)))
     assert compared == 162 * 30
     assert pickups > 100 and 0 < successes < pickups  # both right and wrong pickups were compared
+
+
+def test_any_goal_set_frame_for_frame():
+    """Slots pinned by reset options to instructions and goal sets outside the paper's 162 (the
+    extended family's) step exactly as Minigrid does with the same tasks."""
+    from cerlla.domain.extended import generate
+
+    tasks = [g.task for g in generate()][::12][:64]
+    options = {"mission": [t.instruction for t in tasks], "goals": [[list(g) for g in t.goals] for t in tasks]}
+    compared, pickups, successes = replay_against_minigrid(len(tasks), 30, seed=1, options=options)
+    assert compared == len(tasks) * 30
+    assert pickups > 30 and 0 < successes < pickups
 
 
 def test_autoreset_and_truncation_frame_for_frame():

@@ -9,7 +9,7 @@ import torch
 from cerlla.domain.attributes import ATTRIBUTES, OBJECTS
 from cerlla.domain.expression import SYMBOLS, parse
 from cerlla.wvf.checkpoint import CheckpointError, load_wvf, random_symbol_map, save_wvf
-from cerlla.wvf.compose import basis, compose, greedy_actions
+from cerlla.wvf.compose import basis, compose, greedy_actions, symbol_basis
 from cerlla.wvf.network import WVFNetwork
 from cerlla.wvf.pretrain import STATE_FILE, PretrainConfig, Pretrainer, td_targets
 
@@ -65,8 +65,8 @@ def test_equivalent_expressions_give_the_same_greedy_policy(values):
     inverse = {a: s for s, a in smap.items()}
     a = f"~({inverse['red']} & {inverse['key']}) | {inverse['ball']}"
     b = f"{inverse['ball']} | ~{inverse['key']} | ~{inverse['red']}"
-    qa = compose(parse(a), *values, smap)
-    qb = compose(parse(b), *values, smap)
+    qa = compose(parse(a), *values, symbol_basis(smap))
+    qb = compose(parse(b), *values, symbol_basis(smap))
     assert torch.equal(greedy_actions(qa), greedy_actions(qb))
 
 
@@ -255,3 +255,21 @@ def test_k_step_return_lower_bounds_every_goal():
     expected[1] = expected[1].clamp(-7.0, 1.9)
     assert torch.allclose(bounded[0], expected)
     assert torch.equal(bounded[1], plain_now[1])
+
+
+def test_goal_signature_reads_each_expressions_goals_off_the_values():
+    """The goals a composed WVF rewards, read off its values alone, are the goals its expression
+    selects under the hidden map, for the paper's tasks and the extended family's, written over
+    symbols; and reading them never touches the map."""
+    import re
+
+    from cerlla.domain.expression import evaluate
+    from cerlla.domain.extended import generate
+    from cerlla.domain.tasks import TASKS
+
+    wvf = load_wvf()
+    hidden, symbol = dict(wvf.symbol_map), {a: s for s, a in wvf.symbol_map.items()}
+    wvf.symbol_map = None                                 # any read would fail
+    for task in list(TASKS) + [g.task for g in generate()[::4]]:
+        tree = parse(re.sub(r"\w+", lambda m: symbol.get(m.group(), m.group()), task.expression))
+        assert wvf.goal_signature(tree) == evaluate(tree, hidden) == task.goal_mask, task.instruction

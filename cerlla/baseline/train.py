@@ -27,10 +27,10 @@ from cerlla.baseline import ENCODERS, VIEWS
 from cerlla.baseline.encoders import make_encoder
 from cerlla.baseline.model import VIEW_CODES, BabyAIQNetwork
 from cerlla.config import arg
-from cerlla.domain.tasks import TASKS, Task
+from cerlla.domain.families import SPLITS, family_tasks, split_tasks
+from cerlla.domain.tasks import Task
 from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
-from cerlla.parser.learn import split_tasks
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
 from cerlla.wvf.checkpoint import read_safetensors
@@ -48,8 +48,12 @@ class BaselineConfig(LoopConfig):
 
     encoder: str = arg("gru", "instruction encoder: 'gru' (Baseline) or 'mpnet' (LM Baseline, frozen)",
                        choices=ENCODERS)
-    tasks: str = arg("all", "train on all 162 tasks, or on a seeded half (evaluated on both halves)",
-                     choices=("all", "half"))
+    family: str = arg("paper", "task family: 'paper', 'extended' or a JSON/JSONL task file (as `cerlla learn`)")
+    loop_guard: bool = arg(True, "act through the loop guard at evaluation (as the WVF agents; "
+                                 "--no-loop-guard: plain greedy)")
+    tasks: str = arg("all", "train on every task of the family, on a seeded half (evaluated on both halves), or on "
+                            "the train half of an extended-family split (forms, words, random)",
+                     choices=SPLITS)
     task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to train and evaluate on "
                                         "instead (e.g. a sanity check on a few tasks)")
     steps: int = arg(200_000, "environment steps of experience")
@@ -93,7 +97,7 @@ class BaselineTrainer(OffPolicyTrainer):
     """The baseline agent's training loop, state and checkpoints (exact resume)."""
 
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
-    resume_keys = ("encoder", "tasks", "task_ids", "view", "channels", "num_envs", "buffer_size", "seed")
+    resume_keys = ("encoder", "family", "tasks", "task_ids", "view", "channels", "num_envs", "buffer_size", "seed")
     loop_arrays = ("frames", "task")
 
     def __init__(self, cfg: BaselineConfig):
@@ -101,8 +105,9 @@ class BaselineTrainer(OffPolicyTrainer):
         self.out = Path(cfg.out)
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed, cfg.task_ids)
-        instructions = [t.instruction for t in TASKS]                       # the network indexes all 162
+        self.family = family_tasks(cfg.family)
+        self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
+        instructions = [t.instruction for t in self.family]                 # the network indexes the family
         table = None
         if cfg.encoder == "mpnet" and cfg.resume and (self.out / STATE_FILE).exists():
             table = read_safetensors(self.out / STATE_FILE)[0]["online.encoder.table"]   # no model needed
@@ -116,8 +121,8 @@ class BaselineTrainer(OffPolicyTrainer):
         self.replay = TransitionReplay(cfg.buffer_size)
         self.codec = FrameCodec()
         self.env = PickUpVectorEnv(cfg.num_envs, tasks=self.train_tasks)
-        self.task_index = np.array([TASKS.index(t) for t in self.train_tasks])
-        """Env task index -> index into TASKS (the network's)."""
+        self.task_index = np.array([self.family.index(t) for t in self.train_tasks])
+        """Env task index -> index into the family (the network's)."""
         obs, info = self.env.reset(seed=cfg.seed)
         self.frames, self.task = obs["image"], self.task_index[info["task"]]
         self.counter = StepCounter()
@@ -175,9 +180,9 @@ class BaselineTrainer(OffPolicyTrainer):
     def success(self, tasks: list[Task], seed: int) -> np.ndarray:
         """``(len(tasks),)`` greedy success of the agent on each task, ``eval_episodes`` each
         (through the same loop guard as the WVF agents)."""
-        index = np.array([TASKS.index(t) for t in tasks])
+        index = np.array([self.family.index(t) for t in tasks])
         return run_pairs(lambda frames, pair: self.action_values(frames, index[pair]), tasks, self.cfg.eval_episodes,
-                         seed, self.counter, "eval")
+                         seed, self.counter, "eval", self.cfg.loop_guard)
 
     def evaluate(self) -> dict:
         result = {}

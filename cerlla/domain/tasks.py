@@ -1,17 +1,21 @@
-"""The 162 language tasks of the paper (one home for them).
+"""Language tasks, and the 162 of the paper (one home for them).
 
-For each colour ``c`` and type ``t`` the eight templates of the paper's Table 2
-(144 tasks), then the single-attribute tasks, one per type and colour with and
-without negation (18 tasks).  Each task carries its instruction, its
-ground-truth expression over attribute names and its goal set.
+A task is an instruction and a goal set (the objects that satisfy it); it may
+also carry a ground-truth expression over attribute names, from which its goal
+set follows.  :data:`TASKS` holds the paper's family: for each colour ``c`` and
+type ``t`` the eight templates of the paper's Table 2 (144 tasks), then the
+single-attribute tasks, one per type and colour with and without negation (18
+tasks).  Other families (a user's file, the extended family) live in
+:mod:`cerlla.domain.families`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Optional, Sequence
 
-from cerlla.domain.attributes import COLOURS, TYPES, goals_of_mask
+from cerlla.domain.attributes import ALL_GOALS, COLOURS, OBJECTS, TYPES, goals_of_mask
 from cerlla.domain.expression import Expr, evaluate, parse
 
 PAIR_TEMPLATES: tuple[tuple[str, str], ...] = (
@@ -42,21 +46,31 @@ class Task:
 
     Attributes:
         instruction: the mission string the agent sees.
-        expression: the ground-truth Boolean expression over attribute names.
+        expression: the ground-truth Boolean expression over attribute names, if known.
+        mask: the goal set as an 18-bit mask over :data:`~cerlla.domain.attributes.OBJECTS`,
+            for a task given by its goals (then ``expression`` may be ``None``).
     """
 
     instruction: str
-    expression: str
+    expression: Optional[str] = None
+    mask: Optional[int] = None
+
+    def __post_init__(self):
+        if self.expression is None and self.mask is None:
+            raise ValueError(f"task {self.instruction!r} needs an expression or a goal set")
+        if self.mask is not None and not 0 < self.mask <= ALL_GOALS:
+            raise ValueError(f"task {self.instruction!r}: the goal set is empty or not a set of the 18 objects")
 
     @cached_property
     def tree(self) -> Expr:
-        """The parsed ground-truth expression."""
-        return parse(self.expression)
+        """The ground-truth expression, parsed; for a task given by goals only, the expression
+        :func:`expression_of_goals` writes for them (the oracle's)."""
+        return parse(self.expression if self.expression is not None else expression_of_goals(self.mask))
 
     @cached_property
     def goal_mask(self) -> int:
         """The goal set as an 18-bit mask over :data:`~cerlla.domain.attributes.OBJECTS`."""
-        return evaluate(self.tree)
+        return self.mask if self.mask is not None else evaluate(self.tree)
 
     @property
     def goals(self) -> list[tuple[str, str]]:
@@ -64,8 +78,31 @@ class Task:
         return goals_of_mask(self.goal_mask)
 
     def to_json(self) -> dict:
-        return {"instruction": self.instruction, "expression": self.expression,
-                "goals": [list(g) for g in self.goals]}
+        out = {"instruction": self.instruction}
+        if self.expression is not None:
+            out["expression"] = self.expression
+        out["goals"] = [list(g) for g in self.goals]
+        return out
+
+
+def expression_of_goals(mask: int) -> str:
+    """An expression over attribute names that selects exactly the goal set ``mask``: for each
+    colour with some of its types in the set, that colour (all three types) or the colour and
+    its types (``red & (key | box)``), joined by ``|``; a type in every colour is written once."""
+    types_of = {c: [t for t in TYPES if mask >> OBJECTS.index((c, t)) & 1] for c in COLOURS}
+    whole_types = [t for t in TYPES if all(t in types_of[c] for c in COLOURS)]
+    terms = list(whole_types)
+    for c in COLOURS:
+        rest = [t for t in types_of[c] if t not in whole_types]
+        if len(types_of[c]) == len(TYPES):
+            terms.append(c)
+        elif len(rest) == 1:
+            terms.append(f"{c} & {rest[0]}")
+        elif rest:
+            terms.append(f"{c} & ({' | '.join(rest)})")
+    if not terms:
+        raise ValueError("the goal set is empty")
+    return " | ".join(terms)
 
 
 def _build_tasks() -> tuple[Task, ...]:
@@ -90,17 +127,17 @@ def task_by_instruction(instruction: str) -> Task:
         raise KeyError(f"no task has the instruction {instruction!r}; `cerlla tasks` lists them") from None
 
 
-def tasks_by_numbers(text: str) -> list[Task]:
-    """The tasks that a comma-separated list of task numbers names (``"150,144"``; `cerlla tasks`
-    numbers them 0..161), in the list's order; a bad entry is named with its position."""
-    tasks, seen = [], set()
+def tasks_by_numbers(text: str, tasks: Sequence[Task] = TASKS) -> list[Task]:
+    """The tasks of ``tasks`` that a comma-separated list of task numbers names (``"150,144"``;
+    `cerlla tasks` numbers them from 0), in the list's order; a bad entry is named with its position."""
+    chosen, seen = [], set()
     for position, entry in enumerate(text.split(","), start=1):
         entry = entry.strip()
-        if not entry.isdigit() or int(entry) >= len(TASKS):
+        if not entry.isdigit() or int(entry) >= len(tasks):
             raise ValueError(f"task number {position} of {text!r} is {entry!r}: expected a number in "
-                             f"0..{len(TASKS) - 1} (`cerlla tasks` lists them)")
+                             f"0..{len(tasks) - 1} (`cerlla tasks` lists them)")
         if int(entry) in seen:
             raise ValueError(f"task number {position} of {text!r} ({entry}) is listed twice")
         seen.add(int(entry))
-        tasks.append(TASKS[int(entry)])
-    return tasks
+        chosen.append(tasks[int(entry)])
+    return chosen

@@ -11,6 +11,7 @@ from minigrid.core.mission import MissionSpace
 from minigrid.minigrid_env import MiniGridEnv
 
 from cerlla.domain.attributes import OBJECT_INDEX, OBJECTS
+from cerlla.domain.families import goal_mask_of
 from cerlla.domain.tasks import TASKS, Task, task_by_instruction
 from cerlla.env.layout import (GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts,
                                sample_layouts)
@@ -24,6 +25,14 @@ def goal_table(tasks: Sequence[Task]) -> np.ndarray:
 
 def _instruction(instruction: str) -> str:
     return instruction
+
+
+def task_of(mission: str, goals) -> Task:
+    """A task from a mission string and its goals: ``[[colour, type], ...]`` or an 18-bit mask."""
+    if not isinstance(mission, str) or not mission.strip():
+        raise ValueError(f"the mission must be a non-empty string, got {mission!r}")
+    mask = goals if isinstance(goals, (int, np.integer)) else goal_mask_of(goals, f"the goals of {mission!r}")
+    return Task(mission, mask=int(mask))
 
 
 class PickUpObjectEnv(MiniGridEnv):
@@ -82,12 +91,23 @@ class PickUpObjectEnv(MiniGridEnv):
     ## Reset options
 
     ``options={"task": instruction or Task}`` fixes the episode's task;
+    ``options={"mission": str, "goals": [[colour, type], ...]}`` plays any
+    instruction with any non-empty goal set, in the task list or not;
     ``options={"layout": Layouts}`` (a batch of one, its task an index into the
     task list) replays an exact layout.
+
+    ``gymnasium.make("cerlla/PickUpObject-v0", mission=..., goals=...)`` makes
+    an environment of that one task.
     """
 
     def __init__(self, tasks: Sequence[Task] = TASKS, task: Task | str | None = None,
-                 max_steps: int = MAX_STEPS, render_mode: str | None = None, **kwargs: Any):
+                 max_steps: int = MAX_STEPS, render_mode: str | None = None, mission: str | None = None,
+                 goals=None, **kwargs: Any):
+        if (mission is None) != (goals is None):
+            raise ValueError("give both mission and goals, or neither")
+        if mission is not None:
+            task = task_of(mission, goals)
+            tasks = (task,)
         self.tasks = tuple(tasks)
         if not self.tasks:
             raise ValueError("the task list is empty")
@@ -108,7 +128,9 @@ class PickUpObjectEnv(MiniGridEnv):
         self._layout: Layouts | None = None
 
     def _as_task(self, task: Task | str) -> Task:
-        task = task_by_instruction(task) if isinstance(task, str) else task
+        if isinstance(task, Task):
+            return task                                    # any task, in the list or not
+        task = task_by_instruction(task)
         if task not in self.tasks:
             raise ValueError(f"task {task.instruction!r} is not in this environment's task list")
         return task
@@ -117,16 +139,23 @@ class PickUpObjectEnv(MiniGridEnv):
         options = options or {}
         self._layout = options.get("layout")
         self._option_task = self._as_task(options["task"]) if "task" in options else None
+        if "mission" in options or "goals" in options:
+            if "mission" not in options or "goals" not in options:
+                raise ValueError('reset options need both "mission" and "goals"')
+            self._option_task = task_of(options["mission"], options["goals"])
         return super().reset(seed=seed)
 
     def _gen_grid(self, width: int, height: int) -> None:
         layout = self._layout
         if layout is None:
             task = self._option_task or self.fixed_task
-            index = (self.tasks.index(task) if task is not None
-                     else int(self.np_random.integers(len(self.tasks))))
-            layout = sample_layouts(self.np_random, np.array([index]), self.goal_table)
-        self.task = self.tasks[int(layout.task[0])]
+            if task is None:
+                task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
+            # One row of goals draws the same layout as the task's row of the whole table.
+            layout = sample_layouts(self.np_random, np.array([0]), goal_table([task]))
+            self.task = task
+        else:
+            self.task = self.tasks[int(layout.task[0])]
         self.mission = self.task.instruction
         self.grid = Grid(width, height)
         self.grid.wall_rect(0, 0, width, height)

@@ -22,7 +22,7 @@ from cerlla.domain.attributes import TYPES
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.layout import (GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts,
                                sample_layouts)
-from cerlla.env.pickup import PickUpObjectEnv, goal_table
+from cerlla.env.pickup import PickUpObjectEnv, goal_table, task_of
 from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE, TILE_SIZE, WALL, render_codes, tile_table
 
 DIR_TO_VEC = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.int64)
@@ -40,9 +40,11 @@ class PickUpVectorEnv(VectorEnv):
     ``"picked"`` ``(B,)`` the picked object index or -1, ``"success"`` ``(B,)`` bool.
 
     Reset options: ``{"task": (B,) int}`` pins each env slot to a task index
-    (autoresets keep it); ``{"layouts": Layouts}`` starts every slot from an exact
-    layout (a batch of ``B``).  Without either, every episode draws its task
-    uniformly from ``tasks``.
+    (autoresets keep it); ``{"mission": str or B str, "goals": goals or B goals}``
+    (goals as ``[[colour, type], ...]`` or an 18-bit mask) pins each slot to any
+    instruction and goal set, added to ``tasks`` if new; ``{"layouts": Layouts}``
+    starts every slot from an exact layout (a batch of ``B``).  Without these,
+    every episode draws its task uniformly from ``tasks``.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"]}
@@ -113,6 +115,10 @@ class PickUpVectorEnv(VectorEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = options or {}
+        if "mission" in options or "goals" in options:
+            if "task" in options or "mission" not in options or "goals" not in options:
+                raise ValueError('reset options take "mission" with "goals", or "task", not both')
+            options = dict(options, task=self._task_indices(options["mission"], options["goals"]))
         if "task" in options:
             pinned = np.asarray(options["task"], dtype=np.int64).reshape(self.num_envs)
             if pinned.min() < 0 or pinned.max() >= len(self.tasks):
@@ -125,6 +131,26 @@ class PickUpVectorEnv(VectorEnv):
             raise ValueError(f"got {len(layouts)} layouts for {self.num_envs} envs")
         self._start(self._arange, layouts)
         return self._observe(), {"task": self.task.copy()}
+
+    def _task_indices(self, missions, goals) -> np.ndarray:
+        """``(B,)`` task indices of per-slot (or broadcast) missions and goals, adding new tasks to ``tasks``."""
+        single = isinstance(missions, str)
+        missions = [missions] * self.num_envs if single else list(missions)
+        goals = [goals] * self.num_envs if single else list(goals)
+        if len(missions) != self.num_envs or len(goals) != self.num_envs:
+            raise ValueError(f"got {len(missions)} missions and {len(goals)} goal sets for {self.num_envs} envs")
+        slots = []
+        for mission, goal in zip(missions, goals):
+            task = task_of(mission, goal)
+            same = [i for i, t in enumerate(self.tasks)
+                    if (t.instruction, t.goal_mask) == (task.instruction, task.goal_mask)]
+            if not same:
+                self.tasks += (task,)
+                same = [len(self.tasks) - 1]
+            slots.append(same[0])
+        self.goal_table = goal_table(self.tasks)
+        self.instructions = np.array([t.instruction for t in self.tasks], dtype=object)
+        return np.array(slots, dtype=np.int64)
 
     # ------------------------------------------------------------ dynamics
 

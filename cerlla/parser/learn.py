@@ -43,16 +43,17 @@ import json
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Optional
+from typing import Iterable, Optional
 
 import numpy as np
 import torch
 
 from cerlla.config import arg
-from cerlla.domain.expression import SYMBOLS, ExpressionError, evaluate, length, parse
-from cerlla.domain.tasks import TASKS, Task, tasks_by_numbers
+from cerlla.domain.expression import SYMBOLS, ExpressionError, length, parse
+from cerlla.domain.families import SPLITS, split_tasks
+from cerlla.domain.tasks import Task
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
@@ -69,6 +70,8 @@ CHALLENGERS = 16
 STUCK_ATTEMPTS = 2
 """Learning episodes an unsolved task may take before its beam also pairs the unused symbols
 with those its words tie to (``atom_pairs``)."""
+RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search")
+"""Settings a resumed run must share with the run it continues."""
 STALLED_EPISODES = 50
 """Learning episodes in a row without a valid candidate (no step taken) that end a run."""
 LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
@@ -76,8 +79,15 @@ LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_m
 
 
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "atom_pairs", "recombine", "challenge")
-"""The ``cerlla`` protocol's switches beyond the paper (all on by default, all off for ``paper``)."""
+                    "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard")
+"""The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
+``paper``); the grammar search (``search``) is the other addition."""
+MAX_LEAVES = 4
+"""Most literals in an expression of the grammar search."""
+SEARCH_POOL = 4
+"""Most symbols the grammar search combines (the strongest ties first, then unused symbols)."""
+SEARCH_WIDTH = 48
+"""Most new (by goal signature) search expressions a learning episode tries."""
 PAPER_THRESHOLD = 0.92
 CERLLA_THRESHOLD = 0.96
 """Stricter than the paper's 92 of 100: with the loop guard the right expression of every task
@@ -102,8 +112,11 @@ class LearnConfig:
     llm: str = arg("local", "language model: 'local' (SmolLM2-135M, offline) or 'openai:MODEL'")
     protocol: str = arg("cerlla", "'cerlla' (fine-tuning and step savers) or 'paper' (in-context, as published)",
                         choices=("cerlla", "paper"))
-    tasks: str = arg("all", "train on all 162 tasks, or on a seeded half (evaluated on both halves)",
-                     choices=("all", "half"))
+    family: str = arg("paper", "the task family: 'paper' (the 162), 'extended' (cerlla.domain.extended) or a "
+                               "JSON/JSONL task file (`cerlla tasks --help`)")
+    tasks: str = arg("all", "train on every task of the family, on a seeded half (evaluated on both halves), or "
+                            "on the train half of the extended family's 'forms', 'words' or 'random' split",
+                     choices=SPLITS)
     task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to train on instead (quick checks)")
     steps: int = arg(150_000, "budget of environment steps for validation rollouts")
     seed: int = arg(0, "random seed (task draws, sampling, layouts, the half split)")
@@ -130,18 +143,20 @@ class LearnConfig:
     sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
     curriculum: bool = arg(True, "cerlla: draw the unsolved tasks with the fewest words plus attempts first")
     greedy_first: bool = arg(True, "cerlla: the model's temperature-0 parse is the beam's first candidate")
-    recombine: bool = arg(True, "cerlla: an unsolved task's beam also joins the two symbols the verified examples "
-                                "tie to its words with &, | and ~")
+    search: str = arg("grammar", "cerlla: an unsolved task's beam also gets expressions from a search over the "
+                                 f"grammar (up to {MAX_LEAVES} literals over the symbols its words tie to, fewest "
+                                 "first, strongest ties first); 'templates': the paper's shapes over the two "
+                                 "strongest (an ablation); 'off'", choices=("grammar", "templates", "off"))
     atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
                             "uses yet (the grammar's shortest expressions)")
     atom_pairs: bool = arg(True, "cerlla: with atoms, an unsolved task whose instruction holds exactly one word that no "
                                   f"verified instruction holds, or that is still unsolved after {STUCK_ATTEMPTS} "
-                                  "learning episodes, also gets each unused symbol joined with the two its words tie "
-                                  "to (&, |, ~): a word first met beside known ones ('key' in 'a red key') is learnt "
-                                  "there, and a colour seen only in tasks that a broader expression passes gets used")
+                                  "learning episodes, also searches over the unused symbols beside the tied ones: "
+                                  "a word first met beside known ones ('key' in 'a red key') is learnt there")
     challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
                                 "the same episodes; one that loses fewer of them is kept instead")
-    loop_guard: bool = arg(True, LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the oracle alike")
+    loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
+                                 "oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
 
@@ -149,7 +164,7 @@ class LearnConfig:
         """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
         their protocol's defaults."""
         paper = self.protocol == "paper"
-        changes = dict.fromkeys(CERLLA_ADDITIONS, False) if paper else {}
+        changes = dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off") if paper else {}
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
         if self.rollouts is None:
@@ -157,29 +172,42 @@ class LearnConfig:
         return replace(self, **changes)
 
 
-def split_tasks(mode: str, seed: int, task_numbers: str | None = None) -> tuple[list[Task], list[Task]]:
-    """``(train, held_out)``: all tasks and none, a seeded random 81/81 split, or (``task_numbers``
-    given, e.g. ``"150,144"``) those tasks and none."""
-    if task_numbers:
-        return tasks_by_numbers(task_numbers), []
-    if mode == "all":
-        return list(TASKS), []
-    order = np.random.default_rng(seed).permutation(len(TASKS))
-    half = len(TASKS) // 2
-    return [TASKS[i] for i in sorted(order[:half])], [TASKS[i] for i in sorted(order[half:])]
+def grammar_search(symbols: list[str], max_leaves: int = MAX_LEAVES, wide: int = SEARCH_POOL):
+    """Expressions over ``symbols`` (strongest first), fewest literals first: each literal (a
+    symbol or its negation); two literals joined by ``&`` or ``|``; three, as a literal joined to
+    a pair (``x & (y | ~z)``); four, as two pairs (``(a & b) | (c & ~d)``, ``(a | b) & (c | d)``).
+    Negated compounds need no search of their own (De Morgan: ``~(a & b)`` is ``~a | ~b``).
+    Literals and pairs range over all ``symbols``, the larger expressions over the first
+    ``wide``; within a size, expressions of stronger symbols come first.  A generator: callers
+    take what they can afford."""
+    from itertools import combinations, product
 
+    rank = {name: i for i, name in enumerate(symbols)}
 
-def recombinations(expressions: list[str]) -> list[str]:
-    """The Boolean combinations of up to two expressions ``a`` and ``b``: each alone and
-    negated, and the two joined by ``&`` and ``|`` with either or both negated (every task of
-    the domain is one of these over its colour's and type's symbols)."""
-    wrapped = [f"({e})" if len(e.split()) > 1 else e for e in expressions[:2]]
-    out = list(expressions[:2]) + [f"~{x}" for x in wrapped]
-    if len(wrapped) == 2:
-        a, b = wrapped
-        for x, y in ((a, b), (f"~{a}", b), (a, f"~{b}"), (f"~{a}", f"~{b}")):
-            out += [f"{x} & {y}", f"{x} | {y}"]
-    return out
+    def strongest_first(size: int, names: list[str]) -> list[tuple[str, ...]]:
+        return sorted(combinations(names, size), key=lambda group: sum(rank[n] for n in group))
+
+    def signs(*names: str):
+        return product(*((n, f"~{n}") for n in names))
+
+    for name in symbols:
+        yield name
+        yield f"~{name}"
+    for a, b in strongest_first(2, symbols) if max_leaves >= 2 else ():
+        for op in ("&", "|"):
+            yield from (f"{x} {op} {y}" for x, y in signs(a, b))
+    for trio in strongest_first(3, symbols[:wide]) if max_leaves >= 3 else ():
+        for lone in trio:
+            a, b = (n for n in trio if n != lone)
+            for inner, outer in product(("&", "|"), repeat=2):
+                for x, y, z in signs(a, b, lone):
+                    yield f"{x} {inner} {y} {outer} {z}" if inner == outer else f"{z} {outer} ({x} {inner} {y})"
+    for quad in strongest_first(4, symbols[:wide]) if max_leaves >= 4 else ():
+        for b in quad[1:]:
+            c, d = (n for n in quad[1:] if n != b)
+            for inner, outer in (("&", "|"), ("|", "&")):
+                for w, x, y, z in signs(quad[0], b, c, d):
+                    yield f"({w} {inner} {x}) {outer} ({y} {inner} {z})"
 
 
 def parse_or_none(text: str):
@@ -202,7 +230,7 @@ class Learner:
         self.out = Path(cfg.out)
         self.progress = progress
         self.wvf = load_wvf(cfg.wvf)
-        self.train_tasks, self.held_out = split_tasks(cfg.tasks, cfg.seed, cfg.task_ids)
+        self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
         self.out.mkdir(parents=True, exist_ok=True)
         if not cfg.resume:
             for name in (STORE_FILE, STATE_FILE, LOG_FILE):
@@ -220,7 +248,9 @@ class Learner:
         self.counter = StepCounter()
         self.episodes, self.wall_s = 0, 0.0
         self.tried: dict[str, set[int]] = {}
-        """Goal sets already rolled out per instruction (dedupe)."""
+        """Goal signatures already rolled out per instruction (dedupe)."""
+        self.signatures: dict[str, int] = {}
+        """Goal signature of each expression text met (:meth:`signature`)."""
         self.attempts: dict[str, int] = {}
         """Learning episodes spent on each instruction (curriculum)."""
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
@@ -234,6 +264,11 @@ class Learner:
         """The last evaluation's row of the log."""
         if cfg.resume and (self.out / STATE_FILE).exists():
             state = json.loads((self.out / STATE_FILE).read_text())
+            saved = {**asdict(LearnConfig().effective()), **state["config"]}
+            differ = [k for k in RESUME_KEYS if saved.get(k) != getattr(self.cfg, k)]
+            if differ:
+                raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(
+                    f"--{k.replace('_', '-')} {saved.get(k)} (now {getattr(self.cfg, k)})" for k in differ))
             self.counter = StepCounter(state["counter"])
             self.episodes, self.wall_s = state["episodes"], state["wall_s"]
             self.rng.bit_generator.state = state["rng"]
@@ -286,68 +321,81 @@ class Learner:
         tried goal sets are forgotten and the last beam is tried again on fresh episodes: a right
         expression can fail one validation by chance (a basis WVF near 96% can win fewer
         than 92 of 100 episodes), and a task must never be left with no candidate at all."""
-        extras = self.loop_candidates(task)
+        atoms, search = self.loop_candidates(task)
         leading = int(self.cfg.greedy_first)               # the T=0 parse leads the beam, unsorted
         beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
                                    greedy_first=self.cfg.greedy_first)
-        first, beam = beam[:leading], beam[leading:] + extras
+        first, beam = beam[:leading], beam[leading:] + atoms
         if not self.cfg.dedupe and not self.cfg.sequential:
-            return first + beam
-        keep = self.filtered(task, first) + self.filtered(task, beam)
+            return first + beam + search[:SEARCH_WIDTH]
+        keep = self.filtered(task, first) + self.shortest_first(
+            self.filtered(task, beam) + self.filtered(task, search, limit=SEARCH_WIDTH))
         for heat in (1.5, 2.0) if self.cfg.dedupe else ():
             if keep:
                 return keep
-            beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature * heat) + extras
+            beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature * heat) + atoms
             keep = self.filtered(task, beam)
         if keep:
             return keep
         self.tried[task.instruction] = set()
         return self.filtered(task, first) + self.filtered(task, beam)
 
-    def loop_candidates(self, task: Task) -> list[str]:
-        """The loop's own candidates for an unsolved task, beside the model's: the symbols no
-        verified example uses (``atoms``), those joined with the two symbols the store ties to
-        the task's words (``atom_pairs``) when exactly one of its words is new to the store or
-        once it has taken more than ``STUCK_ATTEMPTS`` learning episodes, and the Boolean
-        combinations of those two (``recombine``).  One new word: it most likely names an
-        unused symbol, the known words the rest; two new words make too many pairs to try
-        (split 2 of the held-out experiment: README)."""
-        if task.instruction in self.store:
-            return []
-        tied, extras = self.store.associated_symbols(task.instruction), []
+    def loop_candidates(self, task: Task) -> tuple[list[str], Iterable[str]]:
+        """The loop's own candidates for an unsolved task, beside the model's: ``(atoms,
+        search)``.  The atoms are the symbols no verified example uses (``atoms``); the search
+        (``search``) runs over the grammar (:func:`grammar_search`) on the symbols the store ties
+        to the task's words, strongest first, followed by the unused symbols (``atom_pairs``)
+        when exactly one of its words is new to the store or once it has taken more than
+        ``STUCK_ATTEMPTS`` learning episodes.  One new word most likely names an unused symbol,
+        the known words the rest.  ``templates`` searches the paper's shapes over the two
+        strongest ties only (the ablation)."""
+        if task.instruction in self.store or self.cfg.search == "off" and not self.cfg.atoms:
+            return [], []
+        unused: list[str] = []
         if self.cfg.atoms:
             used = set().union(*(e.symbols for e in self.store.examples.values()))
             unused = [symbol for symbol in SYMBOLS if symbol not in used]
-            extras += unused
-            new_words = set(task.instruction.split()) - self.store.vocabulary()
-            stuck = self.attempts.get(task.instruction, 0) > STUCK_ATTEMPTS
-            if self.cfg.atom_pairs and (stuck or len(new_words) == 1):
-                extras += [text for symbol in unused for other in tied
-                           for text in recombinations([symbol, other]) if symbol in text and text != symbol]
-        if self.cfg.recombine:
-            extras += recombinations(tied)
-        return extras
+        if self.cfg.search == "off":
+            return unused, []
+        tied = self.store.associated_symbols(task.instruction, k=SEARCH_POOL)
+        if self.cfg.search == "templates":
+            return unused, list(grammar_search(tied[:2], max_leaves=2))
+        new_words = set(task.instruction.split()) - self.store.vocabulary()
+        stuck = self.attempts.get(task.instruction, 0) > STUCK_ATTEMPTS
+        pool = tied + (unused if self.cfg.atom_pairs and (stuck or len(new_words) == 1) else [])
+        return unused, grammar_search(pool)
 
-    def filtered(self, task: Task, texts: list[str]) -> list[str]:
-        """Valid candidates that could still change the store, new goal sets only (``dedupe``), shortest first (``sequential``)."""
+    def signature(self, text: str, tree) -> int:
+        """The goals ``tree``'s composed WVF rewards, read off the WVF's values (memoised by text)."""
+        if text not in self.signatures:
+            self.signatures[text] = self.wvf.goal_signature(tree)
+        return self.signatures[text]
+
+    def shortest_first(self, texts: list[str]) -> list[str]:
+        """``texts`` by length (stable) when ``sequential``, else as they are."""
+        return sorted(texts, key=lambda text: length(parse(text))) if self.cfg.sequential else texts
+
+    def filtered(self, task: Task, texts: Iterable[str], limit: int | None = None) -> list[str]:
+        """Valid candidates that could still change the store, new goal sets only (``dedupe``,
+        by :meth:`signature`), shortest first (``sequential``), at most ``limit`` of them."""
         stored = self.store.examples.get(task.instruction)
         tried = self.tried.setdefault(task.instruction, set())
-        keep = []                                          # (length, text)
+        keep = []
         for text in texts:
+            if limit is not None and len(keep) == limit:
+                break
             tree = parse_or_none(text)
             if tree is None:
                 continue
             if self.cfg.sequential and stored is not None and length(tree) >= stored.length:
                 continue                                   # could not replace the stored example
             if self.cfg.dedupe:
-                goals = evaluate(tree, self.wvf.symbol_map)
+                goals = self.signature(text, tree)
                 if goals in tried:
                     continue
                 tried.add(goals)
-            keep.append((length(tree), text))
-        if self.cfg.sequential:
-            keep.sort(key=lambda pair: pair[0])           # stable: a lone greedy parse stays as it is
-        return [text for _, text in keep]
+            keep.append(text)
+        return self.shortest_first(keep)
 
     def draw_task(self) -> Task:
         """The next learning episode's task: uniform over the training set, or over its unsolved
@@ -390,7 +438,7 @@ class Learner:
         c = self.cfg
         with self.timed("rollouts"):
             return validate(self.wvf.q_values, task, tree, c.rollouts, threshold, seed=seed, counter=self.counter,
-                            symbol_map=self.wvf.symbol_map, stop_early=c.sequential, stop_on_pass=stop_on_pass,
+                            symbols=self.wvf.basis, stop_early=c.sequential, stop_on_pass=stop_on_pass,
                             loop_guard=c.loop_guard, order=order)
 
     def challenged(self, task: Task, text: str, trial, seed: int, rest: list):
@@ -452,7 +500,7 @@ class Learner:
             trees = [parse_or_none(p) for p in parses]
             seed = 50_000 + self.episodes
             rates = rollout_success(self.wvf.q_values, tasks, trees, self.cfg.eval_episodes, seed,
-                                    self.counter, "eval", self.wvf.symbol_map, self.cfg.loop_guard)
+                                    self.counter, "eval", self.wvf.basis, self.cfg.loop_guard)
             oracle = rollout_success(self.wvf.q_values, tasks, [t.tree for t in tasks], self.cfg.eval_episodes,
                                      seed, self.counter, "eval_oracle", loop_guard=self.cfg.loop_guard)
             result[name] = {"eval_mean": float(rates.mean()), "oracle_mean": float(oracle.mean()),
@@ -582,44 +630,54 @@ class Learner:
 class RunParser:
     """A finished (or interrupted) run's parser, for ``cerlla parse``."""
 
-    def __init__(self, parser):
-        self.parser = parser
+    def __init__(self, parser, store: ExampleStore):
+        self.parser, self.store = parser, store
 
-    def parse(self, instructions: list[str], wvf) -> list[dict]:
-        """``[{"instruction", "expression", "goals"}]``: the T=0 parse and, from the hidden map,
-        the goals it selects (``[]`` when the parse is not a valid expression)."""
+    def parse(self, instructions: list[str], wvf, beam: int = 0) -> list[dict]:
+        """``[{"instruction", "expression", "goals", "confidence"}]``: the T=0 parse, the goals its
+        composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when the
+        parse is not a valid expression) and, with a ``beam`` of samples at T=1, the share of
+        them that reward the same goals (``None`` without).  An instruction none of whose words
+        the store ties to a symbol gets ``expression`` ``None`` and a ``note`` saying so: the
+        run has learnt nothing it names."""
         from cerlla.domain.attributes import goals_of_mask
 
         rows = []
         for instruction, expression in zip(instructions, self.parser.greedy(instructions)):
+            if not self.store.associated_symbols(instruction):
+                rows.append({"instruction": instruction, "expression": None, "goals": [], "confidence": 0.0,
+                             "note": "no word of this instruction ties to a symbol this run has learnt"})
+                continue
             tree = parse_or_none(expression)
-            goals = goals_of_mask(evaluate(tree, wvf.symbol_map)) if tree is not None else []
-            rows.append({"instruction": instruction, "expression": expression, "goals": [list(g) for g in goals]})
+            mask = wvf.goal_signature(tree) if tree is not None else None
+            confidence = None
+            if beam and mask is not None:
+                samples = [t for t in (parse_or_none(x) for x in self.parser.propose(instruction, beam, 1.0))
+                           if t is not None]
+                confidence = round(sum(wvf.goal_signature(t) == mask for t in samples) / max(len(samples), 1), 2)
+            rows.append({"instruction": instruction, "expression": expression,
+                         "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence})
         return rows
 
 
-def goal_relation(instruction: str, goals: list[list[str]]) -> Optional[str]:
-    """How ``goals`` (``[[colour, type], ...]``) relate to the goal set of the task
-    ``instruction``: ``"exact"``, ``"narrower"`` (a proper subset: "a key" for "a key or a red
-    object"), ``"broader"`` (a proper superset), or ``"other"``; ``None`` for a sentence that is
-    not one of the 162 tasks.  For evaluation only."""
+def goal_relation(goals: list[list[str]], task: Optional[Task]) -> Optional[str]:
+    """How ``goals`` (``[[colour, type], ...]``) relate to ``task``'s goal set: ``"exact"``,
+    ``"narrower"`` (a proper subset: "a key" for "a key or a red object"), ``"broader"`` (a
+    proper superset), or ``"other"``; ``None`` without a task.  For evaluation only."""
     from cerlla.domain.attributes import mask_of_goals
-    from cerlla.domain.tasks import task_by_instruction
 
-    try:
-        task = task_by_instruction(instruction).goal_mask
-    except KeyError:
+    if task is None:
         return None
-    mask = mask_of_goals(goals)
-    if mask == task:
+    mask, want = mask_of_goals(goals), task.goal_mask
+    if mask == want:
         return "exact"
-    return "narrower" if mask & task == mask else "broader" if mask & task == task else "other"
+    return "narrower" if mask & want == mask else "broader" if mask & want == want else "other"
 
 
-def judged(instruction: str, goals: list[list[str]]) -> dict:
+def judged(goals: list[list[str]], task: Optional[Task]) -> dict:
     """``{"relation": goal_relation(...), "right": relation == "exact"}``, ``right`` ``None``
-    (like ``relation``) for a sentence that is not one of the 162 tasks."""
-    relation = goal_relation(instruction, goals)
+    (like ``relation``) without a task."""
+    relation = goal_relation(goals, task)
     return {"relation": relation, "right": None if relation is None else relation == "exact"}
 
 
@@ -628,22 +686,25 @@ def run_config(run_dir: str | Path) -> LearnConfig:
     run = Path(run_dir)
     if not (run / STATE_FILE).exists():
         raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
-    return LearnConfig(**json.loads((run / STATE_FILE).read_text())["config"])
+    saved = json.loads((run / STATE_FILE).read_text())["config"]
+    return LearnConfig(**{f.name: saved[f.name] for f in fields(LearnConfig) if f.name in saved})
 
 
 def audit_examples(run_dir: str | Path) -> list[dict]:
     """The run's verified examples as ``[{"instruction", "expression", "goals", "relation", "right",
-    "success", "env_steps"}]``: how the expression's goals (under the hidden map of the run's
-    WVFs) relate to its task's (:func:`judged`); for evaluation only."""
+    "success", "env_steps"}]``: how the goals the expression's composed WVF rewards relate to its
+    task's (:func:`judged`, against the run's task family); for evaluation only."""
     from cerlla.domain.attributes import goals_of_mask
+    from cerlla.domain.families import family_tasks
     from cerlla.wvf.checkpoint import load_wvf
 
-    wvf = load_wvf(run_config(run_dir).wvf)
+    cfg = run_config(run_dir)
+    wvf, tasks = load_wvf(cfg.wvf), {t.instruction: t for t in family_tasks(cfg.family)}
     rows = []
     for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
-        goals = [list(g) for g in goals_of_mask(evaluate(parse(example.expression), wvf.symbol_map))]
+        goals = [list(g) for g in goals_of_mask(wvf.goal_signature(parse(example.expression)))]
         rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
-                     **judged(example.instruction, goals), "success": example.success,
+                     **judged(goals, tasks.get(example.instruction)), "success": example.success,
                      "env_steps": example.env_steps})
     return rows
 
@@ -663,7 +724,7 @@ def load_run_parser(run_dir: str | Path):
         parser = FinetunedParser(LocalModel(path=run / PARSER_DIR), store, constrained=cfg.constrained)
     else:
         parser = InContextParser(make_model(cfg.llm, cfg.base_url), store, constrained=cfg.constrained)
-    return RunParser(parser), load_wvf(cfg.wvf)
+    return RunParser(parser, store), load_wvf(cfg.wvf)
 
 
 def plot_learning(log_path: Path, png_path: Path) -> None:

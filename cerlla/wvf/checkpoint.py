@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -21,7 +21,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from cerlla.domain.attributes import ATTRIBUTES
-from cerlla.domain.expression import SYMBOLS
+from cerlla.domain.expression import SYMBOLS, Expr
+from cerlla.wvf.compose import Basis, compose, goal_signature, symbol_basis
 from cerlla.wvf.network import WVFNetwork
 
 FORMAT = "cerlla-wvf-1"
@@ -111,19 +112,50 @@ def read_safetensors(path: Path, tensors: bool = True) -> tuple[dict[str, torch.
         raise CheckpointError(f"{path} is corrupted or not a safetensors file: {err}") from err
 
 
+PROBE_ROOMS = 64
+"""Rooms (first frames of seeded episodes) on which :meth:`WVF.goal_signature` reads values."""
+
+
 @dataclass
 class WVF:
-    """A loaded world value function: the network and what the checkpoint says of it."""
+    """A loaded world value function: the network and what the checkpoint says of it.
+
+    ``basis`` is what composition needs (each symbol's goals, as the pretraining defined its basis
+    task); ``symbol_map`` names each symbol's attribute and is for evaluation and display only:
+    nothing that learns reads it.
+    """
 
     network: WVFNetwork
     symbol_map: dict[str, str]
     pretrain_steps: int
     seed: int
     meta: dict
+    basis: Basis = field(init=False)
+
+    def __post_init__(self):
+        self.basis = symbol_basis(self.symbol_map)
+        self._probe: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def q_values(self, frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, 56, 56, 3) uint8`` -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
         return self.network.q_values(frames)
+
+    def compose(self, tree: Expr, q_min: torch.Tensor, q_max: torch.Tensor) -> torch.Tensor:
+        """The composed WVF of an expression over this WVF's symbols (or attribute names)."""
+        return compose(tree, q_min, q_max, self.basis)
+
+    def goal_signature(self, tree: Expr) -> int:
+        """The goals the composed WVF of ``tree`` rewards, read off its values on
+        ``PROBE_ROOMS`` seeded rooms (:func:`~cerlla.wvf.compose.goal_signature`): what a learner
+        may know of an expression's meaning without the symbol map."""
+        if self._probe is None:
+            from cerlla.env.vector import PickUpVectorEnv
+
+            frames = PickUpVectorEnv(PROBE_ROOMS).reset(seed=0)[0]["image"]
+            with torch.no_grad():
+                self._probe = self.q_values(frames)
+        q_min, q_max = self._probe
+        return goal_signature(self.compose(tree, q_min, q_max), q_min, q_max)
 
     @property
     def pretrain_config(self) -> dict:

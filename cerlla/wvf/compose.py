@@ -29,17 +29,38 @@ def basis(q_min: torch.Tensor, q_max: torch.Tensor, attribute: str) -> torch.Ten
     return select(q_min, q_max, goal_vector(attribute_mask(attribute)))
 
 
-def compose(tree: Expr, q_min: torch.Tensor, q_max: torch.Tensor,
-            symbol_map: Mapping[str, str] | None = None) -> torch.Tensor:
+Basis = Mapping[str, torch.Tensor]
+"""``{symbol: (18,) bool}``: the goals at which each basis WVF is the max task's (``r_B(g) = r_MAX``).
+A pretrained WVF holds its own (:attr:`cerlla.wvf.checkpoint.WVF.basis`); composing through it
+never names what a symbol means."""
+
+
+def symbol_basis(symbol_map: Mapping[str, str]) -> Basis:
+    """The :data:`Basis` of a symbol-to-attribute map: each symbol's basis task rewards its attribute's goals."""
+    return {symbol: goal_vector(attribute_mask(attribute)) for symbol, attribute in symbol_map.items()}
+
+
+def compose(tree: Expr, q_min: torch.Tensor, q_max: torch.Tensor, symbols: Basis | None = None) -> torch.Tensor:
     """The WVF of an expression tree, from the min and max task WVFs.
 
-    Operands are attribute names, or symbols looked up in ``symbol_map``.
+    Operands are symbols of ``symbols`` (a :data:`Basis`) or attribute names.
     """
     def leaf(name: str) -> torch.Tensor:
-        attribute = symbol_map[name] if symbol_map is not None and name in symbol_map else name
-        return basis(q_min, q_max, attribute)
+        if symbols is not None and name in symbols:
+            return select(q_min, q_max, symbols[name])
+        return basis(q_min, q_max, name)
 
     return fold(tree, leaf, lambda q: q_max + q_min - q, torch.minimum, torch.maximum)
+
+
+def goal_signature(composed: torch.Tensor, q_min: torch.Tensor, q_max: torch.Tensor) -> int:
+    """The goals a composed WVF rewards, read off its values alone: the 18-bit mask of the goals
+    ``g`` where ``composed[..., g, :]`` lies nearer ``Q_max`` than ``Q_min`` (summed absolute
+    difference over the frames and actions given; all ``(B, 18, 7)``).  Two expressions with the
+    same signature act alike everywhere."""
+    to_max = (composed - q_max).abs().sum(dim=(0, 2))
+    to_min = (composed - q_min).abs().sum(dim=(0, 2))
+    return sum(1 << g for g in range(NUM_OBJECTS) if to_max[g] < to_min[g])
 
 
 def action_values(q: torch.Tensor) -> torch.Tensor:

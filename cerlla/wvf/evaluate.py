@@ -14,7 +14,7 @@ from cerlla.env.loop_guard import LoopGuard
 from cerlla.env.pickup import goal_table
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
-from cerlla.wvf.compose import action_values, compose
+from cerlla.wvf.compose import Basis, action_values, compose
 
 QFunction = Callable[[np.ndarray], tuple[torch.Tensor, torch.Tensor]]
 """``(B, 56, 56, 3) uint8`` frames -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
@@ -62,7 +62,7 @@ def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: 
 
 def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[Expr | None],
                     episodes: int, seed: int, counter: StepCounter, purpose: str = "eval",
-                    symbol_map: dict[str, str] | None = None, loop_guard: bool = True) -> np.ndarray:
+                    symbols: Basis | None = None, loop_guard: bool = True) -> np.ndarray:
     """Success rate of each (task, expression) pair (see :func:`run_pairs`).
 
     Pair ``i`` acts greedily on the composed WVF of ``trees[i]``; ``None`` (an
@@ -79,7 +79,7 @@ def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[
         values = torch.zeros(len(frames), q_min.shape[-1])
         for g in np.unique(group_of_pair[pair]):
             rows = np.flatnonzero(group_of_pair[pair] == g)
-            values[rows] = action_values(compose(group_trees[g], q_min[rows], q_max[rows], symbol_map))
+            values[rows] = action_values(compose(group_trees[g], q_min[rows], q_max[rows], symbols))
         return values
 
     success = np.zeros(len(tasks))
@@ -118,7 +118,7 @@ class Validation(NamedTuple):
 
 
 def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, threshold: float, seed: int,
-             counter: StepCounter, symbol_map: dict[str, str] | None = None, stop_early: bool = True,
+             counter: StepCounter, symbols: Basis | None = None, stop_early: bool = True,
              wave: int = 20, purpose: str = "validate", loop_guard: bool = True,
              stop_on_pass: bool = True, order: np.ndarray | None = None) -> Validation:
     """Does the composed WVF of ``tree`` succeed in at least ``threshold`` of ``episodes`` episodes of ``task``?
@@ -141,9 +141,8 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     if stop_early and need > episodes:
         return Validation(False, 0, 0, outcomes)           # decided before any episode: no step spent
     order = np.arange(episodes) if order is None else np.asarray(order)
-    task_id = TASKS.index(task)
-    layouts = sample_layouts(np.random.default_rng(seed), np.full(episodes, task_id), goal_table(TASKS))
-    vec = PickUpVectorEnv(wave if stop_early else episodes)
+    layouts = sample_layouts(np.random.default_rng(seed), np.zeros(episodes, dtype=np.int64), goal_table([task]))
+    vec = PickUpVectorEnv(wave if stop_early else episodes, tasks=[task])
     guard, envs = LoopGuard(vec.num_envs, enabled=loop_guard), np.arange(vec.num_envs)
     wins = losses = played = 0
     while played < episodes:
@@ -155,7 +154,7 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
         played += size
         while running.any():
             q_min, q_max = q_values(obs["image"])
-            actions = guard.act(envs, obs["image"], action_values(compose(tree, q_min, q_max, symbol_map)))
+            actions = guard.act(envs, obs["image"], action_values(compose(tree, q_min, q_max, symbols)))
             obs, _, terminated, truncated, info = vec.step(actions)
             counter.add(purpose, int(running.sum()))
             ended = running & (terminated | truncated)

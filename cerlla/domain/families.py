@@ -1,0 +1,156 @@
+"""Task families: the paper's 162, the extended family, or a file a user brings.
+
+A task file is JSON (a list of objects) or JSONL (one object a line).  Each
+entry is ``{"instruction": str, "goals": [[colour, type], ...]}`` or
+``{"instruction": str, "expression": str}`` (over attribute names, e.g.
+``"~yellow & box"``), or both when they agree.  Every bad entry raises a
+:class:`TaskFileError` that names the file, the line (JSONL) or entry number
+(JSON), and what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cerlla.domain.attributes import ATTRIBUTES, COLOURS, OBJECT_INDEX, TYPES
+from cerlla.domain.expression import ExpressionError, evaluate, parse
+from cerlla.domain.tasks import TASKS, Task, tasks_by_numbers
+
+FAMILIES = ("paper", "extended")
+SPLITS = ("all", "half", "forms", "words", "random")
+"""How a family's tasks divide into training and held-out ones (:func:`split_tasks`)."""
+"""The families that ship with cerlla (any other name is read as a task file)."""
+ENTRY_KEYS = frozenset({"instruction", "goals", "expression"})
+
+
+class TaskFileError(ValueError):
+    """A task file that cannot be read; the message names the file, the line and the problem."""
+
+
+def task_of_entry(entry, where: str) -> Task:
+    """The task an entry of a task file describes; ``where`` (e.g. ``"tasks.jsonl, line 3"``) names it in errors."""
+    if not isinstance(entry, dict):
+        raise TaskFileError(f"{where}: expected an object with \"instruction\" and \"goals\" or \"expression\", "
+                            f"got {type(entry).__name__}")
+    unknown = sorted(set(entry) - ENTRY_KEYS)
+    if unknown:
+        raise TaskFileError(f"{where}: unknown key {unknown[0]!r} (expected instruction, goals, expression)")
+    instruction = entry.get("instruction")
+    if not isinstance(instruction, str) or not instruction.strip():
+        raise TaskFileError(f"{where}: \"instruction\" must be a non-empty string")
+    if "goals" not in entry and "expression" not in entry:
+        raise TaskFileError(f"{where}: {instruction!r} has neither \"goals\" nor \"expression\"")
+    mask = None
+    if "goals" in entry:
+        mask = goal_mask_of(entry["goals"], f"{where} ({instruction!r})")
+    expression = entry.get("expression")
+    if expression is not None:
+        if not isinstance(expression, str):
+            raise TaskFileError(f"{where}: \"expression\" of {instruction!r} must be a string")
+        try:
+            selected = evaluate(parse(expression, ATTRIBUTES))
+        except ExpressionError as err:
+            raise TaskFileError(f"{where}: the expression of {instruction!r} is invalid: {err}") from None
+        if selected == 0:
+            raise TaskFileError(f"{where}: the expression {expression!r} of {instruction!r} selects no object")
+        if mask is not None and mask != selected:
+            raise TaskFileError(f"{where}: the goals and the expression of {instruction!r} disagree")
+    return Task(" ".join(instruction.split()), expression, mask)
+
+
+def goal_mask_of(goals, where: str = "goals") -> int:
+    """The goal mask (18-bit int) of ``[[colour, type], ...]``, or a :class:`TaskFileError`
+    naming ``where`` and the bad goal."""
+    if not isinstance(goals, list) or not goals:
+        raise TaskFileError(f"{where}: \"goals\" must be a non-empty list of [colour, type] pairs")
+    mask = 0
+    for n, goal in enumerate(goals, start=1):
+        if not (isinstance(goal, list) and len(goal) == 2 and all(isinstance(x, str) for x in goal)):
+            raise TaskFileError(f"{where}: goal {n} must be a [colour, type] pair, got {json.dumps(goal)}")
+        colour, kind = goal
+        if colour not in COLOURS:
+            raise TaskFileError(f"{where}: goal {n} has the unknown colour {colour!r} "
+                                f"(expected one of {', '.join(COLOURS)})")
+        if kind not in TYPES:
+            raise TaskFileError(f"{where}: goal {n} has the unknown type {kind!r} (expected one of {', '.join(TYPES)})")
+        mask |= 1 << OBJECT_INDEX[colour, kind]
+    return mask
+
+
+def load_tasks(path: str | Path) -> list[Task]:
+    """The tasks of a JSON or JSONL task file, in file order; an exact repeat of an entry is
+    kept once, an instruction given two different goal sets is an error."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise TaskFileError(f"{path}: no such task file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise TaskFileError(f"{path}: cannot be read: {err}") from None
+    entries: list[tuple[str, object]] = []
+    if path.suffix == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise TaskFileError(f"{path}, line {err.lineno}: not valid JSON: {err.msg}") from None
+        if not isinstance(data, list):
+            raise TaskFileError(f"{path}: a .json task file holds a list of tasks, got {type(data).__name__}")
+        entries = [(f"{path}, entry {n}", entry) for n, entry in enumerate(data, start=1)]
+    else:
+        for number, line in enumerate(text.splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                entries.append((f"{path}, line {number}", json.loads(line)))
+            except json.JSONDecodeError as err:
+                raise TaskFileError(f"{path}, line {number}: not valid JSON: {err.msg}") from None
+    tasks: dict[str, tuple[Task, str]] = {}
+    for where, entry in entries:
+        task = task_of_entry(entry, where)
+        if task.instruction in tasks:
+            first, first_where = tasks[task.instruction]
+            if first.goal_mask != task.goal_mask:
+                raise TaskFileError(f"{where}: {task.instruction!r} is also at {first_where.split(', ', 1)[1]} "
+                                    "with another goal set")
+            continue
+        tasks[task.instruction] = (task, where)
+    if not tasks:
+        raise TaskFileError(f"{path}: holds no task")
+    return [task for task, _ in tasks.values()]
+
+
+def family_tasks(spec: str) -> list[Task]:
+    """The tasks of a family: ``paper`` (the 162), ``extended`` (:mod:`cerlla.domain.extended`),
+    or the path of a task file."""
+    if spec == "paper":
+        return list(TASKS)
+    if spec == "extended":
+        from cerlla.domain.extended import generate
+
+        return [g.task for g in generate()]
+    return load_tasks(spec)
+
+
+def split_tasks(family: str, mode: str, seed: int, task_numbers: str | None = None) -> tuple[list[Task], list[Task]]:
+    """``(train, held_out)`` of a task family (:func:`cerlla.domain.families.family`): all its
+    tasks and none, a seeded random half each, one of the extended family's fixed splits
+    (``forms``, ``words``, ``random``), or (``task_numbers`` given, e.g. ``"150,144"``) those
+    tasks of the family and none."""
+    from cerlla.domain.extended import split
+
+    tasks = family_tasks(family)
+    if task_numbers:
+        return tasks_by_numbers(task_numbers, tasks), []
+    if mode == "all":
+        return tasks, []
+    if mode == "half":
+        order = np.random.default_rng(seed).permutation(len(tasks))
+        half = len(tasks) // 2
+        return [tasks[i] for i in sorted(order[:half])], [tasks[i] for i in sorted(order[half:])]
+    if family != "extended":
+        raise ValueError(f"--tasks {mode} is a split of the extended family; use --family extended "
+                         "(or --tasks all/half)")
+    return split(mode)
