@@ -419,7 +419,9 @@ class ParseConfig:
                            "task's goals")
     examples: bool = arg(False, "audit the run's verified examples instead of parsing: which select exactly "
                                 "their task's goals")
-    beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence (0: none)")
+    family: Optional[str] = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
+                                      "'extended' for a run that learnt the paper's")
+    beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence")
     json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right}")
 
 
@@ -432,7 +434,7 @@ def run_parse(cfg: ParseConfig) -> None:
     if cfg.examples:
         rows = audit_examples(cfg.run)
     else:
-        tasks = {t.instruction: t for t in family_tasks(run_config(cfg.run).family)}
+        tasks = {t.instruction: t for t in family_tasks(cfg.family or run_config(cfg.run).family)}
         instructions = list(tasks) if cfg.all else list(cfg.instructions)
         if not instructions:
             raise SystemExit("cerlla parse: give instructions, or --all, or --examples")

@@ -12,8 +12,41 @@ def arg(default, help: str, positional: bool = False, choices=None):
     return field(default=default, metadata={"help": help, "positional": positional, "choices": choices})
 
 
+BOUNDS: dict[str, tuple[float | None, float | None]] = {
+    "seed": (0, None), "finetune_layers": (0, None), "learning_starts": (0, None), "lookahead": (0, None),
+    "hit_weight": (0, None), "identity_weight": (0, None), "temperature": (0, None), "progress_every": (0, None),
+    "epsilon_start": (0, 1), "epsilon_end": (0, 1), "gamma": (0, 1), "pickup_fraction": (0, 1),
+    "threshold": (0, 1), "target_tau": (0, 1), "penalty": (None, None),
+}
+"""Inclusive ``(low, high)`` of the numeric flags that are not counts; every other integer flag
+(steps, intervals, episodes, sizes) must be at least 1 and every other float above 0."""
+
+
+def bounded(kind: type, name: str):
+    """An argparse ``type`` that parses ``kind`` and refuses values outside the flag's bounds."""
+    low, high = BOUNDS.get(name, (1, None) if kind is int else (None, None))
+
+    def convert(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}")
+        if value != value:                                 # NaN
+            raise argparse.ArgumentTypeError("nan is not a number")
+        if name not in BOUNDS and kind is float and value <= 0:
+            raise argparse.ArgumentTypeError(f"must be above 0, got {text}")
+        if low is not None and value < low or high is not None and value > high:
+            span = f"at least {low}" if high is None else f"between {low} and {high}"
+            raise argparse.ArgumentTypeError(f"must be {span}, got {text}")
+        return value
+
+    convert.__name__ = kind.__name__                       # argparse names the type in its errors
+    return convert
+
+
 def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
-    """Add one flag per field of ``config_cls`` (a dataclass) to ``parser``."""
+    """Add one flag per field of ``config_cls`` (a dataclass) to ``parser``; numeric flags are
+    checked against their bounds (:data:`BOUNDS`) as they are parsed."""
     hints = typing.get_type_hints(config_cls)
     for f in fields(config_cls):
         kind = hints[f.name]
@@ -32,7 +65,8 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
             action = argparse.BooleanOptionalAction if f.default else "store_true"
             parser.add_argument("--" + f.name.replace("_", "-"), action=action, default=f.default, help=help_text)
         else:
-            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, default=f.default,
+            convert = bounded(kind, f.name) if kind in (int, float) else kind
+            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=convert, default=f.default,
                                 choices=meta.get("choices"), help=help_text)
 
 

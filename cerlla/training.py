@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from cerlla.config import arg
+from cerlla.io import start_run_dir
 from cerlla.steps import StepCounter
 from cerlla.wvf.checkpoint import (CheckpointError, append_csv_row, atomic_save, atomic_write_text, load_optimizer,
                                    optimizer_tensors, read_safetensors)
@@ -49,6 +50,7 @@ class LoopConfig:
     checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
     progress_every: float = arg(30.0, "seconds between progress lines between evaluations")
     resume: bool = arg(False, "continue the run in --out from its last checkpoint")
+    overwrite: bool = arg(False, "start again in an --out that holds a run (its checkpoint and log are deleted)")
 
 
 class OffPolicyTrainer:
@@ -189,13 +191,16 @@ class OffPolicyTrainer:
 
     def run(self, progress=print) -> dict:
         c = self.cfg
-        self.out.mkdir(parents=True, exist_ok=True)
+        start_run_dir(self.out, (self.state_file, self.log_file), c.resume, c.overwrite)
         if c.resume and (self.out / self.state_file).exists():
             self.load()
             self.forget_log_after(self.counter["train"])
             progress(f"resumed {self.out} at {self.counter['train']:,} steps")
-        elif (self.out / self.log_file).exists():
-            (self.out / self.log_file).unlink()
+        else:
+            if c.resume:                                   # killed before its first checkpoint: say so, start anew
+                progress(f"--resume: {self.out} has no checkpoint yet (the first is written at "
+                         f"{min(c.checkpoint_every, c.steps):,} steps): starting from step 0")
+            (self.out / self.log_file).unlink(missing_ok=True)
         start, start_steps, losses = time.perf_counter(), self.counter["train"], []
         next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
         next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every

@@ -123,3 +123,54 @@ def test_parse_names_a_directory_that_is_not_a_run(tmp_path):
 def test_learn_rejects_an_unknown_model(tmp_path):
     proc = cerlla("learn", "--llm", "nonsense", "--out", str(tmp_path), check=False)
     assert proc.returncode == 2 and "unknown --llm 'nonsense'" in proc.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (("pretrain", "--steps", "0"), "argument --steps: must be at least 1, got 0"),
+    (("pretrain", "--steps", "-1"), "argument --steps: must be at least 1, got -1"),
+    (("pretrain", "--eval-every", "0"), "argument --eval-every: must be at least 1"),
+    (("pretrain", "--checkpoint-every", "0"), "argument --checkpoint-every: must be at least 1"),
+    (("evaluate", "--seed", "-1"), "argument --seed: must be at least 0, got -1"),
+    (("learn", "--threshold", "1.5"), "argument --threshold: must be between 0 and 1"),
+    (("learn", "--temperature", "nan"), "argument --temperature: nan is not a number"),
+    (("learn", "--steps", "ten"), "argument --steps: 'ten' is not an integer"),
+])
+def test_bad_numbers_are_refused_as_flags_are_parsed(args, message):
+    proc = cerlla(*args, check=False)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_tasks_of_a_file_and_the_oracle_on_them(wvf_dir, tmp_path):
+    path = tmp_path / "mine.jsonl"
+    path.write_text(json.dumps({"instruction": "grab a red or blue key", "goals": [["red", "key"], ["blue", "key"]]})
+                    + "\n" + json.dumps({"instruction": "anything but a ball", "expression": "~ball"}) + "\n")
+    tasks = json.loads(cerlla("tasks", "--family", str(path), "--json").stdout)
+    assert [len(t["goals"]) for t in tasks] == [2, 12] and "expression" not in tasks[0]
+    out = json.loads(cerlla("evaluate", "--wvf", str(wvf_dir), "--oracle", "--family", str(path), "--episodes", "1",
+                            "--json").stdout)
+    assert set(out["tasks"]) == {"grab a red or blue key", "anything but a ball"}
+    assert len(json.loads(cerlla("tasks", "--family", "extended", "--json").stdout)) >= 1000
+    path.write_text(json.dumps({"instruction": "a pink key", "goals": [["pink", "key"]]}) + "\n")
+    proc = cerlla("tasks", "--family", str(path), check=False)
+    assert proc.returncode == 2 and "line 1" in proc.stderr and "unknown colour 'pink'" in proc.stderr
+
+
+def test_an_existing_run_is_never_emptied_without_resume_or_overwrite(tmp_path):
+    """`learn --llm foo --out DIR` on a run's directory used to empty it before failing; now an
+    existing run is refused before anything is touched, whatever else is wrong."""
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("examples.jsonl", "state.json", "log.csv"):
+        (run / name).write_text("kept\n")
+    for extra in ((), ("--llm", "foo")):
+        proc = cerlla("learn", "--out", str(run), *extra, check=False)
+        assert proc.returncode == 2 and "holds a run" in proc.stderr and "--overwrite" in proc.stderr
+    assert all((run / n).read_text() == "kept\n" for n in ("examples.jsonl", "state.json", "log.csv"))
+    proc = cerlla("learn", "--out", str(run), "--resume", "--overwrite", check=False)
+    assert proc.returncode == 2 and "give one of them" in proc.stderr
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    proc = cerlla("pretrain", "--out", str(afile), check=False)
+    assert proc.returncode == 2 and "is a file, not a directory" in proc.stderr
+    proc = cerlla("train-baseline", "--out", str(run), check=False)
+    assert proc.returncode == 2 and "holds a run (log.csv)" in proc.stderr

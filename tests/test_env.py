@@ -115,3 +115,45 @@ def test_any_mission_and_goal_set_through_make_and_reset_options():
         gym.make(cerlla.ENV_ID, mission="nothing", goals=[])
     with pytest.raises(ValueError, match="both mission and goals"):
         PickUpObjectEnv(mission="a red key")
+
+
+@pytest.mark.parametrize("action", [7, -1, 3.9, float("nan")])
+def test_invalid_actions_get_minigrids_error_in_both_environments(action):
+    from cerlla.env.vector import PickUpVectorEnv
+
+    env = PickUpObjectEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="Unknown action") as minigrid:
+        env.step(action)
+    vec = PickUpVectorEnv(2)
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match="Unknown action") as twin:
+        vec.step(np.array([0, action]))
+    assert str(twin.value).split(":")[0] == str(minigrid.value).split(":")[0]
+
+
+def test_stepping_without_a_live_episode_or_with_a_wrong_batch_is_refused():
+    from gymnasium.error import ResetNeeded
+
+    from cerlla.env.vector import PickUpVectorEnv
+
+    env = PickUpObjectEnv(task="pick up a red object")
+    with pytest.raises(ResetNeeded):
+        env.step(0)
+    env.reset(seed=0)
+    for _ in range(100):                               # turning in place: truncated at max_steps
+        *_, terminated, truncated, _ = env.step(0)
+    assert truncated
+    with pytest.raises(ResetNeeded, match="after the episode ended"):
+        env.step(0)                                    # no reward after the end
+    vec = PickUpVectorEnv(3)
+    with pytest.raises(ResetNeeded):
+        vec.step(np.zeros(3, dtype=np.int64))
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match=r"expected 3 actions .* got shape \(2,\)"):
+        vec.step(np.zeros(2, dtype=np.int64))
+    vec.step(np.array([3.0, 2.0, 0.0]))                # whole numbers as floats are actions, as in Minigrid
+    with pytest.raises(ValueError, match="max_steps must be at least 1"):
+        PickUpVectorEnv(2, max_steps=0)
+    with pytest.raises(ValueError, match="max_steps must be at least 1"):
+        PickUpObjectEnv(max_steps=-3)

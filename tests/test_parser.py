@@ -1,6 +1,7 @@
 """The parser's parts that need no language model: prompt, store, retrieval, candidates, validation."""
 
 
+import json
 import re
 
 import numpy as np
@@ -235,3 +236,26 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
     before = learner.counter["validate"]
     assert learner.challenged(task, "narrow", flawless, 7, [("right", right)]) == ("narrow", flawless)
     assert learner.counter["validate"] == before
+
+
+def test_a_torn_last_line_is_dropped_and_reported_and_a_bad_line_is_named(tmp_path):
+    """What a kill during an append leaves (half a line, no newline) costs that example only, is
+    said, and leaves the file whole for the next append; any other bad line stops the load with
+    the file, the line and what is wrong."""
+    path = tmp_path / "examples.jsonl"
+    good = json.dumps({"instruction": "pick up a key", "expression": "Symbol_1", "success": 1.0, "env_steps": 5})
+    path.write_text(good + "\n" + good[:30])
+    said = []
+    store = ExampleStore(path, report=said.append)
+    assert list(store.examples) == ["pick up a key"] and "line 2: a torn last line" in said[0]
+    assert path.read_text() == good + "\n"
+    store.add(Example("pick up a ball", "Symbol_2", 1.0, 9))
+    assert len(ExampleStore(path).examples) == 2
+    for bad, message in ((json.dumps(["x"]), "expected an object"),
+                         (good[:-1] + ', "extra": 1}', "unknown key 'extra'"),
+                         (json.dumps({"instruction": "x", "expression": "Symbol_1", "success": 1.0}), "missing key"),
+                         (good.replace('"Symbol_1"', '"Symbol_1 &"'), "position"),
+                         (good[:30], "not a verified example")):      # torn but not last: not a kill's mark
+        path.write_text(good + "\n" + bad + "\n" + good + "\n")
+        with pytest.raises(ValueError, match=f"examples.jsonl, line 2: .*{message}"):
+            ExampleStore(path)

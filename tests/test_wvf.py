@@ -273,3 +273,20 @@ def test_goal_signature_reads_each_expressions_goals_off_the_values():
     for task in list(TASKS) + [g.task for g in generate()[::4]]:
         tree = parse(re.sub(r"\w+", lambda m: symbol.get(m.group(), m.group()), task.expression))
         assert wvf.goal_signature(tree) == evaluate(tree, hidden) == task.goal_mask, task.instruction
+
+
+def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path):
+    from safetensors.torch import load_file, save_file
+    from safetensors import safe_open
+
+    from cerlla.wvf.checkpoint import default_wvf_dir
+
+    source = default_wvf_dir() / "wvf.safetensors"
+    tensors = load_file(str(source))
+    with safe_open(str(source), framework="pt") as f:
+        metadata = f.metadata()
+    name = next(k for k, v in tensors.items() if v.is_floating_point())
+    tensors[name].view(-1)[0] = float("nan")
+    save_file(tensors, str(tmp_path / "wvf.safetensors"), metadata=metadata)
+    with pytest.raises(CheckpointError, match=f"{name!r} hold NaN"):
+        load_wvf(tmp_path)

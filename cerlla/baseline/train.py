@@ -31,6 +31,7 @@ from cerlla.domain.families import SPLITS, family_tasks, split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
+from cerlla.io import check_run_dir
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
 from cerlla.wvf.checkpoint import read_safetensors
@@ -103,6 +104,7 @@ class BaselineTrainer(OffPolicyTrainer):
     def __init__(self, cfg: BaselineConfig):
         self.cfg = cfg
         self.out = Path(cfg.out)
+        check_run_dir(self.out, (self.state_file, self.log_file), cfg.resume, cfg.overwrite)  # before any work
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.family = family_tasks(cfg.family)

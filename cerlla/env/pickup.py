@@ -6,6 +6,7 @@ from typing import Any, Sequence
 
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
 from minigrid.minigrid_env import MiniGridEnv
@@ -111,6 +112,8 @@ class PickUpObjectEnv(MiniGridEnv):
         self.tasks = tuple(tasks)
         if not self.tasks:
             raise ValueError("the task list is empty")
+        if int(max_steps) < 1:
+            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
         self.goal_table = goal_table(self.tasks)
         self.fixed_task = self._as_task(task) if task is not None else None
         self.task: Task = self.fixed_task or self.tasks[0]
@@ -126,6 +129,8 @@ class PickUpObjectEnv(MiniGridEnv):
             "mission": mission_space,
         })
         self._layout: Layouts | None = None
+        self._ended = True
+        """Whether the episode has ended (or none has begun): ``step`` then needs a ``reset``."""
 
     def _as_task(self, task: Task | str) -> Task:
         if isinstance(task, Task):
@@ -143,6 +148,7 @@ class PickUpObjectEnv(MiniGridEnv):
             if "mission" not in options or "goals" not in options:
                 raise ValueError('reset options need both "mission" and "goals"')
             self._option_task = task_of(options["mission"], options["goals"])
+        self._ended = False
         return super().reset(seed=seed)
 
     def _gen_grid(self, width: int, height: int) -> None:
@@ -169,6 +175,8 @@ class PickUpObjectEnv(MiniGridEnv):
                 "direction": self.agent_dir, "mission": self.mission}
 
     def step(self, action):
+        if self._ended:
+            raise ResetNeeded("step() called before reset() or after the episode ended; call reset()")
         obs, _, _, truncated, _ = super().step(action)
         picked = self.carrying
         info: dict[str, Any] = {"picked": -1, "picked_object": None, "success": False}
@@ -177,4 +185,5 @@ class PickUpObjectEnv(MiniGridEnv):
             info["picked"] = OBJECT_INDEX[info["picked_object"]]
             info["success"] = bool(self.task.goal_mask >> info["picked"] & 1)
         reward = STEP_REWARD + GOAL_REWARD * info["success"]
+        self._ended = picked is not None or truncated
         return obs, reward, picked is not None, truncated, info

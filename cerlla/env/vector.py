@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
+from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
@@ -53,6 +54,8 @@ class PickUpVectorEnv(VectorEnv):
                  render_mode: str | None = None):
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if int(max_steps) < 1:
+            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
         self.num_envs = num_envs
         self.tasks = tuple(tasks)
         self.max_steps = max_steps
@@ -79,6 +82,7 @@ class PickUpVectorEnv(VectorEnv):
         """The layout each env slot's current episode started from."""
         self.image = np.zeros((b, GRID_SIZE * TILE_SIZE, GRID_SIZE * TILE_SIZE, 3), dtype=np.uint8)
         self._arange = np.arange(b)
+        self._started = False
 
     # ------------------------------------------------------------ episodes
 
@@ -130,6 +134,7 @@ class PickUpVectorEnv(VectorEnv):
         elif len(layouts) != self.num_envs:
             raise ValueError(f"got {len(layouts)} layouts for {self.num_envs} envs")
         self._start(self._arange, layouts)
+        self._started = True
         return self._observe(), {"task": self.task.copy()}
 
     def _task_indices(self, missions, goals) -> np.ndarray:
@@ -164,10 +169,27 @@ class PickUpVectorEnv(VectorEnv):
         view = self.image.reshape(self.num_envs, GRID_SIZE, t, GRID_SIZE, t, 3)
         view[envs, y, :, x, :, :] = tiles
 
+    def actions_of(self, actions) -> np.ndarray:
+        """``(B,) int64`` actions, or the ValueError Minigrid gives for an action it does not know
+        (out of range, not a whole number, NaN), or one naming a batch of the wrong shape."""
+        raw = np.asarray(actions)
+        if raw.shape not in ((self.num_envs,), (self.num_envs, 1)):
+            raise ValueError(f"expected {self.num_envs} actions (shape ({self.num_envs},)), got shape {raw.shape}")
+        raw = raw.reshape(self.num_envs)
+        if raw.dtype.kind not in "iub":
+            whole = np.isfinite(raw) & (raw == np.round(raw)) if raw.dtype.kind == "f" else np.zeros(raw.shape, bool)
+            if not whole.all():
+                raise ValueError(f"Unknown action: {raw[np.flatnonzero(~whole)[0]]}")
+        out = raw.astype(np.int64)
+        bad = (out < 0) | (out > DONE)
+        if bad.any():
+            raise ValueError(f"Unknown action: {out[np.flatnonzero(bad)[0]]}")
+        return out
+
     def step(self, actions):
-        actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
-        if actions.min() < 0 or actions.max() > DONE:
-            raise ValueError(f"actions must lie in [0, {DONE}], got {actions.min()}..{actions.max()}")
+        if not self._started:
+            raise ResetNeeded("step() called before reset(); call reset()")
+        actions = self.actions_of(actions)
         envs = self._arange
         old = self.agent_pos.copy()
         front = old + DIR_TO_VEC[self.agent_dir]
@@ -223,3 +245,4 @@ class PickUpVectorEnv(VectorEnv):
             getattr(self.layouts, name)[...] = arrays[f"layout_{name}"]
         self.pinned_task = arrays["pinned_task"].copy() if "pinned_task" in arrays else None
         self.np_random.bit_generator.state = extra["np_random"]
+        self._started = True

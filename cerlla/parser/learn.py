@@ -43,6 +43,7 @@ import json
 import shutil
 import time
 from contextlib import contextmanager
+from itertools import islice
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Iterable, Optional
@@ -53,6 +54,7 @@ import torch
 from cerlla.config import arg
 from cerlla.domain.expression import SYMBOLS, ExpressionError, length, parse
 from cerlla.domain.families import SPLITS, split_tasks
+from cerlla.io import check_run_dir, start_run_dir
 from cerlla.domain.tasks import Task
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.store import Example, ExampleStore
@@ -63,6 +65,7 @@ STATE_FILE = "state.json"
 LOG_FILE = "log.csv"
 PARSER_DIR = "parser"
 """The fine-tuned model's weights, written when a cerlla-protocol run ends."""
+RUN_FILES = (STORE_FILE, STATE_FILE, LOG_FILE, PARSER_DIR)
 REFIT_CHECKS = 15
 """Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
 CHALLENGERS = 16
@@ -159,6 +162,8 @@ class LearnConfig:
                                  "oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
     resume: bool = arg(False, "continue the run in --out")
+    overwrite: bool = arg(False, "start again in an --out that holds a run (its examples, state, log and parser are "
+                                 "deleted); without it or --resume such an --out is refused")
 
     def effective(self) -> "LearnConfig":
         """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
@@ -229,14 +234,12 @@ class Learner:
         self.cfg = cfg.effective()
         self.out = Path(cfg.out)
         self.progress = progress
+        check_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # every check before any file is touched
         self.wvf = load_wvf(cfg.wvf)
         self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
-        self.out.mkdir(parents=True, exist_ok=True)
-        if not cfg.resume:
-            for name in (STORE_FILE, STATE_FILE, LOG_FILE):
-                (self.out / name).unlink(missing_ok=True)
-        self.store = ExampleStore(self.out / STORE_FILE)
         self.llm = llm or make_model(cfg.llm, cfg.base_url, progress)
+        start_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)
+        self.store = ExampleStore(self.out / STORE_FILE)
         if self.cfg.finetune:
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
                                           constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
@@ -263,7 +266,7 @@ class Learner:
         self.eval_row: dict = {}
         """The last evaluation's row of the log."""
         if cfg.resume and (self.out / STATE_FILE).exists():
-            state = json.loads((self.out / STATE_FILE).read_text())
+            state = read_state(self.out / STATE_FILE)
             saved = {**asdict(LearnConfig().effective()), **state["config"]}
             differ = [k for k in RESUME_KEYS if saved.get(k) != getattr(self.cfg, k)]
             if differ:
@@ -274,9 +277,9 @@ class Learner:
             self.rng.bit_generator.state = state["rng"]
             self.tried = {k: set(v) for k, v in state["tried"].items()}
             self.attempts, self.seconds = state["attempts"], state["seconds"]
-            self.challenges = state.get("challenges", self.challenges)
-            self.last_eval, self.evaluated_at = state["last_eval"], state.get("evaluated_at", -1)
-            self.eval_row = state.get("eval_row", {})
+            self.challenges = state["challenges"]
+            self.last_eval, self.evaluated_at = state["last_eval"], state["evaluated_at"]
+            self.eval_row = state["eval_row"]
             if self.cfg.finetune:
                 self.restore_parser()
             progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
@@ -327,7 +330,7 @@ class Learner:
                                    greedy_first=self.cfg.greedy_first)
         first, beam = beam[:leading], beam[leading:] + atoms
         if not self.cfg.dedupe and not self.cfg.sequential:
-            return first + beam + search[:SEARCH_WIDTH]
+            return first + beam + list(islice(search, SEARCH_WIDTH))
         keep = self.filtered(task, first) + self.shortest_first(
             self.filtered(task, beam) + self.filtered(task, search, limit=SEARCH_WIDTH))
         for heat in (1.5, 2.0) if self.cfg.dedupe else ():
@@ -347,8 +350,8 @@ class Learner:
         to the task's words, strongest first, followed by the unused symbols (``atom_pairs``)
         when exactly one of its words is new to the store or once it has taken more than
         ``STUCK_ATTEMPTS`` learning episodes.  One new word most likely names an unused symbol,
-        the known words the rest.  ``templates`` searches the paper's shapes over the two
-        strongest ties only (the ablation)."""
+        the known words the rest.  ``templates`` (the ablation) keeps the earlier loop's shapes:
+        at most two literals, over the two strongest ties (and the unused symbols)."""
         if task.instruction in self.store or self.cfg.search == "off" and not self.cfg.atoms:
             return [], []
         unused: list[str] = []
@@ -359,11 +362,11 @@ class Learner:
             return unused, []
         tied = self.store.associated_symbols(task.instruction, k=SEARCH_POOL)
         if self.cfg.search == "templates":
-            return unused, list(grammar_search(tied[:2], max_leaves=2))
+            tied = tied[:2]
         new_words = set(task.instruction.split()) - self.store.vocabulary()
         stuck = self.attempts.get(task.instruction, 0) > STUCK_ATTEMPTS
         pool = tied + (unused if self.cfg.atom_pairs and (stuck or len(new_words) == 1) else [])
-        return unused, grammar_search(pool)
+        return unused, grammar_search(pool, max_leaves=2 if self.cfg.search == "templates" else MAX_LEAVES)
 
     def signature(self, text: str, tree) -> int:
         """The goals ``tree``'s composed WVF rewards, read off the WVF's values (memoised by text)."""
@@ -681,12 +684,35 @@ def judged(goals: list[list[str]], task: Optional[Task]) -> dict:
     return {"relation": relation, "right": None if relation is None else relation == "exact"}
 
 
+STATE_TYPES = {"config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict,
+               "tried": dict, "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict,
+               "evaluated_at": int, "eval_row": dict}
+"""The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
+
+
+def read_state(path: Path) -> dict:
+    """A run's ``state.json``, or a ValueError naming the file and what is wrong with it."""
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not a readable run state ({err}); --overwrite starts the run again") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: a run state is a JSON object, got {type(state).__name__}")
+    for key in state:
+        if key not in STATE_TYPES:
+            raise ValueError(f"{path}: unknown key {key!r}")
+    for key, kind in STATE_TYPES.items():
+        if key not in state or not isinstance(state[key], kind) or isinstance(state[key], bool):
+            raise ValueError(f"{path}: {key!r} is missing or not a {getattr(kind, '__name__', 'number')}")
+    return state
+
+
 def run_config(run_dir: str | Path) -> LearnConfig:
     """The config a learning run in ``run_dir`` was started with (from its ``state.json``)."""
     run = Path(run_dir)
     if not (run / STATE_FILE).exists():
         raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
-    saved = json.loads((run / STATE_FILE).read_text())["config"]
+    saved = read_state(run / STATE_FILE)["config"]
     return LearnConfig(**{f.name: saved[f.name] for f in fields(LearnConfig) if f.name in saved})
 
 

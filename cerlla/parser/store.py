@@ -40,19 +40,54 @@ class Example:
         return set(operands_of(parse(self.expression)))
 
 
+def example_of(entry) -> Example:
+    """The :class:`Example` a line of the store holds, or a ValueError saying what is wrong with it."""
+    if not isinstance(entry, dict):
+        raise ValueError(f"expected an object, got {type(entry).__name__}")
+    expected = {"instruction": str, "expression": str, "success": (int, float), "env_steps": int}
+    for key in entry:
+        if key not in expected:
+            raise ValueError(f"unknown key {key!r}")
+    for key, kind in expected.items():
+        if key not in entry:
+            raise ValueError(f"missing key {key!r}")
+        if not isinstance(entry[key], kind) or isinstance(entry[key], bool):
+            raise ValueError(f"{key!r} has the wrong type ({type(entry[key]).__name__})")
+    parse(entry["expression"])                             # an ExpressionError (a ValueError) names the position
+    return Example(**entry)
+
+
 class ExampleStore:
     """Verified ``instruction -> expression`` examples; optionally backed by a JSONL file."""
 
-    def __init__(self, path: str | Path | None = None):
+    def __init__(self, path: str | Path | None = None, report=print):
+        """``report``: where to say that a torn last line (a kill during an append) was dropped."""
         self.path = Path(path) if path else None
         self.examples: dict[str, Example] = {}
         self.version = 0
         """Counts the changes to ``examples``."""
         self._index = None
         if self.path and self.path.exists():
-            for line in self.path.read_text().splitlines():
-                if line.strip():
-                    self._keep(Example(**json.loads(line)))
+            self._load(report)
+
+    def _load(self, report) -> None:
+        """Read the JSONL file; a line that is not a whole example is a ValueError naming it, except
+        a torn last line, which is dropped from the file (rewritten atomically) and reported."""
+        from cerlla.wvf.checkpoint import atomic_write_text
+
+        text = self.path.read_text()
+        lines = text.splitlines()
+        for number, line in enumerate(lines, start=1):
+            if not line.strip():
+                continue
+            try:
+                self._keep(example_of(json.loads(line)))
+            except (json.JSONDecodeError, TypeError, ValueError) as err:
+                torn = number == len(lines) and not text.endswith("\n") and isinstance(err, json.JSONDecodeError)
+                if not torn:
+                    raise ValueError(f"{self.path}, line {number}: not a verified example ({err})") from None
+                atomic_write_text(self.path, "".join(f"{kept}\n" for kept in lines[:-1]))
+                report(f"{self.path}, line {number}: a torn last line (an append cut short) was dropped")
 
     def __len__(self) -> int:
         return len(self.examples)

@@ -191,6 +191,10 @@ def load_wvf(directory: str | Path | None = None) -> WVF:
         raise CheckpointError(f"{path} has incomplete metadata: {err}") from err
     if sorted(symbol_map) != sorted(SYMBOLS) or sorted(symbol_map.values()) != sorted(ATTRIBUTES):
         raise CheckpointError(f"{path}: the symbol map is not a permutation of the nine attributes")
+    for name, tensor in tensors.items():
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise CheckpointError(f"{path}: the weights {name!r} hold NaN or infinite values; the checkpoint is "
+                                  "damaged (pretrain it again, or use another --wvf)")
     try:
         network.load_state_dict(tensors)
     except RuntimeError as err:

@@ -44,6 +44,7 @@ from cerlla.env.render import FrameCodec
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
 from cerlla.env.vector import LEFT, RIGHT
 from cerlla.env.vector import PickUpVectorEnv
+from cerlla.io import check_run_dir
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
 from cerlla.wvf.checkpoint import random_symbol_map, save_wvf
@@ -245,6 +246,7 @@ class Pretrainer(OffPolicyTrainer):
     def __init__(self, cfg: PretrainConfig):
         self.cfg = cfg
         self.out = Path(cfg.out)
+        check_run_dir(self.out, (self.state_file, self.log_file), cfg.resume, cfg.overwrite)  # before any work
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.online = WVFNetwork(cfg.channels, cfg.hidden)
