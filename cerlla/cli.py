@@ -96,16 +96,30 @@ class EvaluateConfig:
 
     wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
     oracle: bool = arg(False, "also run the oracle agent (ground-truth expressions) on every task of the family")
-    family: str = arg("paper", FAMILY_HELP)
+    family: Optional[str] = arg(None, FAMILY_HELP + " (default: paper; with --run, the run's own tasks)")
     episodes: int = arg(100, "episodes per task")
     seed: int = arg(0, "random seed of the layouts")
     json: bool = arg(False, "print the result as JSON")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP)
     exact: bool = arg(False, "evaluate exact WVFs (value iteration on each frame, the checkpoint's discount "
                              "and penalty) instead of the learned ones: the ceiling of these episodes; slow")
+    run: Optional[str] = arg(None, "evaluate this `cerlla learn` run's T=0 parser instead (its WVFs, its training "
+                                   "and held-out tasks, or --family's), beside the oracle on the same episodes")
 
 
 def run_evaluate(cfg: EvaluateConfig) -> None:
+    if cfg.run:
+        from cerlla.parser.learn import evaluate_run
+
+        result = evaluate_run(cfg.run, cfg.episodes, cfg.seed, cfg.loop_guard, cfg.family)
+        summary = {name: {k: round(v[k], 4) for k in ("eval_mean", "oracle_mean")} for name, v in result.items()}
+        if cfg.json:
+            print(json.dumps({"run": cfg.run, "loop_guard": cfg.loop_guard, "episodes": cfg.episodes, **summary}))
+            return
+        for name, row in summary.items():
+            print(f"{name}: T=0 parse {row['eval_mean']:.2%}, oracle {row['oracle_mean']:.2%} "
+                  f"({'loop guard' if cfg.loop_guard else 'plain greedy'}, {cfg.episodes} episodes a task)")
+        return
     import time
 
     import numpy as np
@@ -127,7 +141,7 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
         q_values = partial(optimal_q, gamma=train["gamma"], penalty=train["penalty"])
     counter, start = StepCounter(), time.perf_counter()
     basis = basis_success(q_values, cfg.episodes, cfg.seed, counter, loop_guard=cfg.loop_guard)
-    tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, family_tasks(cfg.family),
+    tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, family_tasks(cfg.family or "paper"),
                             loop_guard=cfg.loop_guard) if cfg.oracle else {})
     scores = list((tasks or basis).values())
     result = {"basis": basis, "tasks": tasks, "mean": float(np.mean(scores)),
@@ -422,25 +436,31 @@ class ParseConfig:
     family: Optional[str] = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
                                       "'extended' for a run that learnt the paper's")
     beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence")
-    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right}")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right, "
+                            "split}")
 
 
 def run_parse(cfg: ParseConfig) -> None:
     from collections import Counter
 
-    from cerlla.domain.families import family_tasks
+    from cerlla.domain.families import family_tasks, split_tasks
     from cerlla.parser.learn import audit_examples, judged, load_run_parser, run_config
 
+    run = run_config(cfg.run)
+    train, held_out = split_tasks(run.family, run.tasks, run.seed, run.task_ids)
+    half = {t.instruction: "train" for t in train} | {t.instruction: "held_out" for t in held_out}
     if cfg.examples:
         rows = audit_examples(cfg.run)
     else:
-        tasks = {t.instruction: t for t in family_tasks(cfg.family or run_config(cfg.run).family)}
+        tasks = {t.instruction: t for t in family_tasks(cfg.family or run.family)}
         instructions = list(tasks) if cfg.all else list(cfg.instructions)
         if not instructions:
             raise SystemExit("cerlla parse: give instructions, or --all, or --examples")
         parser, wvf = load_run_parser(cfg.run)
         rows = [{**row, **judged(row["goals"], tasks.get(row["instruction"]))}
                 for row in parser.parse(instructions, wvf, beam=0 if cfg.all else cfg.beam)]
+    for row in rows:
+        row["split"] = half.get(row["instruction"], "new")      # a task the run trained on, held out, or neither
     if cfg.json:
         print(json.dumps(rows))
         return
@@ -452,11 +472,13 @@ def run_parse(cfg: ParseConfig) -> None:
         sure = f"  confidence {row['confidence']:.0%}" if row.get("confidence") is not None else ""
         print(f"{row['instruction']!r} -> {row['expression']}  goals: "
               f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{sure}{verdict}")
-    relations = Counter(r["relation"] for r in rows if r["relation"] is not None)
-    if relations:
-        wrong = ", ".join(f"{relations[k]} {k}" for k in ("narrower", "broader", "other"))
-        print(f"{relations['exact']} of {sum(relations.values())} select exactly their task's goals; "
-              f"of the rest {wrong}")
+    for split in ("train", "held_out", "new"):
+        relations = Counter(r["relation"] for r in rows if r["relation"] is not None and r["split"] == split)
+        if relations:
+            wrong = ", ".join(f"{relations[k]} {k}" for k in ("narrower", "broader", "other"))
+            name = {"train": "trained on", "held_out": "held out", "new": "not in the run's family"}[split]
+            print(f"{name}: {relations['exact']} of {sum(relations.values())} select exactly their task's goals; "
+                  f"of the rest {wrong}")
 
 
 # ---------------------------------------------------------------- baselines

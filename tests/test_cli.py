@@ -94,7 +94,9 @@ def test_bench_parse_times_the_beam_and_both_ways_of_fine_tuning():
     assert out["finetune_layers"] == 6 and out["instructions"] == 2
 
 
-def test_parse_examples_audits_a_runs_store_against_the_hidden_map(tmp_path):
+def test_parse_examples_audits_a_runs_store_against_its_tasks(tmp_path):
+    """Each verified example's goals, read off the composed WVF's values, against its task's."""
+    from cerlla.parser.learn import STATE_TYPES
     from cerlla.parser.store import Example, ExampleStore
     from cerlla.wvf.checkpoint import load_wvf
 
@@ -103,7 +105,8 @@ def test_parse_examples_audits_a_runs_store_against_the_hidden_map(tmp_path):
     store.add(Example("pick up a red key", f"{inverse['red']} & {inverse['key']}", 0.99, 500))
     store.add(Example("pick up a box that is not red", inverse["box"], 0.93, 900))   # a box, red ones too
     store.add(Example("pick up a key or a red object", inverse["key"], 0.97, 1400))  # keys only
-    (tmp_path / "state.json").write_text(json.dumps({"config": {"wvf": None}}))
+    state = {key: kind() if isinstance(kind, type) else 0 for key, kind in STATE_TYPES.items()}
+    (tmp_path / "state.json").write_text(json.dumps({**state, "config": {"wvf": None}}))
     rows = json.loads(cerlla("parse", "--examples", "--run", str(tmp_path), "--json").stdout)
     assert [(r["instruction"], r["relation"], r["right"]) for r in rows] == [
         ("pick up a red key", "exact", True), ("pick up a box that is not red", "broader", False),
@@ -111,7 +114,7 @@ def test_parse_examples_audits_a_runs_store_against_the_hidden_map(tmp_path):
     assert rows[0]["goals"] == [["red", "key"]] and len(rows[1]["goals"]) == 6
     text = cerlla("parse", "--examples", "--run", str(tmp_path)).stdout
     assert "(WRONG goals: narrower)" in text
-    assert "1 of 3 select exactly their task's goals; of the rest 1 narrower, 1 broader, 0 other" in text
+    assert "trained on: 1 of 3 select exactly their task's goals; of the rest 1 narrower, 1 broader, 0 other" in text
 
 
 def test_parse_names_a_directory_that_is_not_a_run(tmp_path):

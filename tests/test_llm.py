@@ -88,7 +88,7 @@ def test_the_grammar_vocabulary_holds_every_token_the_grammar_allows(local):
 
 def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     """Two single-attribute tasks, learned from rollouts alone by the local model; then parsed."""
-    from cerlla.parser.learn import LearnConfig, Learner, load_run_parser
+    from cerlla.parser.learn import LearnConfig, Learner, evaluate_run, load_run_parser
 
     cfg = LearnConfig(task_ids="150,144", steps=30_000, seed=0, out=str(tmp_path), eval_every=10**9,
                       eval_episodes=20)
@@ -98,6 +98,11 @@ def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     parser, wvf = load_run_parser(tmp_path)
     goals = parser.parse(["pick up a red object"], wvf)[0]["goals"]
     assert sorted(goals) == [["red", "ball"], ["red", "box"], ["red", "key"]]
+    for guard in (True, False):                            # `cerlla evaluate --run`, guarded and plain greedy
+        result = evaluate_run(tmp_path, 20, seed=3, loop_guard=guard)
+        assert set(result) == {"train"} and set(result["train"]["success"]) == {
+            "pick up a red object", "pick up a key"}
+        assert result["train"]["eval_mean"] >= result["train"]["oracle_mean"] - 0.05 > 0.5
 
 
 class HiddenMap:

@@ -94,57 +94,113 @@ def test_an_unreachable_server_is_a_clear_error():
         model.complete("pick up a key", 1, 0.0)
 
 
-class FlakyChat(BaseHTTPRequestHandler):
-    """``/v1/chat/completions`` that answers 503 ``failures`` times, then a fixed completion;
-    any other model than ``known`` gets 404, as OpenAI's API does."""
+class MisbehavingChat(BaseHTTPRequestHandler):
+    """``/v1/chat/completions`` that misbehaves on purpose, by the model name asked for:
+    ``flaky`` (503 ``failures`` times, then an answer), ``busy`` (429 likewise), ``locked`` (401),
+    ``bad`` (400), ``nogrammar`` (400 while the request holds a ``grammar`` field), ``empty``
+    (``{}``), ``nochoices`` (``{"choices": []}``), ``numbers`` (content 42), ``garbled`` (200 with
+    a body that is not JSON), ``silent`` (accepts and never answers in time); any other: 404."""
 
-    failures, known, calls = 0, "flaky", []
+    failures, calls = 0, []
+    answer = {"id": "x", "object": "chat.completion", "created": 0, "model": "m",
+              "choices": [{"index": 0, "finish_reason": "stop",
+                           "message": {"role": "assistant", "content": "Symbol_1 & ~Symbol_2"}}]}
 
     def do_POST(self):
         body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
         type(self).calls.append(body)
-        if body["model"] != self.known:
-            return self.reply(404, {"error": {"message": f"model {body['model']} not found", "type": "invalid_request_error"}})
-        if len(type(self).calls) <= self.failures:
+        model, failing = body["model"], len(type(self).calls) <= self.failures
+        if model == "flaky" and failing:
             return self.reply(503, {"error": {"message": "overloaded", "type": "server_error"}})
-        self.reply(200, {"id": "x", "object": "chat.completion", "created": 0, "model": self.known,
-                         "choices": [{"index": 0, "finish_reason": "stop",
-                                      "message": {"role": "assistant", "content": "Symbol_1 & ~Symbol_2"}}]})
+        if model == "busy" and failing:
+            return self.reply(429, {"error": {"message": "slow down", "type": "rate_limit"}})
+        if model == "locked":
+            return self.reply(401, {"error": {"message": "invalid key", "type": "invalid_request_error"}})
+        if model == "bad" or model == "nogrammar" and "grammar" in body:
+            return self.reply(400, {"error": {"message": "unknown field grammar", "type": "invalid_request_error"}})
+        if model == "empty":
+            return self.reply(200, {})
+        if model == "nochoices":
+            return self.reply(200, {**self.answer, "choices": []})
+        if model == "numbers":
+            return self.reply(200, {**self.answer, "choices": [{"index": 0, "finish_reason": "stop",
+                                                                "message": {"role": "assistant", "content": 42}}]})
+        if model == "garbled":
+            return self.reply(200, b"{not json")
+        if model == "silent":
+            time.sleep(3)
+        if model in ("flaky", "busy", "nogrammar", "silent"):
+            return self.reply(200, self.answer)
+        self.reply(404, {"error": {"message": f"model {model} not found", "type": "invalid_request_error"}})
 
     def reply(self, status, payload):
-        data = json.dumps(payload).encode()
-        self.send_response(status)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(data)))
-        self.end_headers()
-        self.wfile.write(data)
+        data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+        try:
+            self.send_response(status)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+        except (BrokenPipeError, ConnectionResetError):   # the client gave up (the silent case)
+            pass
 
     def log_message(self, *args):
         pass
 
 
 @pytest.fixture
-def flaky_server():
-    FlakyChat.calls = []
-    server = ThreadingHTTPServer(("127.0.0.1", 0), FlakyChat)
+def bad_server():
+    MisbehavingChat.calls, MisbehavingChat.failures = [], 0
+    server = ThreadingHTTPServer(("127.0.0.1", 0), MisbehavingChat)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     yield f"http://127.0.0.1:{server.server_address[1]}/v1"
     server.shutdown()
 
 
-def test_retries_with_back_off_on_5xx_then_succeeds(flaky_server, monkeypatch):
+@pytest.mark.parametrize("model", ["flaky", "busy"])
+def test_5xx_and_429_are_retried_by_the_client_with_back_off_then_answered(bad_server, model, monkeypatch):
     sleeps = []
     monkeypatch.setattr(time, "sleep", sleeps.append)          # the back-off, without the wait
-    FlakyChat.failures = 2
-    model = OpenAIModel("flaky", base_url=flaky_server, max_retries=3)
-    assert model.complete("pick up a red ball", 1, 0.0) == ["Symbol_1 & ~Symbol_2"]
-    assert len(FlakyChat.calls) == 3 and sleeps == [1.0, 2.0]
-    FlakyChat.calls, FlakyChat.failures = [], 10
-    with pytest.raises(ModelUnavailable, match="kept failing \\(503\\)"):
-        OpenAIModel("flaky", base_url=flaky_server, max_retries=2).complete("pick up a key", 1, 0.0)
-    assert len(FlakyChat.calls) == 3
+    MisbehavingChat.failures = 2
+    assert OpenAIModel(model, base_url=bad_server, max_retries=3).complete("a red ball", 1, 0.0) == [
+        "Symbol_1 & ~Symbol_2"]
+    assert len(MisbehavingChat.calls) == 3 and len(sleeps) == 2 and 0 < sleeps[0] <= sleeps[1]
+    MisbehavingChat.calls, MisbehavingChat.failures = [], 10
+    with pytest.raises(ModelUnavailable, match=r"kept failing \((503|429)\) after 2 retries"):
+        OpenAIModel(model, base_url=bad_server, max_retries=2).complete("a key", 1, 0.0)
+    assert len(MisbehavingChat.calls) == 3
 
 
-def test_an_unknown_model_is_a_clear_error(flaky_server):
-    with pytest.raises(ModelUnavailable, match="has no model 'gpt-nothing'"):
-        OpenAIModel("gpt-nothing", base_url=flaky_server).complete("pick up a key", 1, 0.0)
+@pytest.mark.parametrize("model, message, calls", [
+    ("locked", r"refused the API key \(401\): check \$OPENAI_API_KEY", 1),
+    ("missing", r"has no model 'missing' \(404\): check the name in --llm openai:MODEL", 1),
+    ("bad", r"refused the request \(400\): unknown field grammar", 1),
+    ("empty", "sent a reply without choices 3 times", 3),
+    ("nochoices", "sent a reply without choices 3 times", 3),
+    ("numbers", "whose content is int, not text", 3),
+    ("garbled", "a reply that is not a completion", 3),
+])
+def test_a_misbehaving_server_gets_one_clear_error(bad_server, model, message, calls):
+    with pytest.raises(ModelUnavailable, match=message):
+        OpenAIModel(model, base_url=bad_server, max_retries=2).complete("a key", 1, 0.0)
+    assert len(MisbehavingChat.calls) == calls             # retried only where asking again may help
+
+
+def test_a_server_that_rejects_the_grammar_field_is_asked_without_it_from_then_on(bad_server):
+    model = OpenAIModel("nogrammar", base_url=bad_server)
+    assert model.complete("a key", 2, 1.0, constrained=True) == ["Symbol_1 & ~Symbol_2"] * 2
+    assert ["grammar" in c for c in MisbehavingChat.calls] == [True, False, False]
+    assert model.grammar_supported is False
+
+
+def test_a_server_that_never_answers_fails_within_the_timeout(bad_server):
+    start = time.monotonic()
+    with pytest.raises(ModelUnavailable, match="did not answer within 1 s"):
+        OpenAIModel("silent", base_url=bad_server, timeout=1, max_retries=1).complete("a key", 1, 0.0)
+    assert time.monotonic() - start < 6                    # two tries of 1 s and the client's back-off
+
+
+@pytest.mark.parametrize("url", ["127.0.0.1:8000/v1", "ftp://127.0.0.1/v1", "http://"])
+def test_a_malformed_base_url_is_refused_at_once(url):
+    with pytest.raises(ModelUnavailable, match="is not an http\\(s\\) URL"):
+        OpenAIModel("m", base_url=url)

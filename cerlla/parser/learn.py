@@ -126,6 +126,7 @@ class LearnConfig:
     out: str = arg("runs/learn", "run directory: examples.jsonl, log.csv, curve.png, the parser's weights")
     wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
     base_url: Optional[str] = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
+    timeout: float = arg(60.0, "seconds to wait for an openai:MODEL server's reply (its connection: 10 s)")
     beam: int = arg(10, "candidates sampled per learning episode")
     temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
     rollouts: Optional[int] = arg(None, "validation episodes per candidate "
@@ -237,7 +238,7 @@ class Learner:
         check_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # every check before any file is touched
         self.wvf = load_wvf(cfg.wvf)
         self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
-        self.llm = llm or make_model(cfg.llm, cfg.base_url, progress)
+        self.llm = llm or make_model(cfg.llm, cfg.base_url, progress, cfg.timeout)
         start_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)
         self.store = ExampleStore(self.out / STORE_FILE)
         if self.cfg.finetune:
@@ -493,22 +494,8 @@ class Learner:
 
     def evaluate(self) -> dict:
         """T=0 parse of every task of each set, ``eval_episodes`` episodes each; the oracle on the same layouts."""
-        from cerlla.wvf.evaluate import rollout_success
-
-        result = {}
-        for name, tasks in (("train", self.train_tasks), ("held_out", self.held_out)):
-            if not tasks:
-                continue
-            parses = self.parser.greedy([t.instruction for t in tasks])
-            trees = [parse_or_none(p) for p in parses]
-            seed = 50_000 + self.episodes
-            rates = rollout_success(self.wvf.q_values, tasks, trees, self.cfg.eval_episodes, seed,
-                                    self.counter, "eval", self.wvf.basis, self.cfg.loop_guard)
-            oracle = rollout_success(self.wvf.q_values, tasks, [t.tree for t in tasks], self.cfg.eval_episodes,
-                                     seed, self.counter, "eval_oracle", loop_guard=self.cfg.loop_guard)
-            result[name] = {"eval_mean": float(rates.mean()), "oracle_mean": float(oracle.mean()),
-                            "parses": dict(zip([t.instruction for t in tasks], parses)),
-                            "success": dict(zip([t.instruction for t in tasks], rates.tolist()))}
+        result = evaluate_parser(self.parser, self.wvf, {"train": self.train_tasks, "held_out": self.held_out},
+                                 self.cfg.eval_episodes, 50_000 + self.episodes, self.counter, self.cfg.loop_guard)
         self.last_eval, self.evaluated_at = result, self.counter["validate"]
         return result
 
@@ -630,6 +617,44 @@ class Learner:
         return summary
 
 
+def evaluate_parser(parser, wvf, sets: dict[str, list[Task]], episodes: int, seed: int, counter: StepCounter,
+                    loop_guard: bool = True) -> dict:
+    """``{set: {"eval_mean", "oracle_mean", "parses", "success"}}``: ``parser``'s T=0 parse of every
+    task of each (non-empty) set, composed through ``wvf``, ``episodes`` episodes each, and the
+    oracle on the same layouts (steps counted as ``eval`` and ``eval_oracle``)."""
+    from cerlla.wvf.evaluate import rollout_success
+
+    result = {}
+    for name, tasks in sets.items():
+        if not tasks:
+            continue
+        parses = parser.greedy([t.instruction for t in tasks])
+        trees = [parse_or_none(p) for p in parses]
+        rates = rollout_success(wvf.q_values, tasks, trees, episodes, seed, counter, "eval", wvf.basis, loop_guard)
+        oracle = rollout_success(wvf.q_values, tasks, [t.tree for t in tasks], episodes, seed, counter,
+                                 "eval_oracle", loop_guard=loop_guard)
+        result[name] = {"eval_mean": float(rates.mean()), "oracle_mean": float(oracle.mean()),
+                        "parses": dict(zip([t.instruction for t in tasks], parses)),
+                        "success": dict(zip([t.instruction for t in tasks], rates.tolist()))}
+    return result
+
+
+def evaluate_run(run_dir: str | Path, episodes: int, seed: int, loop_guard: bool = True,
+                 family: str | None = None) -> dict:
+    """A learning run's parser (:func:`load_run_parser`) evaluated as :func:`evaluate_parser` on its
+    training and held-out tasks, or on every task of ``family``."""
+    cfg = run_config(run_dir)
+    run_parser, wvf = load_run_parser(run_dir)
+    if family is not None:
+        from cerlla.domain.families import family_tasks
+
+        sets = {"tasks": family_tasks(family)}
+    else:
+        train, held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
+        sets = {"train": train, "held_out": held_out}
+    return evaluate_parser(run_parser.parser, wvf, sets, episodes, seed, StepCounter(), loop_guard)
+
+
 class RunParser:
     """A finished (or interrupted) run's parser, for ``cerlla parse``."""
 
@@ -749,7 +774,8 @@ def load_run_parser(run_dir: str | Path):
             raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written when the run ends)")
         parser = FinetunedParser(LocalModel(path=run / PARSER_DIR), store, constrained=cfg.constrained)
     else:
-        parser = InContextParser(make_model(cfg.llm, cfg.base_url), store, constrained=cfg.constrained)
+        parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
+                                 constrained=cfg.constrained)
     return RunParser(parser, store), load_wvf(cfg.wvf)
 
 

@@ -20,9 +20,9 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-import time
 from pathlib import Path
 from typing import Protocol, Sequence, Union
+from urllib.parse import urlsplit
 
 import torch
 
@@ -246,48 +246,88 @@ class LocalModel:
 class OpenAIModel:
     """A model behind an OpenAI-compatible ``/v1/chat/completions`` server.
 
+    Transport faults (connection errors, timeouts, 408/409/429/5xx) are retried by the
+    ``openai`` client itself, with its exponential back-off, ``max_retries`` times; a reply that
+    is not a completion (invalid JSON, no choices, no text) is asked again as often.  Every
+    other fault is a :class:`ModelUnavailable` that says what to check: a refused key (401/403),
+    an unknown model (404), a refused request (400; a server that rejects the ``grammar`` field
+    is asked again without it, and never sent it again).
+
     Args:
         model: the server's model name (``openai:MODEL`` on the command line).
         base_url: the server, e.g. ``http://127.0.0.1:8000/v1``; default OpenAI's.
         api_key_env: the environment variable holding the key (a local server
             accepts any; ``"none"`` is sent when it is unset and a base URL is given).
-        timeout: seconds per request; ``max_retries``: retries with back-off on 429/5xx.
+        timeout: seconds to wait for a reply (read), ``connect_timeout`` for a connection;
+        ``max_retries``: retries of a failed request.
     """
 
     def __init__(self, model: str, base_url: str | None = None, api_key_env: str = "OPENAI_API_KEY",
-                 timeout: float = 60.0, max_retries: int = 4):
+                 timeout: float = 60.0, connect_timeout: float = 10.0, max_retries: int = 4):
         try:
+            import httpx
             import openai
         except ModuleNotFoundError as err:
             raise ModelUnavailable("the openai backend needs the openai package: pip install openai") from err
+        if base_url is not None:
+            parts = urlsplit(base_url)
+            if parts.scheme not in ("http", "https") or not parts.netloc:
+                raise ModelUnavailable(f"--base-url {base_url!r} is not an http(s) URL such as "
+                                       "http://127.0.0.1:8000/v1")
         key = os.environ.get(api_key_env)
         if key is None and base_url is None:
             raise ModelUnavailable(f"set {api_key_env} to use OpenAI, or give --base-url for another server")
-        self.openai = openai
-        self.client = openai.OpenAI(api_key=key or "none", base_url=base_url, timeout=timeout, max_retries=0)
-        self.model, self.base_url, self.max_retries = model, base_url, max_retries
+        self.openai, self.api_key_env = openai, api_key_env
+        self.client = openai.OpenAI(api_key=key or "none", base_url=base_url, max_retries=max_retries,
+                                    timeout=httpx.Timeout(timeout, connect=connect_timeout))
+        self.model, self.base_url, self.max_retries, self.timeout = model, base_url, max_retries, timeout
+        self.where = base_url or "api.openai.com"
         self.name = f"openai:{model}"
         self.grammar_supported = True
 
-    def _request(self, messages: Messages, temperature: float, max_new_tokens: int, constrained: bool):
-        extra = {"grammar": EXPRESSION_GRAMMAR} if constrained and self.grammar_supported else None
-        delay = 1.0
+    def _request(self, messages: Messages, temperature: float, max_new_tokens: int, constrained: bool) -> str:
+        """One completion's text, or a :class:`ModelUnavailable` saying what went wrong."""
+        openai = self.openai
         for attempt in range(self.max_retries + 1):
+            grammar = constrained and self.grammar_supported
             try:
-                return self.client.chat.completions.create(
-                    model=self.model, messages=messages, temperature=temperature,
-                    max_tokens=max_new_tokens, extra_body=extra)
-            except self.openai.APIConnectionError as err:
-                if attempt == self.max_retries:
-                    raise ModelUnavailable(f"cannot reach the server at {self.base_url or 'api.openai.com'}: {err}") from err
-            except self.openai.NotFoundError as err:
-                raise ModelUnavailable(f"the server at {self.base_url or 'api.openai.com'} has no model "
-                                       f"{self.model!r}: {err}") from err
-            except (self.openai.RateLimitError, self.openai.InternalServerError) as err:
-                if attempt == self.max_retries:
-                    raise ModelUnavailable(f"the server kept failing ({err.status_code}): {err}") from err
-            time.sleep(delay)
-            delay *= 2
+                reply = self.client.chat.completions.create(
+                    model=self.model, messages=messages, temperature=temperature, max_tokens=max_new_tokens,
+                    extra_body={"grammar": EXPRESSION_GRAMMAR} if grammar else None)
+            except openai.APITimeoutError as err:
+                raise ModelUnavailable(f"the server at {self.where} did not answer within {self.timeout:g} s "
+                                       f"({self.max_retries} retries)") from err
+            except openai.APIConnectionError as err:
+                raise ModelUnavailable(f"cannot reach the server at {self.where} ({self.max_retries} retries): "
+                                       f"{err}") from err
+            except (openai.AuthenticationError, openai.PermissionDeniedError) as err:
+                raise ModelUnavailable(f"the server at {self.where} refused the API key ({err.status_code}): check "
+                                       f"${self.api_key_env}") from err
+            except openai.NotFoundError as err:
+                raise ModelUnavailable(f"the server at {self.where} has no model {self.model!r} (404): check the "
+                                       f"name in --llm openai:MODEL") from err
+            except openai.BadRequestError as err:
+                if grammar:                                # the server rejects the grammar field: never again
+                    self.grammar_supported = False
+                    continue
+                raise ModelUnavailable(f"the server at {self.where} refused the request (400): {err.message}") from err
+            except openai.APIStatusError as err:
+                raise ModelUnavailable(f"the server at {self.where} kept failing ({err.status_code}) after "
+                                       f"{self.max_retries} retries: {err.message}") from err
+            except (openai.APIResponseValidationError, ValueError) as err:     # a body that is not JSON
+                problem = f"a reply that is not a completion ({err})"
+                continue
+            choices = getattr(reply, "choices", None)
+            if not choices:
+                problem = "a reply without choices"
+                continue
+            content = getattr(choices[0].message, "content", None)
+            if content is not None and not isinstance(content, str):
+                problem = f"a reply whose content is {type(content).__name__}, not text"
+                continue
+            return content or ""
+        raise ModelUnavailable(f"the server at {self.where} sent {problem} {self.max_retries + 1} times: is it an "
+                               "OpenAI-compatible /v1/chat/completions endpoint?")
 
     def complete(self, prompt: Prompt, n: int, temperature: float, max_new_tokens: int = 48,
                  constrained: bool = False, greedy_first: bool = False) -> list[str]:
@@ -296,15 +336,14 @@ class OpenAIModel:
         messages = [{"role": "user", "content": prompt}] if isinstance(prompt, str) else list(prompt)
         greedy = temperature <= 0
         temperatures = [0.0] * (greedy or greedy_first) + [temperature] * (0 if greedy else n)
-        answers = [self._request(messages, t, max_new_tokens, constrained).choices[0].message.content or ""
-                   for t in temperatures]
+        answers = [self._request(messages, t, max_new_tokens, constrained) for t in temperatures]
         return answers * (n + greedy_first) if greedy else answers
 
 
-def make_model(spec: str, base_url: str | None = None, progress=print) -> LanguageModel:
-    """``local`` or ``openai:MODEL``."""
+def make_model(spec: str, base_url: str | None = None, progress=print, timeout: float = 60.0) -> LanguageModel:
+    """``local`` or ``openai:MODEL`` (``timeout``: seconds to wait for the server's reply)."""
     if spec == "local":
         return LocalModel(progress)
     if spec.startswith("openai:") and len(spec) > len("openai:"):
-        return OpenAIModel(spec.split(":", 1)[1], base_url)
+        return OpenAIModel(spec.split(":", 1)[1], base_url, timeout=timeout)
     raise ValueError(f"unknown --llm {spec!r}: use 'local' or 'openai:MODEL'")
