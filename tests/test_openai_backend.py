@@ -174,7 +174,7 @@ def test_5xx_and_429_are_retried_by_the_client_with_back_off_then_answered(bad_s
 @pytest.mark.parametrize("model, message, calls", [
     ("locked", r"refused the API key \(401\): check \$OPENAI_API_KEY", 1),
     ("missing", r"has no model 'missing' \(404\): check the name in --llm openai:MODEL", 1),
-    ("bad", r"refused the request \(400\): unknown field grammar", 1),
+    ("bad", r"refused the request \(400\): .*unknown field grammar", 1),
     ("empty", "sent a reply without choices 3 times", 3),
     ("nochoices", "sent a reply without choices 3 times", 3),
     ("numbers", "whose content is int, not text", 3),

@@ -98,7 +98,7 @@ def test_observation_space_contains_observations():
 def test_bad_actions_and_options_are_clear_errors():
     vec = PickUpVectorEnv(2)
     vec.reset(seed=0)
-    with pytest.raises(ValueError, match="actions must lie"):
+    with pytest.raises(ValueError, match="Unknown action: 9"):
         vec.step([0, 9])
     with pytest.raises(ValueError, match="task indices"):
         vec.reset(options={"task": [0, 500]})

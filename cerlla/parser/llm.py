@@ -265,7 +265,6 @@ class OpenAIModel:
     def __init__(self, model: str, base_url: str | None = None, api_key_env: str = "OPENAI_API_KEY",
                  timeout: float = 60.0, connect_timeout: float = 10.0, max_retries: int = 4):
         try:
-            import httpx
             import openai
         except ModuleNotFoundError as err:
             raise ModelUnavailable("the openai backend needs the openai package: pip install openai") from err
@@ -279,7 +278,7 @@ class OpenAIModel:
             raise ModelUnavailable(f"set {api_key_env} to use OpenAI, or give --base-url for another server")
         self.openai, self.api_key_env = openai, api_key_env
         self.client = openai.OpenAI(api_key=key or "none", base_url=base_url, max_retries=max_retries,
-                                    timeout=httpx.Timeout(timeout, connect=connect_timeout))
+                                    timeout=openai.Timeout(timeout, connect=connect_timeout))
         self.model, self.base_url, self.max_retries, self.timeout = model, base_url, max_retries, timeout
         self.where = base_url or "api.openai.com"
         self.name = f"openai:{model}"
