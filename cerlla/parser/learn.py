@@ -671,18 +671,21 @@ class RunParser:
         from cerlla.domain.attributes import goals_of_mask
 
         rows = []
-        for instruction, expression in zip(instructions, self.parser.greedy(instructions)):
+        greedy = self.parser.greedy(instructions) if not beam else [None] * len(instructions)
+        for instruction, expression in zip(instructions, greedy):
             if not self.store.associated_symbols(instruction):
                 rows.append({"instruction": instruction, "expression": None, "goals": [], "confidence": 0.0,
                              "note": "no word of this instruction ties to a symbol this run has learnt"})
                 continue
+            samples = []
+            if beam:                                       # one pass: the T=0 parse is the beam's row 0
+                expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
             tree = parse_or_none(expression)
             mask = wvf.goal_signature(tree) if tree is not None else None
             confidence = None
             if beam and mask is not None:
-                samples = [t for t in (parse_or_none(x) for x in self.parser.propose(instruction, beam, 1.0))
-                           if t is not None]
-                confidence = round(sum(wvf.goal_signature(t) == mask for t in samples) / max(len(samples), 1), 2)
+                trees = [t for t in map(parse_or_none, samples) if t is not None]
+                confidence = round(sum(wvf.goal_signature(t) == mask for t in trees) / max(len(trees), 1), 2)
             rows.append({"instruction": instruction, "expression": expression,
                          "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence})
         return rows

@@ -46,6 +46,10 @@ class InContextParser:
         candidates = extract_candidates(replies[-1])
         return first + (candidates[:1] if temperature <= 0 else candidates[:n])
 
+    def samples(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
+        """The candidates as they come: one reply's list, or ``n`` replies when constrained."""
+        return self.propose(instruction, n, temperature, greedy_first)
+
     def greedy(self, instructions: Sequence[str]) -> list[str]:
         """The temperature-0 parse of each instruction (the first candidate of the greedy reply)."""
         return [(self.propose(i, 1, 0.0) or [""])[0] for i in instructions]
@@ -209,12 +213,16 @@ class FinetunedParser:
         return self.llm.greedy_batch([sentence_prompt(i) for i in instructions], max_new_tokens=EXPRESSION_TOKENS,
                                      constrained=self.constrained)
 
+    def samples(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
+        """The model's ``n`` answers as they come (repeats kept), after the greedy one when ``greedy_first``."""
+        return self.llm.complete(sentence_prompt(instruction), n, temperature, max_new_tokens=EXPRESSION_TOKENS,
+                                 constrained=self.constrained, greedy_first=greedy_first)
+
     def propose(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
         """Distinct candidates from ``n`` samples (with their top-level prefixes when ``prefixes``);
         at T=0 the greedy parse only.  With ``greedy_first`` the greedy parse comes first (even
         when empty), drawn in the same decoding pass as the samples."""
-        samples = self.llm.complete(sentence_prompt(instruction), n, temperature, max_new_tokens=EXPRESSION_TOKENS,
-                                    constrained=self.constrained, greedy_first=greedy_first)
+        samples = self.samples(instruction, n, temperature, greedy_first)
         if temperature <= 0:
             return samples[:1]
         out = []
