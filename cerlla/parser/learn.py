@@ -43,8 +43,8 @@ import json
 import shutil
 import time
 from contextlib import contextmanager
-from itertools import islice
 from dataclasses import asdict, dataclass, fields, replace
+from itertools import islice
 from pathlib import Path
 from typing import Iterable, Optional
 
@@ -54,9 +54,9 @@ import torch
 from cerlla.config import arg
 from cerlla.domain.expression import SYMBOLS, ExpressionError, length, parse
 from cerlla.domain.families import SPLITS, split_tasks
-from cerlla.io import check_run_dir, start_run_dir
 from cerlla.domain.tasks import Task
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
+from cerlla.io import check_run_dir, start_run_dir
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
 
@@ -236,6 +236,13 @@ class Learner:
         self.out = Path(cfg.out)
         self.progress = progress
         check_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # every check before any file is touched
+        state = read_state(self.out / STATE_FILE) if cfg.resume and (self.out / STATE_FILE).exists() else None
+        if state is not None:                              # and before the model loads
+            saved = {**asdict(LearnConfig().effective()), **state["config"]}
+            differ = [k for k in RESUME_KEYS if saved.get(k) != getattr(self.cfg, k)]
+            if differ:
+                raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(
+                    f"--{k.replace('_', '-')} {saved.get(k)} (now {getattr(self.cfg, k)})" for k in differ))
         self.wvf = load_wvf(cfg.wvf)
         self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
         self.llm = llm or make_model(cfg.llm, cfg.base_url, progress, cfg.timeout)
@@ -266,13 +273,7 @@ class Learner:
         """Validation steps at the last evaluation (the run's end skips a second one there)."""
         self.eval_row: dict = {}
         """The last evaluation's row of the log."""
-        if cfg.resume and (self.out / STATE_FILE).exists():
-            state = read_state(self.out / STATE_FILE)
-            saved = {**asdict(LearnConfig().effective()), **state["config"]}
-            differ = [k for k in RESUME_KEYS if saved.get(k) != getattr(self.cfg, k)]
-            if differ:
-                raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(
-                    f"--{k.replace('_', '-')} {saved.get(k)} (now {getattr(self.cfg, k)})" for k in differ))
+        if state is not None:
             self.counter = StepCounter(state["counter"])
             self.episodes, self.wall_s = state["episodes"], state["wall_s"]
             self.rng.bit_generator.state = state["rng"]
