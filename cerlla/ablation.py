@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Any
 
 import numpy as np
 
@@ -45,13 +45,13 @@ def variant_flags() -> dict[str, list[str]]:
 class AblationConfig:
     """Run the ablation table's learning runs (paper protocol, cerlla, cerlla minus each addition)."""
 
-    variants: Optional[str] = arg(None, "comma-separated variants (default: all of " + ", ".join(variant_flags()) + ")")
+    variants: str | None = arg(None, "comma-separated variants (default: all of " + ", ".join(variant_flags()) + ")")
     family: str = arg("paper", "task family: 'paper', 'extended' or a JSON/JSONL task file")
-    task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks --family F`) to learn "
+    task_ids: str | None = arg(None, "comma-separated task numbers (`cerlla tasks --family F`) to learn "
                                         "(default: every task of the family)")
     steps: int = arg(150_000, "each run's budget of validation steps")
     trials: int = arg(1, "seeds per variant (0..N-1)")
-    seeds: Optional[str] = arg(None, "comma-separated seeds to run instead of 0..trials-1 (adds seeds to a table)")
+    seeds: str | None = arg(None, "comma-separated seeds to run instead of 0..trials-1 (adds seeds to a table)")
     eval_episodes: int = arg(100, "episodes per task at the start and end evaluations")
     jobs: int = arg(1, "runs at once (each gets cores / jobs threads)")
     out: str = arg("runs/ablation", "directory: one run per variant and seed, ablation.md, ablation.json")
@@ -84,7 +84,7 @@ def ablation_table(out: str | Path, names: list[str] | None = None) -> list[dict
     """Rows of the table from the runs' summaries (``ablation.json``, ``ablation.md`` in ``out``)."""
     out = Path(out)
     names = names or [p.name for p in sorted(out.iterdir()) if p.is_dir()]
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name in names:
         finished = [d for d in sorted((out / name).glob("trial-*")) if (d / SUMMARY_FILE).exists()]
         if not finished:
@@ -92,7 +92,7 @@ def ablation_table(out: str | Path, names: list[str] | None = None) -> list[dict
         runs = [json.loads((d / SUMMARY_FILE).read_text()) for d in finished]
         tasks = [len(json.loads((d / STATE_FILE).read_text())["last_eval"]["train"]["parses"]) for d in finished]
         done = [r["env_steps"] for r, n in zip(runs, tasks) if r["solved"] == n]
-        mean = lambda key: float(np.mean([r[key] for r in runs]))  # noqa: E731
+        mean = lambda key, runs=runs: float(np.mean([r[key] for r in runs]))
         rows.append({"variant": name, "trials": len(runs), "tasks": tasks[0], "solved": mean("solved"),
                      "env_steps": mean("env_steps"), "all_solved_in": len(done),
                      "steps_to_all_solved": float(np.mean(done)) if len(done) == len(runs) else None,

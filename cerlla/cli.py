@@ -5,14 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import cast
 
 from cerlla.baseline import ENCODERS, VIEWS
 from cerlla.config import add_config, arg, config_from_args
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
-
 
 # ---------------------------------------------------------------- tasks
 
@@ -49,7 +49,7 @@ def run_tasks(cfg: TasksConfig) -> None:
 class EpisodeConfig:
     """Play one episode in the Minigrid environment and save it as a GIF."""
 
-    task: Optional[str] = arg(None, "the instruction (default: a random task)")
+    task: str | None = arg(None, "the instruction (default: a random task)")
     seed: int = arg(0, "random seed of the layout and of the random policy")
     out: str = arg("episode.gif", "where to write the GIF")
 
@@ -94,16 +94,16 @@ def run_pretrain(cfg) -> None:
 class EvaluateConfig:
     """Success of the basis WVFs (and, with --oracle, of the oracle on every task), batched."""
 
-    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
     oracle: bool = arg(False, "also run the oracle agent (ground-truth expressions) on every task of the family")
-    family: Optional[str] = arg(None, FAMILY_HELP + " (default: paper; with --run, the run's own tasks)")
+    family: str | None = arg(None, FAMILY_HELP + " (default: paper; with --run, the run's own tasks)")
     episodes: int = arg(100, "episodes per task")
     seed: int = arg(0, "random seed of the layouts")
     json: bool = arg(False, "print the result as JSON")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP)
     exact: bool = arg(False, "evaluate exact WVFs (value iteration on each frame, the checkpoint's discount "
                              "and penalty) instead of the learned ones: the ceiling of these episodes; slow")
-    run: Optional[str] = arg(None, "evaluate this `cerlla learn` run's T=0 parser instead (its WVFs, its training "
+    run: str | None = arg(None, "evaluate this `cerlla learn` run's T=0 parser instead (its WVFs, its training "
                                    "and held-out tasks, or --family's), beside the oracle on the same episodes")
 
 
@@ -165,8 +165,8 @@ class RenderConfig:
     """Save one episode of a composed WVF policy as a GIF."""
 
     expression: str = arg("", "the Boolean expression over Symbol_0..Symbol_8 (or attribute names)")
-    task: Optional[str] = arg(None, "the instruction (default: a random task)")
-    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    task: str | None = arg(None, "the instruction (default: a random task)")
+    wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
     seed: int = arg(0, "random seed of the layout")
     out: str = arg("episode.gif", "where to write the GIF")
     loop_guard: bool = arg(True, LOOP_GUARD_HELP)
@@ -209,7 +209,7 @@ class ExplainConfig:
     """Print the goal set an expression selects under the checkpoint's hidden symbol map."""
 
     expression: str = arg("", "the Boolean expression", positional=True)
-    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
     json: bool = arg(False, "print the result as JSON")
 
 
@@ -262,7 +262,7 @@ class BenchParseConfig:
 
     beam: int = arg(10, "candidates per beam")
     repeats: int = arg(10, "instructions timed (each a different task)")
-    run: Optional[str] = arg(None, "a `cerlla learn` run whose fine-tuned parser to time (default: the untouched model)")
+    run: str | None = arg(None, "a `cerlla learn` run whose fine-tuned parser to time (default: the untouched model)")
     json: bool = arg(False, "print the result as JSON")
 
 
@@ -369,7 +369,8 @@ def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
     from cerlla.parser.store import ExampleStore
 
     symbol = {a: f"Symbol_{i}" for i, a in enumerate(ATTRIBUTES)}
-    pairs = [(t.instruction, re.sub(r"\w+", lambda m: symbol.get(m.group(), m.group()), t.expression))
+    pairs = [(t.instruction, re.sub(r"\w+", lambda m: symbol.get(m.group(), m.group()),
+                                    cast(str, t.expression)))       # every paper task has its expression
              for t in TASKS[::10]][:16]
     saved = {k: v.clone() for k, v in llm.model.state_dict().items()}
     parser = FinetunedParser(llm, ExampleStore(), layers=layers)
@@ -433,7 +434,7 @@ class ParseConfig:
                            "task's goals")
     examples: bool = arg(False, "audit the run's verified examples instead of parsing: which select exactly "
                                 "their task's goals")
-    family: Optional[str] = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
+    family: str | None = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
                                       "'extended' for a run that learnt the paper's")
     beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence")
     json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right, "
@@ -510,7 +511,7 @@ class PlotConfig:
     """Draw an experiment's figures (PNG) and summaries (JSON, CSV) from its saved logs."""
 
     out: str = arg(None, "the experiment directory of `cerlla experiment`", positional=True)
-    trials_from: Optional[str] = arg(None, "draw agents run in other experiment directories beside OUT's, e.g. "
+    trials_from: str | None = arg(None, "draw agents run in other experiment directories beside OUT's, e.g. "
                                      "'cerlla=runs/exp-a,baseline=runs/exp-b' (OUT/AGENT is then not read; "
                                      "saved in OUT/plot.json, paths from OUT, so a later plot of OUT draws the same)")
 
@@ -563,7 +564,9 @@ def _commands() -> dict[str, tuple[type, Callable]]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cerlla", description=__import__("cerlla").__doc__.splitlines()[0])
+    doc = __import__("cerlla").__doc__
+    assert doc is not None                                  # the package docstring names the tool
+    parser = argparse.ArgumentParser(prog="cerlla", description=doc.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     def add(subparsers, name, config_cls, run):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import types
 import typing
 from dataclasses import MISSING, field, fields
 
@@ -13,7 +14,7 @@ def arg(default, help: str, positional: bool = False, choices=None):
 
 
 BOUNDS: dict[str, tuple[float | None, float | None]] = {
-    "seed": (0, None), "finetune_layers": (0, None), "learning_starts": (0, None), "lookahead": (0, None),
+    "seed": (0, None), "finetune_layers": (0, None), "finetune_every": (0, None), "learning_starts": (0, None), "lookahead": (0, None),
     "hit_weight": (0, None), "identity_weight": (0, None), "temperature": (0, None), "progress_every": (0, None),
     "epsilon_start": (0, 1), "epsilon_end": (0, 1), "gamma": (0, 1), "pickup_fraction": (0, 1),
     "threshold": (0, 1), "target_tau": (0, 1), "penalty": (None, None),
@@ -30,7 +31,7 @@ def bounded(kind: type, name: str):
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}")
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
         if value != value:                                 # NaN
             raise argparse.ArgumentTypeError("nan is not a number")
         if name not in BOUNDS and kind is float and value <= 0:
@@ -50,7 +51,7 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
     hints = typing.get_type_hints(config_cls)
     for f in fields(config_cls):
         kind = hints[f.name]
-        if typing.get_origin(kind) is typing.Union:  # Optional[X]
+        if typing.get_origin(kind) in (typing.Union, types.UnionType):  # Optional[X] or X | None
             kind = next(a for a in typing.get_args(kind) if a is not type(None))
         meta = dict(f.metadata)
         help_text = meta.get("help", "")
@@ -59,8 +60,8 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
         if meta.get("positional"):
             many = typing.get_origin(kind) is list
             nargs = ("+" if f.default is None else "*") if many else None
-            parser.add_argument(f.name, nargs=nargs, choices=meta.get("choices"), help=help_text,
-                                **({} if f.default is None else {"default": f.default}))
+            default: dict[str, typing.Any] = {} if f.default is None else {"default": f.default}
+            parser.add_argument(f.name, nargs=nargs, choices=meta.get("choices"), help=help_text, **default)
         elif kind is bool:  # on by default: --name / --no-name
             action = argparse.BooleanOptionalAction if f.default else "store_true"
             parser.add_argument("--" + f.name.replace("_", "-"), action=action, default=f.default, help=help_text)

@@ -21,6 +21,7 @@ each (the paper, for lack of compute, sampled one task every 5k steps).
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import os
@@ -30,7 +31,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -60,7 +60,7 @@ class ExperimentConfig:
     cerlla_steps: int = arg(150_000, "CERLLA's budget of environment steps after pretraining")
     baseline_steps: int = arg(200_000, "each baseline's budget of environment steps (paper: 21M)")
     eval_every: int = arg(25_000, "environment steps between evaluations on all tasks, for every agent")
-    cerlla_eval_every: Optional[int] = arg(None, "CERLLA's own interval between evaluations (default: --eval-every): "
+    cerlla_eval_every: int | None = arg(None, "CERLLA's own interval between evaluations (default: --eval-every): "
                                                  "it learns in far fewer steps, so a finer one shows where it passes "
                                                  "the baselines")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
@@ -73,7 +73,7 @@ class ExperimentConfig:
                                            "frame CERLLA's WVF network reads it in), or 'room', the paper's frame "
                                            "from above", choices=VIEWS)
     jobs: int = arg(2, "trials run at once (each gets cores / jobs threads)")
-    out: Optional[str] = arg(None, "experiment directory: one run directory per agent and trial, figures "
+    out: str | None = arg(None, "experiment directory: one run directory per agent and trial, figures "
                                    "(default: runs/experiment-KIND)")
     resume: bool = arg(False, "resume unfinished trials, skip finished ones")
 
@@ -93,14 +93,18 @@ def extra_args(cfg: ExperimentConfig, agent: str) -> list[str]:
     """The ``--learn-args`` (cerlla) or ``--baseline-args`` (the baselines) of ``agent``'s trials,
     split like a shell would and checked against the trial command's options before any trial
     starts (a ValueError names the flag that is unknown or the experiment's own)."""
-    from cerlla.cli import build_parser
+    from cerlla.baseline.train import BaselineConfig
+    from cerlla.config import add_config
+    from cerlla.parser.learn import LearnConfig
 
     option, command = ("learn-args", "learn") if agent == "cerlla" else ("baseline-args", "train-baseline")
     args = shlex.split(cfg.learn_args if agent == "cerlla" else cfg.baseline_args)
     own = [a for a in args if a.split("=")[0] in TRIAL_FLAGS[command]]
     if own:
         raise ValueError(f"--{option}: {', '.join(own)} is set by the experiment (use its own options)")
-    _, unknown = build_parser().parse_known_args([command, *args])
+    flags = argparse.ArgumentParser(prog=f"cerlla {command}", add_help=False)
+    add_config(flags, LearnConfig if agent == "cerlla" else BaselineConfig)
+    _, unknown = flags.parse_known_args(args)
     if unknown:
         raise ValueError(f"--{option}: `cerlla {command}` has no {' '.join(unknown)}")
     return args
@@ -141,13 +145,14 @@ def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: boo
             raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
     threads = str(max(1, usable_cores() // max(1, jobs)))
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+    running: list[tuple[subprocess.Popen[bytes], str, Path, float]]
     total, running, done = len(queue), [], 0
     while queue or running:
         while queue and len(running) < jobs:
             name, run_dir, args = queue.pop(0)
             run_dir.mkdir(parents=True, exist_ok=True)
             with (run_dir / "stdout.log").open("a") as log:       # the child keeps its own handle
-                cmd = [sys.executable, "-m", "cerlla.cli", *args]
+                cmd = [sys.executable, "-m", "cerlla", *args]
                 proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
             running.append((proc, name, run_dir, time.perf_counter()))
             progress(f"started {name}: cerlla {' '.join(args)}")
@@ -266,7 +271,7 @@ def baseline_views(out: Path, record: dict) -> set[str]:
     if "baseline_view" in record:
         return {record["baseline_view"]}
     from cerlla.baseline.train import STATE_FILE, BaselineConfig
-    from cerlla.wvf.checkpoint import read_safetensors
+    from cerlla.io import read_safetensors
 
     return {json.loads(read_safetensors(path, tensors=False)[1]["config"]).get("view", BaselineConfig.view)
             for agent in BASELINE_ENCODERS for path in sorted(out.glob(f"{agent}/trial-*/{STATE_FILE}"))}
@@ -287,7 +292,7 @@ def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
         last_eval = json.loads(path.read_text())["last_eval"] if path.exists() else {}
     else:
         from cerlla.baseline.train import STATE_FILE
-        from cerlla.wvf.checkpoint import read_safetensors
+        from cerlla.io import read_safetensors
 
         path = run_dir / STATE_FILE
         last_eval = json.loads(read_safetensors(path, tensors=False)[1]["last_eval"]) if path.exists() else {}
@@ -522,11 +527,11 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> d
 
     for split, oracle, png, title in (("train", "oracle", "success.png", "training tasks"),
                                       ("held_out", "oracle_held_out", "held_out.png", "held-out tasks")):
-        series = [n for n in summary if n.endswith(f"/{split}")]
-        if not series:
+        shown = [n for n in summary if n.endswith(f"/{split}")]
+        if not shown:
             continue
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for name in series:
+        for name in shown:
             s = summary[name]
             agent = name.split("/")[0]
             line, = ax.plot(s["steps"], s["mean"], marker="o", ms=3,          # a point where a trial evaluated

@@ -1,4 +1,5 @@
-"""Run directories: one home for claiming, clearing and checking where a run writes.
+"""Run files: one home for claiming, clearing and checking where a run writes, and for
+writing its files so that a crash leaves the old file or the new, never half.
 
 A run directory holds a run's files (its state, log, store, checkpoints).  An
 existing run is never emptied or overwritten without ``--resume`` (continue
@@ -9,9 +10,17 @@ is named at once, not after hours of training.
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
+import json
 import os
 import shutil
+import tempfile
 from pathlib import Path
+from typing import IO, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 
 def check_run_dir(out: Path, run_files: tuple[str, ...], resume: bool, overwrite: bool) -> list[str]:
@@ -31,12 +40,150 @@ def check_run_dir(out: Path, run_files: tuple[str, ...], resume: bool, overwrite
     return held
 
 
-def start_run_dir(out: Path, run_files: tuple[str, ...], resume: bool, overwrite: bool) -> None:
-    """Create ``out`` and, with ``overwrite`` (not ``resume``), remove the run files it holds.
-    Call :func:`check_run_dir` first, before the work that may fail on bad input."""
+LOCK_FILE = ".lock"
+"""The file in a run directory that the process owning the run holds locked (:func:`claim_run_dir`)."""
+
+
+def claim_run_dir(out: Path) -> IO[str]:
+    """Lock ``out`` for this process (``out`` exists): the open lock file, to be kept open while
+    the run goes on; the kernel releases the lock when the process ends, however it ends.  A
+    ValueError if another process holds it."""
+    handle = (out / LOCK_FILE).open("a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        owner = handle.read().strip() or "another process"
+        handle.close()
+        raise ValueError(f"--out {out} is in use by {owner}: wait for it to end, or choose another --out") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"process {os.getpid()}\n")
+    handle.flush()
+    return handle
+
+
+def start_run_dir(out: Path, run_files: tuple[str, ...], resume: bool, overwrite: bool) -> IO[str]:
+    """Create ``out``, lock it (:func:`claim_run_dir`; keep what it returns) and, with
+    ``overwrite`` (not ``resume``), remove the run files it holds.  Call :func:`check_run_dir`
+    first, before the work that may fail on bad input."""
     held = check_run_dir(out, run_files, resume, overwrite)
     out.mkdir(parents=True, exist_ok=True)
+    lock = claim_run_dir(out)
     if overwrite:
         for name in held:
             path = out / name
             shutil.rmtree(path) if path.is_dir() else path.unlink()
+    return lock
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, corrupted or does not match this code."""
+
+
+CHECKSUM_KEY = "sha256"
+"""The metadata key of a safetensors file's :func:`tensor_digest`."""
+
+
+def tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 (hex) of every tensor's name, dtype, shape and bytes, in name order."""
+    import torch
+
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        digest.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return digest.hexdigest()
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
+    """Write a safetensors file so that a crash leaves the old file or the new, never half; its
+    metadata carries the :func:`tensor_digest` that :func:`read_safetensors` checks."""
+    metadata = {**metadata, CHECKSUM_KEY: tensor_digest(tensors)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        from safetensors.torch import save_file
+
+        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; a checkpoint is meant to be shared
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str = "adam.") -> tuple[dict[str, torch.Tensor], str]:
+    """An optimizer's state as flat tensors ``{prefix}{param}.{name}`` and its param groups as JSON."""
+    opt = optimizer.state_dict()
+    tensors = {f"{prefix}{idx}.{k}": v.reshape(-1) if k == "step" else v
+               for idx, state in opt["state"].items() for k, v in state.items()}
+    return tensors, json.dumps(opt["param_groups"])
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], param_groups: str,
+                   prefix: str = "adam.") -> None:
+    """Inverse of :func:`optimizer_tensors` (``tensors`` may hold other keys too)."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith(prefix):
+            idx, name = key[len(prefix):].split(".", 1)
+            state.setdefault(int(idx), {})[name] = value.reshape(()) if name == "step" else value
+    optimizer.load_state_dict({"state": state, "param_groups": json.loads(param_groups)})
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a text file so that a crash leaves the old file or the new, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def append_csv_row(path: Path, fields: tuple[str, ...], row: dict) -> None:
+    """Append ``row`` to the CSV log at ``path``, writing the header first if the file is new."""
+    import csv
+
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def read_safetensors(path: Path, tensors: bool = True) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Tensors and metadata of a safetensors file (without ``tensors``, the metadata only and no
+    tensor read), or a :class:`CheckpointError` saying why not.  The tensors must match the
+    checksum in the metadata (:func:`atomic_save` writes it) or, for a file saved without one, the
+    SHA-256 in a ``FILE.sha256`` beside it when there is one (the shipped checkpoints')."""
+    from safetensors import SafetensorError, safe_open
+    from safetensors.torch import load_file
+
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        loaded = load_file(str(path)) if tensors else {}
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(f"{path} is corrupted or not a safetensors file: {err}") from err
+    damaged = f"{path} is damaged: its {{}} does not match the checksum it was saved with; restore it or train it again"
+    if tensors and CHECKSUM_KEY in metadata and tensor_digest(loaded) != metadata[CHECKSUM_KEY]:
+        raise CheckpointError(damaged.format("tensor data"))
+    sidecar = path.with_name(path.name + ".sha256")
+    if tensors and CHECKSUM_KEY not in metadata and sidecar.exists():
+        if file_digest(path) != sidecar.read_text().split()[0]:
+            raise CheckpointError(damaged.format(f"content ({sidecar.name})"))
+    return loaded, metadata

@@ -17,17 +17,33 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import Field, asdict, dataclass, fields
 from pathlib import Path
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
 
 from cerlla.config import arg
-from cerlla.io import start_run_dir
+from cerlla.io import (
+    CheckpointError,
+    append_csv_row,
+    atomic_save,
+    atomic_write_text,
+    load_optimizer,
+    optimizer_tensors,
+    read_safetensors,
+    start_run_dir,
+)
 from cerlla.steps import StepCounter
-from cerlla.wvf.checkpoint import (CheckpointError, append_csv_row, atomic_save, atomic_write_text, load_optimizer,
-                                   optimizer_tensors, read_safetensors)
+
+
+class Resumable(Protocol):
+    """What the loop saves and restores of a trainer's environment (the batched twin's own methods)."""
+
+    def state_dict(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]: ...
+
+    def load_state_dict(self, arrays: dict[str, np.ndarray], extra: dict[str, Any]) -> None: ...
 
 
 def mean_loss(losses: list[float]) -> float:
@@ -53,6 +69,34 @@ class LoopConfig:
     overwrite: bool = arg(False, "start again in an --out that holds a run (its checkpoint and log are deleted)")
 
 
+class TrainerConfig(Protocol):
+    """The fields the loop reads of a trainer's ``cfg``: a :class:`LoopConfig` dataclass that adds
+    ``steps``, ``num_envs`` and ``steps_per_update``."""
+
+    __dataclass_fields__: ClassVar[dict[str, Field[Any]]]
+    steps: int
+    num_envs: int
+    steps_per_update: int
+    epsilon_start: float
+    epsilon_end: float
+    epsilon_decay_steps: int
+    target_tau: float
+    learning_starts: int
+    eval_every: int
+    checkpoint_every: int
+    progress_every: float
+    resume: bool
+    overwrite: bool
+
+
+class ReplayArrays(Protocol):
+    """What the loop saves and restores of a trainer's replay."""
+
+    arrays: dict[str, np.ndarray]
+    size: int
+    added: int
+
+
 class OffPolicyTrainer:
     """Subclasses set ``cfg`` (with the fields the loop reads), ``out``, ``online``, ``target``,
     ``optimizer``, ``replay`` (``arrays``, ``size``, ``added``), ``env``, ``rng``, ``counter``,
@@ -65,11 +109,18 @@ class OffPolicyTrainer:
     """Config fields a resumed run must share with the saved one."""
     loop_arrays: tuple[str, ...] = ()
     """Attributes (numpy arrays) holding the loop's in-flight state, e.g. the current frames."""
-    cfg: object
+    cfg: TrainerConfig
     out: Path
+    online: torch.nn.Module
+    target: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    replay: ReplayArrays
+    env: Resumable
+    rng: np.random.Generator
     counter: StepCounter
     updates: int
     wall_s: float
+    last_eval: dict
 
     def epsilon(self) -> float:
         """Linearly decayed exploration rate at the current step."""
@@ -183,6 +234,7 @@ class OffPolicyTrainer:
             rows = list(reader)
         kept = [r for r in rows if int(r["env_steps"]) <= steps]
         if len(kept) < len(rows):
+            assert reader.fieldnames is not None                            # the rows were read under a header
             text = io.StringIO()
             writer = csv.DictWriter(text, fieldnames=reader.fieldnames)     # the log's own columns
             writer.writeheader()
@@ -190,8 +242,16 @@ class OffPolicyTrainer:
             atomic_write_text(path, text.getvalue())
 
     def run(self, progress=print) -> dict:
+        """Train to ``steps``, evaluating, logging and checkpointing as the config says; the
+        summary.  The run directory is locked while it runs (:func:`~cerlla.io.claim_run_dir`)."""
+        lock = start_run_dir(self.out, (self.state_file, self.log_file), self.cfg.resume, self.cfg.overwrite)
+        try:
+            return self._run(progress)
+        finally:
+            lock.close()
+
+    def _run(self, progress) -> dict:
         c = self.cfg
-        start_run_dir(self.out, (self.state_file, self.log_file), c.resume, c.overwrite)
         if c.resume and (self.out / self.state_file).exists():
             self.load()
             self.forget_log_after(self.counter["train"])

@@ -9,7 +9,7 @@ from cerlla.baseline.model import EGOCENTRIC_SIZE, BabyAIQNetwork, egocentric
 from cerlla.baseline.train import LOG_FILE, STATE_FILE, BaselineConfig, BaselineTrainer
 from cerlla.domain.tasks import TASKS
 from cerlla.env.vector import PickUpVectorEnv
-from cerlla.wvf.checkpoint import CheckpointError
+from cerlla.io import CheckpointError
 
 INSTRUCTIONS = [t.instruction for t in TASKS]
 
@@ -24,6 +24,7 @@ def test_gru_encoder_shapes_and_word_order_matter():
     assert vocabulary(["pick up a key", "pick up a red ball"]) == {"a": 1, "ball": 2, "key": 3, "pick": 4, "red": 5, "up": 6}
 
 
+@pytest.mark.slow
 def test_mpnet_encoder_gives_unit_sentence_embeddings_that_know_similar_sentences():
     encoder = MPNetEncoder(INSTRUCTIONS)
     assert encoder.table.shape == (len(TASKS), MPNET_DIM)
@@ -99,6 +100,7 @@ def tiny(out, steps, encoder="gru", tasks="all", resume=False, view="room"):
                           eval_every=10**9, checkpoint_every=128, eval_episodes=1, resume=resume)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("view", ["room", "egocentric"])
 def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path, view):
     straight = BaselineTrainer(tiny(tmp_path / "a", 256, view=view))
@@ -120,6 +122,7 @@ def test_training_runs_end_to_end_and_resume_continues_exactly(tmp_path, view):
     assert len((tmp_path / "b" / LOG_FILE).read_text().splitlines()) == 3         # header, 128, 256
 
 
+@pytest.mark.slow
 def test_progress_shows_between_evaluations_every_progress_every_seconds(tmp_path):
     cfg = tiny(tmp_path / "a", 128)
     cfg.eval_every, cfg.progress_every = 64, 0.0              # a line after every batched step
@@ -135,10 +138,11 @@ def test_progress_shows_between_evaluations_every_progress_every_seconds(tmp_pat
     assert len(quiet) == 1 and quiet[0].startswith("steps 128/128 ") and "last evaluation" not in quiet[0]
 
 
+@pytest.mark.slow
 def test_a_run_saved_before_a_setting_existed_resumes_with_that_settings_default(tmp_path):
     import json
 
-    from cerlla.wvf.checkpoint import atomic_save, read_safetensors
+    from cerlla.io import atomic_save, read_safetensors
 
     BaselineTrainer(tiny(tmp_path, 128)).run(progress=lambda _: None)
     tensors, meta = read_safetensors(tmp_path / STATE_FILE)
@@ -152,6 +156,7 @@ def test_a_run_saved_before_a_setting_existed_resumes_with_that_settings_default
     assert resumed.counter["train"] == 256
 
 
+@pytest.mark.slow
 def test_held_out_run_trains_on_one_half_and_evaluates_both(tmp_path):
     trainer = BaselineTrainer(tiny(tmp_path, 128, encoder="mpnet", tasks="half"))
     trained = {TASKS[i].instruction for i in np.unique(trainer.task)}
@@ -163,6 +168,7 @@ def test_held_out_run_trains_on_one_half_and_evaluates_both(tmp_path):
         BaselineTrainer(cfg).run(progress=lambda _: None)
 
 
+@pytest.mark.slow
 def test_a_run_on_listed_tasks_trains_and_evaluates_on_those_alone(tmp_path):
     cfg = tiny(tmp_path, 128)
     cfg.task_ids = "150,0"
@@ -178,6 +184,7 @@ def test_a_run_on_listed_tasks_trains_and_evaluates_on_those_alone(tmp_path):
         BaselineTrainer(resumed).run(progress=lambda _: None)
 
 
+@pytest.mark.slow
 def test_a_short_run_learns_measurably(tmp_path):
     """The TD loss on a fixed replay batch falls with training (the agent fits its targets)."""
     trainer = BaselineTrainer(tiny(tmp_path, 10**9))

@@ -1,6 +1,7 @@
 """The `cerlla` command end to end, in subprocesses, on tiny settings."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -45,6 +46,7 @@ def test_evaluate_json_has_every_field(wvf_dir):
     assert 0.0 <= out["mean"] <= 1.0
 
 
+@pytest.mark.slow
 def test_exact_wvfs_solve_the_basis_tasks_where_the_tiny_checkpoint_cannot(wvf_dir):
     """``--exact`` swaps the checkpoint's networks for value iteration: the ceiling of the episodes."""
     args = ("evaluate", "--wvf", str(wvf_dir), "--episodes", "3", "--json")
@@ -75,6 +77,7 @@ def test_bench_env_json():
     assert set(out) == {"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"} and out["num_envs"] == 8
 
 
+@pytest.mark.slow
 def test_bench_baseline_times_an_update_at_each_width():
     out = json.loads(cerlla("bench", "baseline", "--json", "--channels", "8,16", "--updates", "2").stdout)
     assert [r["channels"] for r in out] == [8, 16] and {r["view"] for r in out} == {"room"}
@@ -84,6 +87,7 @@ def test_bench_baseline_times_an_update_at_each_width():
     assert out[0]["view"] == "egocentric" and out[0]["update_ms"] > 0
 
 
+@pytest.mark.slow
 def test_bench_parse_times_the_beam_and_both_ways_of_fine_tuning():
     """The local model's latency and its fine-tuning costs, each a positive time (the speed itself
     is the benchmark's to report, not a test's to assert)."""
@@ -177,3 +181,15 @@ def test_an_existing_run_is_never_emptied_without_resume_or_overwrite(tmp_path):
     assert proc.returncode == 2 and "is a file, not a directory" in proc.stderr
     proc = cerlla("train-baseline", "--out", str(run), check=False)
     assert proc.returncode == 2 and "holds a run (log.csv)" in proc.stderr
+
+
+def test_a_run_directory_in_use_is_refused(tmp_path):
+    from cerlla.io import claim_run_dir
+
+    out = tmp_path / "run"
+    out.mkdir()
+    held = claim_run_dir(out)
+    with pytest.raises(ValueError, match=rf"--out {out} is in use by process {os.getpid()}"):
+        claim_run_dir(out)
+    held.close()                                           # the owner ends: the directory is free
+    claim_run_dir(out).close()

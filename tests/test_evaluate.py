@@ -3,8 +3,8 @@
 from cerlla.domain.expression import parse
 from cerlla.domain.tasks import task_by_instruction
 from cerlla.steps import StepCounter
-from cerlla.wvf.evaluate import rollout_success
 from cerlla.wvf.compose import symbol_basis
+from cerlla.wvf.evaluate import rollout_success
 from cerlla.wvf.exact import optimal_q
 
 

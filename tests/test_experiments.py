@@ -12,10 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cerlla.domain.tasks import TASKS
 from cerlla.cli import main
-from cerlla.experiments import (SUMMARY_FILE, ExperimentConfig, combine, last_task_success, mean_and_interval,
-                                plot_experiment, run_experiment, success_by_breadth)
+from cerlla.domain.tasks import TASKS
+from cerlla.experiments import (
+    SUMMARY_FILE,
+    ExperimentConfig,
+    combine,
+    last_task_success,
+    mean_and_interval,
+    plot_experiment,
+    run_experiment,
+    success_by_breadth,
+)
 
 
 def test_95_percent_interval_of_the_mean():
@@ -71,6 +79,7 @@ def tiny(out, **kw):
                                "out": str(out), **kw})
 
 
+@pytest.mark.slow
 def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_path, capsys, monkeypatch):
     result = run_experiment(tiny(tmp_path), progress=lambda _: None)
     assert result["baseline/train"]["trials"] == result["baseline/held_out"]["trials"] == 2
@@ -119,6 +128,7 @@ def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_
         run_experiment(tiny(tmp_path, agents="baseline,dqn"), progress=lambda _: None)
 
 
+@pytest.mark.slow
 def test_learn_args_reach_every_cerlla_trial_and_bad_ones_stop_the_experiment(tmp_path):
     """``--learn-args`` (given after an '=' on the command line) ends each cerlla trial's command;
     an unknown flag, or one the experiment sets itself, is an error before any trial starts."""
@@ -142,6 +152,7 @@ def test_learn_args_reach_every_cerlla_trial_and_bad_ones_stop_the_experiment(tm
     assert not (tmp_path / "cerlla").exists()
 
 
+@pytest.mark.slow
 def test_baseline_args_reach_every_baseline_trial_and_the_view_is_the_experiments(tmp_path):
     from cerlla.baseline.train import BaselineConfig
     from cerlla.cli import build_parser
@@ -164,6 +175,7 @@ def test_baseline_args_reach_every_baseline_trial_and_the_view_is_the_experiment
     assert not (tmp_path / "baseline").exists()
 
 
+@pytest.mark.slow
 def test_cerlla_may_be_evaluated_more_often_than_the_baselines(tmp_path):
     from cerlla.experiments import trial_command
 
@@ -176,6 +188,7 @@ def test_cerlla_may_be_evaluated_more_often_than_the_baselines(tmp_path):
     assert every(tiny(tmp_path), "cerlla") == 128
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
     cmd = [sys.executable, "-m", "cerlla.cli", "experiment", "simultaneous", "--agents", "baseline", "--trials", "1",
            "--baseline-steps", "768", "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8",
@@ -194,6 +207,7 @@ def test_resume_after_a_kill_continues_the_same_trial(tmp_path):
     assert json.loads((run / "summary.json").read_text())["env_steps"] == 768
 
 
+@pytest.mark.slow
 def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     """Two variants of the learning loop on one easy task, each a real `cerlla learn` process;
     the table is rebuilt from their summaries alone."""
@@ -232,6 +246,7 @@ def test_usable_cores_are_those_the_process_may_run_on_not_the_machines():
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "1"
 
 
+@pytest.mark.slow
 def test_an_experiment_keeps_the_view_its_baselines_began_with(tmp_path):
     (tmp_path / "experiment.json").write_text(json.dumps({"kind": "heldout", "agents": ["baseline"], "trials": 2,
                                                           "baseline_view": "room"}))
@@ -240,6 +255,7 @@ def test_an_experiment_keeps_the_view_its_baselines_began_with(tmp_path):
     assert not (tmp_path / "baseline").exists()
 
 
+@pytest.mark.slow
 def test_an_experiment_recorded_before_the_view_flag_keeps_its_checkpoints_view(tmp_path):
     """An ``experiment.json`` without ``baseline_view`` (written before the flag): the view is the one
     its baseline checkpoints were trained in, and a resume in the other is refused before any trial runs."""

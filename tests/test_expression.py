@@ -7,9 +7,24 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cerlla.domain.attributes import ALL_GOALS, ATTRIBUTES, OBJECTS, attribute_mask
-from cerlla.domain.expression import (MAX_DEPTH, MAX_LENGTH, SYMBOLS, And, ExpressionError, Not, Or,
-                                      Var, canonical, equivalent, evaluate, extract_candidates,
-                                      length, operands_of, parse, to_string)
+from cerlla.domain.expression import (
+    MAX_DEPTH,
+    MAX_LENGTH,
+    SYMBOLS,
+    And,
+    ExpressionError,
+    Not,
+    Or,
+    Var,
+    canonical,
+    equivalent,
+    evaluate,
+    extract_candidates,
+    length,
+    operands_of,
+    parse,
+    to_string,
+)
 
 MAP = dict(zip(SYMBOLS, ATTRIBUTES))
 
@@ -109,7 +124,7 @@ def test_canonical_form_is_equivalent_and_idempotent(tree):
     names = sorted(operands_of(tree) | operands_of(c))
     for values in itertools.product([False, True], repeat=len(names)):
         env = dict(zip(names, values))
-        def truth(node):
+        def truth(node, env=env):
             if isinstance(node, Var):
                 return env[node.name]
             if isinstance(node, Not):

@@ -8,8 +8,17 @@ from hypothesis import strategies as st
 
 from cerlla.domain.attributes import ALL_GOALS, COLOURS, OBJECTS, TYPES
 from cerlla.domain.expression import evaluate, parse
-from cerlla.domain.extended import (FORMS, FRAMES, HELD_OUT_FORMS, HELD_OUT_WORDS, NOUNS, VERBS, generate,
-                                    instances, split)
+from cerlla.domain.extended import (
+    FORMS,
+    FRAMES,
+    HELD_OUT_FORMS,
+    HELD_OUT_WORDS,
+    NOUNS,
+    VERBS,
+    generate,
+    instances,
+    split,
+)
 from cerlla.domain.families import TaskFileError, family_tasks, load_tasks, split_tasks
 from cerlla.domain.tasks import TASKS, Task, expression_of_goals
 

@@ -25,6 +25,7 @@ def is_valid_prefix(text: str) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_constrained_decoding_yields_only_valid_expressions(local):
     samples = local.complete("Sentence: pick up a red ball\nExpression:", 8, 1.0, max_new_tokens=24,
                              constrained=True)
@@ -36,6 +37,7 @@ def test_constrained_decoding_yields_only_valid_expressions(local):
     assert greedy[0] == greedy[1] and is_valid_prefix(greedy[0])
 
 
+@pytest.mark.slow
 def test_constrained_in_context_parsing_samples_a_beam_of_expressions(local):
     """Under the grammar a reply is one expression, not the paper's list of 10: the beam is
     ``n`` replies, each cut at EXPRESSION_TOKENS; at T=0 one parse."""
@@ -54,6 +56,7 @@ def test_constrained_in_context_parsing_samples_a_beam_of_expressions(local):
     assert len(parser.propose("pick up a red ball", 6, 0.0)) == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("constrained", [True, False])
 def test_one_pass_beam_decoding_agrees_with_transformers_generate(local, constrained):
     """The beam's own decoder (prompt run once, rows leaving at EOS, a restricted vocabulary
@@ -67,6 +70,7 @@ def test_one_pass_beam_decoding_agrees_with_transformers_generate(local, constra
         assert local.complete(prompt, 3, 0.0, max_new_tokens=12, constrained=constrained) == [expected] * 3
 
 
+@pytest.mark.slow
 def test_the_grammar_vocabulary_holds_every_token_the_grammar_allows(local):
     """Constrained decoding projects onto the grammar's characters only: a token xgrammar
     allows anywhere in an expression is never missing from that projection."""
@@ -86,6 +90,7 @@ def test_the_grammar_vocabulary_holds_every_token_the_grammar_allows(local):
         assert allowed and allowed <= vocabulary, (prefix, sorted(allowed - vocabulary)[:5])
 
 
+@pytest.mark.slow
 def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     """Two single-attribute tasks, learned from rollouts alone by the local model; then parsed."""
     from cerlla.parser.learn import LearnConfig, Learner, evaluate_run, load_run_parser
@@ -117,6 +122,7 @@ class HiddenMap:
         self._read()
 
 
+@pytest.mark.slow
 def test_learning_never_reads_the_hidden_symbol_map(tmp_path, local):
     """The same run with the WVF's symbol map replaced by one that raises on any access verifies
     the same examples after the same steps; its parse of a new sentence says how sure it is,
@@ -155,6 +161,7 @@ def test_the_parser_package_never_names_the_symbol_map():
         assert "symbol_map" not in path.read_text(), path
 
 
+@pytest.mark.slow
 def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path, local):
     """Interrupted (as by Ctrl-C) right after its first verified example, the run resumes
     with that example, its step count and its parser, and goes on to solve the rest."""
@@ -179,6 +186,7 @@ def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path
     assert summary["solved"] == 2 and summary["env_steps"] > steps_then
 
 
+@pytest.mark.slow
 def test_a_run_killed_after_its_last_evaluation_logs_it_on_resume_without_evaluating_again(tmp_path, local):
     """Interrupted between saving its final evaluation and writing the log's row, the resumed
     run writes that row and ends: no second evaluation (whose episodes and parser would differ)."""
@@ -210,6 +218,7 @@ def test_a_run_killed_after_its_last_evaluation_logs_it_on_resume_without_evalua
     assert float(rows[-1]["eval_mean"]) == summary["eval_mean"] == round(first.last_eval["train"]["eval_mean"], 4)
 
 
+@pytest.mark.slow
 def test_a_run_killed_before_an_evaluation_it_owed_makes_it_on_resume(tmp_path, local):
     """Killed after a learning episode crossed an evaluation mark, before that evaluation (while
     fine-tuning on the episode's example), the resumed run evaluates first, at the steps it was
@@ -238,6 +247,7 @@ def test_a_run_killed_before_an_evaluation_it_owed_makes_it_on_resume(tmp_path, 
     assert rows[:2] == [0, steps_then] and rows == sorted(rows)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layers", [6, 0])
 def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, layers):
     """The cached path (frozen blocks run once per pair, the trained ones and the vocabulary
@@ -277,6 +287,7 @@ def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, l
     assert parser.greedy([i for i, _ in pairs]) == [e for _, e in pairs]
 
 
+@pytest.mark.slow
 def test_augmented_fine_tuning_trains_on_pairs_made_by_substitution(tmp_path):
     """``augment``: the store's substitutions ("a red ball" -> ``A & C`` and "a key" -> ``D``
     make "a red key" -> ``A & D``) are made once per change of the store and fill half of
@@ -299,6 +310,7 @@ def test_augmented_fine_tuning_trains_on_pairs_made_by_substitution(tmp_path):
                                    ("pick up a red key", "Symbol_1 & Symbol_4")]
 
 
+@pytest.mark.slow
 def test_a_stuck_task_gets_the_unused_symbols_joined_with_those_its_words_tie_to(tmp_path, local):
     """'pick up a yellow box' when the store ties "box" to its symbol but no verified example uses
     yellow's (its one yellow task passed with the broader "a box"): the atoms alone and their
@@ -331,6 +343,7 @@ def test_a_stuck_task_gets_the_unused_symbols_joined_with_those_its_words_tie_to
     assert task.goal_mask not in goal_sets()
 
 
+@pytest.mark.slow
 def test_a_task_with_one_word_new_to_the_store_gets_the_atom_pairs_at_once(tmp_path, local):
     """"a red key" when "red" and "box" are known but no verified instruction holds "key": its
     first learning episode already offers "red & key"; "a blue key", two new words, gets no

@@ -17,12 +17,12 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
+from test_llm import is_valid_prefix
 
 from cerlla.domain.expression import parse
 from cerlla.parser.llm import ModelUnavailable, OpenAIModel, smollm2_gguf
 from cerlla.parser.parsers import InContextParser
 from cerlla.parser.store import Example, ExampleStore
-from test_llm import is_valid_prefix
 
 MODEL_ALIAS = "smollm2-135m"
 
@@ -62,6 +62,7 @@ def llama_server(tmp_path_factory):
     log.close()
 
 
+@pytest.mark.slow
 def test_grammar_constrained_answers_from_a_llama_cpp_server_are_expressions(llama_server):
     model = OpenAIModel(MODEL_ALIAS, base_url=llama_server)
     messages = [{"role": "user", "content": "pick up a red ball"}]
@@ -75,6 +76,7 @@ def test_grammar_constrained_answers_from_a_llama_cpp_server_are_expressions(lla
     assert len(beam) == 3 and beam[0] == greedy[0]                 # the T=0 answer, then the samples
 
 
+@pytest.mark.slow
 def test_the_paper_parser_runs_on_the_server_and_bad_answers_are_failed_candidates(llama_server):
     store = ExampleStore()
     store.add(Example("pick up a red object", "Symbol_3", 1.0, 0))

@@ -6,10 +6,12 @@ import re
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cerlla.domain.expression import evaluate, parse
-from cerlla.domain.tasks import TASKS, task_by_instruction
 from cerlla.domain.families import split_tasks
+from cerlla.domain.tasks import TASKS, task_by_instruction
 from cerlla.parser.learn import grammar_search
 from cerlla.parser.parsers import top_level_prefixes
 from cerlla.parser.prompt import SYSTEM_PROMPT, paper_messages
@@ -188,8 +190,14 @@ def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path
 
 
 def test_each_protocol_has_its_threshold_and_rollouts_and_explicit_ones_win():
-    from cerlla.parser.learn import (CERLLA_ADDITIONS, CERLLA_ROLLOUTS, CERLLA_THRESHOLD, PAPER_ROLLOUTS,
-                                     PAPER_THRESHOLD, LearnConfig)
+    from cerlla.parser.learn import (
+        CERLLA_ADDITIONS,
+        CERLLA_ROLLOUTS,
+        CERLLA_THRESHOLD,
+        PAPER_ROLLOUTS,
+        PAPER_THRESHOLD,
+        LearnConfig,
+    )
 
     cerlla = LearnConfig().effective()
     assert (cerlla.threshold, cerlla.rollouts) == (CERLLA_THRESHOLD, CERLLA_ROLLOUTS) == (0.96, 50)
@@ -259,3 +267,36 @@ def test_a_torn_last_line_is_dropped_and_reported_and_a_bad_line_is_named(tmp_pa
         path.write_text(good + "\n" + bad + "\n" + good + "\n")
         with pytest.raises(ValueError, match=f"examples.jsonl, line 2: .*{message}"):
             ExampleStore(path)
+
+
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True) | st.text(max_size=6)
+    | st.sampled_from(("pick up a key", "Symbol_3", "Symbol_3 &", "instruction", "expression")),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.sampled_from(
+        ("instruction", "expression", "success", "env_steps", "config", "counter", "episodes", "other")),
+        inner, max_size=4), max_leaves=10)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(JSON_VALUES, min_size=1, max_size=3), st.booleans())
+def test_fuzzed_run_stores_raise_only_value_errors_naming_the_line(tmp_path_factory, lines, torn):
+    """``examples.jsonl`` of arbitrary JSON lines, the last maybe cut short: it loads, or a
+    ValueError names the file and line; nothing else escapes."""
+    path = tmp_path_factory.mktemp("store") / "examples.jsonl"
+    text = "".join(json.dumps(line) + "\n" for line in lines)
+    path.write_text(text[:-2] if torn and len(text) > 2 else text)
+    try:
+        ExampleStore(path, report=lambda line: None)
+    except ValueError as err:
+        assert str(err).startswith(f"{path}, line ")
+
+
+@settings(max_examples=400, deadline=None)
+@given(JSON_VALUES)
+def test_fuzzed_run_states_raise_only_value_errors(tmp_path_factory, state):
+    from cerlla.parser.learn import read_state
+
+    path = tmp_path_factory.mktemp("state") / "state.json"
+    path.write_text(json.dumps(state))
+    with pytest.raises(ValueError, match=str(path)):
+        read_state(path)                                   # no fuzzed value is a whole run state

@@ -41,12 +41,14 @@ def replay_against_minigrid(num_envs, steps, seed, pinned=None, probs=ACTION_PRO
     return compared, pickups, successes
 
 
+@pytest.mark.slow
 def test_every_task_frame_for_frame():
     compared, pickups, successes = replay_against_minigrid(len(TASKS), 30, seed=0, pinned=np.arange(len(TASKS)))
     assert compared == 162 * 30
     assert pickups > 100 and 0 < successes < pickups  # both right and wrong pickups were compared
 
 
+@pytest.mark.slow
 def test_any_goal_set_frame_for_frame():
     """Slots pinned by reset options to instructions and goal sets outside the paper's 162 (the
     extended family's) step exactly as Minigrid does with the same tasks."""

@@ -8,7 +8,8 @@ import torch
 
 from cerlla.domain.attributes import ATTRIBUTES, OBJECTS
 from cerlla.domain.expression import SYMBOLS, parse
-from cerlla.wvf.checkpoint import CheckpointError, load_wvf, random_symbol_map, save_wvf
+from cerlla.io import CheckpointError
+from cerlla.wvf.checkpoint import load_wvf, random_symbol_map, save_wvf
 from cerlla.wvf.compose import basis, compose, greedy_actions, symbol_basis
 from cerlla.wvf.network import WVFNetwork
 from cerlla.wvf.pretrain import STATE_FILE, PretrainConfig, Pretrainer, td_targets
@@ -145,6 +146,7 @@ def tiny(out, steps, resume=False):
                           eval_episodes=2, channels=4, hidden=16, resume=resume)
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path):
     straight = Pretrainer(tiny(tmp_path / "a", 512))
     straight.run(progress=lambda _: None)
@@ -158,6 +160,7 @@ def test_resume_continues_exactly(tmp_path):
     assert (tmp_path / "b" / STATE_FILE).exists() and (tmp_path / "b" / "curve.png").exists()
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_different_run(tmp_path):
     Pretrainer(tiny(tmp_path, 256)).run(progress=lambda _: None)
     cfg = tiny(tmp_path, 512, resume=True)
@@ -166,6 +169,7 @@ def test_resume_refuses_a_different_run(tmp_path):
         Pretrainer(cfg).run(progress=lambda _: None)
 
 
+@pytest.mark.slow
 def test_short_pretraining_learns_measurably(tmp_path):
     """A small run fits the exact targets of pickup transitions (the hit for the picked
     object, the penalty for the 17 others, both tasks) far better than where it started."""
@@ -223,6 +227,7 @@ def test_identity_labels_come_from_what_a_step_changed():
     assert (s[2] < 0).all() and (s[3] < 0).all() and (s_next[2:] < 0).all()   # toggles and moves teach nothing
 
 
+@pytest.mark.slow
 def test_replay_looks_ahead_within_an_episode_only(tmp_path):
     cfg = tiny(tmp_path, 0)
     trainer = Pretrainer(cfg)
@@ -276,8 +281,8 @@ def test_goal_signature_reads_each_expressions_goals_off_the_values():
 
 
 def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path):
-    from safetensors.torch import load_file, save_file
     from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
 
     from cerlla.wvf.checkpoint import default_wvf_dir
 
@@ -289,4 +294,33 @@ def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path):
     tensors[name].view(-1)[0] = float("nan")
     save_file(tensors, str(tmp_path / "wvf.safetensors"), metadata=metadata)
     with pytest.raises(CheckpointError, match=f"{name!r} hold NaN"):
+        load_wvf(tmp_path)
+
+
+def flip_a_tensor_bit(path, at: float = 0.5) -> None:
+    """Flip one bit of a safetensors file's tensor data (past its JSON header), ``at`` of the way in."""
+    data = bytearray(path.read_bytes())
+    start = 8 + int.from_bytes(data[:8], "little")
+    data[start + int((len(data) - start) * at)] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def test_a_flipped_bit_in_a_saved_checkpoint_is_refused(tmp_path):
+    save_wvf(tmp_path, WVFNetwork(channels=4, hidden=8), random_symbol_map(0), pretrain_steps=10, seed=0)
+    load_wvf(tmp_path)                                     # intact: loads
+    flip_a_tensor_bit(tmp_path / "wvf.safetensors")
+    with pytest.raises(CheckpointError, match="damaged: its tensor data does not match the checksum"):
+        load_wvf(tmp_path)
+
+
+def test_a_flipped_bit_in_the_shipped_checkpoint_is_refused_by_its_sha256(tmp_path):
+    import shutil
+
+    from cerlla.wvf.checkpoint import default_wvf_dir
+
+    for name in ("wvf.safetensors", "wvf.safetensors.sha256"):
+        shutil.copy(default_wvf_dir() / name, tmp_path / name)
+    load_wvf(tmp_path)
+    flip_a_tensor_bit(tmp_path / "wvf.safetensors", at=0.9)
+    with pytest.raises(CheckpointError, match=r"damaged: its content \(wvf.safetensors.sha256\)"):
         load_wvf(tmp_path)

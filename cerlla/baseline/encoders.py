@@ -18,8 +18,8 @@ from __future__ import annotations
 import importlib.metadata
 import shutil
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import torch
 from torch import nn
@@ -45,6 +45,9 @@ class GRUEncoder(nn.Module):
         instructions: the instruction of each task index.
         dim: embedding and hidden size (BabyAI's ``instr_dim``, 128).
     """
+
+    tokens: torch.Tensor
+    lengths: torch.Tensor
 
     def __init__(self, instructions: Sequence[str], dim: int = 128):
         super().__init__()
@@ -125,6 +128,8 @@ class MPNetEncoder(nn.Module):
         instructions: the instruction of each task index.
         embeddings: ``(T, 768)`` precomputed embeddings (a checkpoint's), to skip the model.
     """
+
+    table: torch.Tensor
 
     def __init__(self, instructions: Sequence[str], embeddings: torch.Tensor | None = None):
         super().__init__()

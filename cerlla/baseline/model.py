@@ -15,6 +15,8 @@ codes into the first (the same tiles, moved), and the network takes either.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -108,7 +110,7 @@ class BabyAIQNetwork(nn.Module):
             nn.Conv2d(3, c, kernel_size=8, stride=8),
             nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(),
             nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU())
-        self.film = nn.ModuleList(FiLM(encoder.dim, c) for _ in range(film_blocks))
+        self.film = nn.ModuleList(FiLM(cast(int, encoder.dim), c) for _ in range(film_blocks))
         self.head = nn.Sequential(nn.Linear(c, 64), nn.Tanh(), nn.Linear(64, NUM_ACTIONS))
         self.film.apply(initialize_linear)
         self.head.apply(initialize_linear)

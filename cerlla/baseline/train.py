@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import cast
 
 import numpy as np
 import torch
@@ -31,10 +31,9 @@ from cerlla.domain.families import SPLITS, family_tasks, split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
-from cerlla.io import check_run_dir
+from cerlla.io import check_run_dir, read_safetensors
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
-from cerlla.wvf.checkpoint import read_safetensors
 from cerlla.wvf.evaluate import run_pairs
 from cerlla.wvf.network import NUM_ACTIONS
 
@@ -55,7 +54,7 @@ class BaselineConfig(LoopConfig):
     tasks: str = arg("all", "train on every task of the family, on a seeded half (evaluated on both halves), or on "
                             "the train half of an extended-family split (forms, words, random)",
                      choices=SPLITS)
-    task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to train and evaluate on "
+    task_ids: str | None = arg(None, "comma-separated task numbers (`cerlla tasks`) to train and evaluate on "
                                         "instead (e.g. a sanity check on a few tasks)")
     steps: int = arg(200_000, "environment steps of experience")
     seed: int = arg(0, "random seed (also the half split, as in `cerlla learn`)")
@@ -74,6 +73,8 @@ class BaselineConfig(LoopConfig):
 
 class TransitionReplay:
     """Uniform replay of ``(s, task, a, r, s', terminated)``; frames as ``(7, 7)`` cell codes."""
+
+    arrays: dict[str, np.ndarray]
 
     def __init__(self, capacity: int):
         self.capacity, self.size, self.added = capacity, 0, 0
@@ -100,6 +101,11 @@ class BaselineTrainer(OffPolicyTrainer):
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
     resume_keys = ("encoder", "family", "tasks", "task_ids", "view", "channels", "num_envs", "buffer_size", "seed")
     loop_arrays = ("frames", "task")
+    cfg: BaselineConfig
+    online: BabyAIQNetwork
+    target: BabyAIQNetwork
+    replay: TransitionReplay
+    env: PickUpVectorEnv
 
     def __init__(self, cfg: BaselineConfig):
         self.cfg = cfg
@@ -114,7 +120,8 @@ class BaselineTrainer(OffPolicyTrainer):
         if cfg.encoder == "mpnet" and cfg.resume and (self.out / STATE_FILE).exists():
             table = read_safetensors(self.out / STATE_FILE)[0]["online.encoder.table"]   # no model needed
         self.online = BabyAIQNetwork(make_encoder(cfg.encoder, instructions, table), cfg.channels)
-        self.target = BabyAIQNetwork(make_encoder(cfg.encoder, instructions, self.online.encoder.table
+        self.target = BabyAIQNetwork(make_encoder(cfg.encoder, instructions,
+                                                  cast(torch.Tensor, self.online.encoder.table)   # mpnet's buffer
                                                   if cfg.encoder == "mpnet" else None), cfg.channels)
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()                                  # batch norm: the online net's running statistics

@@ -8,6 +8,9 @@ over those indices, so set algebra on goals is integer bit algebra.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+from typing import cast
+
 COLOURS: tuple[str, ...] = ("red", "green", "blue", "purple", "yellow", "grey")
 """The six colours, in Minigrid's ``COLOR_NAMES`` order."""
 
@@ -39,6 +42,6 @@ def goals_of_mask(mask: int) -> list[tuple[str, str]]:
     return [obj for i, obj in enumerate(OBJECTS) if mask >> i & 1]
 
 
-def mask_of_goals(goals: list[tuple[str, str]] | tuple[tuple[str, str], ...]) -> int:
+def mask_of_goals(goals: Iterable[Sequence[str]]) -> int:
     """The goal mask of a list of objects ``(colour, type)``."""
-    return sum(1 << OBJECT_INDEX[tuple(g)] for g in goals)  # type: ignore[index]
+    return sum(1 << OBJECT_INDEX[cast(tuple[str, str], tuple(g))] for g in goals)

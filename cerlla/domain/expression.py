@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Callable, Iterable, Mapping, TypeVar, Union
+from typing import TypeVar
 
 from cerlla.domain.attributes import ALL_GOALS, ATTRIBUTES, attribute_mask
 
@@ -52,22 +53,22 @@ class Var:
 
 @dataclass(frozen=True)
 class Not:
-    operand: "Expr"
+    operand: Expr
 
 
 @dataclass(frozen=True)
 class And:
-    left: "Expr"
-    right: "Expr"
+    left: Expr
+    right: Expr
 
 
 @dataclass(frozen=True)
 class Or:
-    left: "Expr"
-    right: "Expr"
+    left: Expr
+    right: Expr
 
 
-Expr = Union[Var, Not, And, Or]
+Expr = Var | Not | And | Or
 
 # ---------------------------------------------------------------- parsing
 
@@ -307,7 +308,7 @@ def canonical(node: Expr) -> Expr:
 
     def term(care: int, val: int) -> Expr:
         lits = [Var(v) if val >> k & 1 else Not(Var(v)) for k, v in enumerate(variables) if care >> k & 1]
-        out = lits[0]
+        out: Expr = lits[0]
         for lit in lits[1:]:
             out = And(out, lit)
         return out

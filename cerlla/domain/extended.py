@@ -24,9 +24,9 @@ Splits (:func:`split`), fixed and documented:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import combinations, permutations, product
-from typing import Callable
 
 import numpy as np
 

@@ -11,9 +11,9 @@ tasks).  Other families (a user's file, the extended family) live in
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Optional, Sequence
 
 from cerlla.domain.attributes import ALL_GOALS, COLOURS, OBJECTS, TYPES, goals_of_mask
 from cerlla.domain.expression import Expr, evaluate, parse
@@ -52,8 +52,8 @@ class Task:
     """
 
     instruction: str
-    expression: Optional[str] = None
-    mask: Optional[int] = None
+    expression: str | None = None
+    mask: int | None = None
 
     def __post_init__(self):
         if self.expression is None and self.mask is None:
@@ -65,7 +65,10 @@ class Task:
     def tree(self) -> Expr:
         """The ground-truth expression, parsed; for a task given by goals only, the expression
         :func:`expression_of_goals` writes for them (the oracle's)."""
-        return parse(self.expression if self.expression is not None else expression_of_goals(self.mask))
+        if self.expression is not None:
+            return parse(self.expression)
+        assert self.mask is not None                       # __post_init__: an expression or a goal set
+        return parse(expression_of_goals(self.mask))
 
     @cached_property
     def goal_mask(self) -> int:
@@ -78,7 +81,7 @@ class Task:
         return goals_of_mask(self.goal_mask)
 
     def to_json(self) -> dict:
-        out = {"instruction": self.instruction}
+        out: dict[str, str | list[list[str]]] = {"instruction": self.instruction}
         if self.expression is not None:
             out["expression"] = self.expression
         out["goals"] = [list(g) for g in self.goals]

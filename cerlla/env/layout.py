@@ -49,11 +49,17 @@ class Layouts:
     def __len__(self) -> int:
         return len(self.task)
 
-    def __getitem__(self, index) -> "Layouts":
+    def __getitem__(self, index) -> Layouts:
         """The sub-batch at ``index`` (an int keeps a batch of one)."""
         index = np.atleast_1d(np.arange(len(self))[index])
         return Layouts(self.task[index], self.objects[index], self.object_pos[index],
                        self.agent_pos[index], self.agent_dir[index])
+
+    @staticmethod
+    def join(parts: list[Layouts]) -> Layouts:
+        """The batches of ``parts``, one after another."""
+        return Layouts(*(np.concatenate([getattr(p, name) for p in parts])
+                         for name in ("task", "objects", "object_pos", "agent_pos", "agent_dir")))
 
 
 def sample_layouts(rng: np.random.Generator, task: np.ndarray, goal_table: np.ndarray) -> Layouts:

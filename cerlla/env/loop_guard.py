@@ -14,7 +14,6 @@ the same steps; it only changes episodes plain greedy would lose by timeout.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from cerlla.env.layout import MAX_STEPS
 
@@ -46,14 +45,14 @@ class LoopGuard:
         """Forget the episodes of ``envs`` (all envs by default): they start anew."""
         self.length[slice(None) if envs is None else envs] = 0
 
-    def act(self, envs: np.ndarray, frames: np.ndarray, values: torch.Tensor | np.ndarray) -> np.ndarray:
+    def act(self, envs: np.ndarray, frames: np.ndarray, values) -> np.ndarray:
         """The action of each env in ``envs`` (``(n,) int``).
 
         ``frames``: ``(n, 56, 56, 3) uint8``, what each of them sees now;
         ``values``: ``(n, 7)`` action values (for WVFs, ``max_g Q(s, g, a)``).
         Returns ``(n,) int64`` actions, and records them.
         """
-        values = values.detach().numpy() if isinstance(values, torch.Tensor) else np.asarray(values)
+        values = np.asarray(values.detach() if hasattr(values, "detach") else values)   # a torch tensor too
         if not self.enabled:
             return values.argmax(axis=1)
         hashes = frame_hashes(frames)

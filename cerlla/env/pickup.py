@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -14,8 +15,7 @@ from minigrid.minigrid_env import MiniGridEnv
 from cerlla.domain.attributes import OBJECT_INDEX, OBJECTS
 from cerlla.domain.families import goal_mask_of
 from cerlla.domain.tasks import TASKS, Task, task_by_instruction
-from cerlla.env.layout import (GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts,
-                               sample_layouts)
+from cerlla.env.layout import GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts, sample_layouts
 from cerlla.env.render import TILE_SIZE, make_object
 
 
@@ -167,7 +167,8 @@ class PickUpObjectEnv(MiniGridEnv):
         self.grid.wall_rect(0, 0, width, height)
         for obj, (x, y) in zip(layout.objects[0], layout.object_pos[0]):
             self.put_obj(make_object(int(obj)), int(x), int(y))
-        self.agent_pos = tuple(int(v) for v in layout.agent_pos[0])
+        x, y = layout.agent_pos[0]
+        self.agent_pos = (int(x), int(y))
         self.agent_dir = int(layout.agent_dir[0])
 
     def gen_obs(self) -> dict[str, Any]:

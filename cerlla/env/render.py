@@ -9,7 +9,7 @@ renderer bit-for-bit equal to Minigrid's.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -30,7 +30,7 @@ def make_object(index: int):
     return {"key": Key, "ball": Ball, "box": Box}[kind](colour)
 
 
-@lru_cache(maxsize=None)
+@cache
 def tile_table(tile_size: int = TILE_SIZE) -> np.ndarray:
     """``(NUM_CODES, tile_size, tile_size, 3) uint8``: the tile of each cell code."""
     from minigrid.core.grid import Grid
@@ -69,7 +69,7 @@ def caption_frame(image: np.ndarray, caption: str, scale: int = 4):
     h, w = image.shape[:2]
     lines = _wrap(caption, 2 * w * scale // 12)
     canvas = Image.new("RGB", (w * scale, h * scale + 14 * len(lines) + 6), (255, 255, 255))
-    canvas.paste(Image.fromarray(image).resize((w * scale, h * scale), Image.NEAREST))
+    canvas.paste(Image.fromarray(image).resize((w * scale, h * scale), Image.Resampling.NEAREST))
     draw = ImageDraw.Draw(canvas)
     for k, line in enumerate(lines):
         draw.text((4, h * scale + 3 + 14 * k), line, fill=(0, 0, 0))

@@ -12,7 +12,9 @@ observation returned is the first of the next episode and the last one is in
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from functools import cached_property
+from typing import Any
 
 import numpy as np
 from gymnasium.error import ResetNeeded
@@ -21,8 +23,7 @@ from gymnasium.vector.utils import batch_space
 
 from cerlla.domain.attributes import TYPES
 from cerlla.domain.tasks import TASKS, Task
-from cerlla.env.layout import (GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts,
-                               sample_layouts)
+from cerlla.env.layout import GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts, sample_layouts
 from cerlla.env.pickup import PickUpObjectEnv, goal_table, task_of
 from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE, TILE_SIZE, WALL, render_codes, tile_table
 
@@ -62,11 +63,6 @@ class PickUpVectorEnv(VectorEnv):
         self.render_mode = render_mode
         self.goal_table = goal_table(self.tasks)
         self.instructions = np.array([t.instruction for t in self.tasks], dtype=object)
-        reference = PickUpObjectEnv(tasks=self.tasks, max_steps=max_steps)
-        self.single_observation_space = reference.observation_space
-        self.single_action_space = reference.action_space
-        self.observation_space = batch_space(self.single_observation_space, num_envs)
-        self.action_space = batch_space(self.single_action_space, num_envs)
         self._tiles = tile_table(TILE_SIZE)
         b = num_envs
         self.grid = np.full((b, GRID_SIZE, GRID_SIZE), EMPTY, dtype=np.int64)
@@ -83,6 +79,26 @@ class PickUpVectorEnv(VectorEnv):
         self.image = np.zeros((b, GRID_SIZE * TILE_SIZE, GRID_SIZE * TILE_SIZE, 3), dtype=np.uint8)
         self._arange = np.arange(b)
         self._started = False
+
+    # ------------------------------------------------------------ spaces, built on first use
+    # (batching the Text mission space deep-copies it once per env: 90 ms at 50 envs, more
+    # than the 50 validation episodes it would describe take to play)
+
+    @cached_property
+    def single_observation_space(self):
+        return PickUpObjectEnv(tasks=self.tasks, max_steps=self.max_steps).observation_space
+
+    @cached_property
+    def single_action_space(self):
+        return PickUpObjectEnv(tasks=self.tasks, max_steps=self.max_steps).action_space
+
+    @cached_property
+    def observation_space(self):
+        return batch_space(self.single_observation_space, self.num_envs)
+
+    @cached_property
+    def action_space(self):
+        return batch_space(self.single_action_space, self.num_envs)
 
     # ------------------------------------------------------------ episodes
 

@@ -42,11 +42,12 @@ import csv
 import json
 import shutil
 import time
+from collections.abc import Iterable
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
 from itertools import islice
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,7 +58,9 @@ from cerlla.domain.families import SPLITS, split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.io import check_run_dir, start_run_dir
+from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.store import Example, ExampleStore
+from cerlla.progress import Heartbeat
 from cerlla.steps import StepCounter
 
 STORE_FILE = "examples.jsonl"
@@ -75,6 +78,10 @@ STUCK_ATTEMPTS = 2
 with those its words tie to (``atom_pairs``)."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search")
 """Settings a resumed run must share with the run it continues."""
+EVAL_SEED = 50_000
+"""The evaluations' layouts come from ``EVAL_SEED + seed``: apart from every validation's."""
+PROGRESS_EVERY = 15.0
+"""Most seconds between two progress lines (the heartbeat fills the gaps)."""
 STALLED_EPISODES = 50
 """Learning episodes in a row without a valid candidate (no step taken) that end a run."""
 LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
@@ -120,23 +127,26 @@ class LearnConfig:
     tasks: str = arg("all", "train on every task of the family, on a seeded half (evaluated on both halves), or "
                             "on the train half of the extended family's 'forms', 'words' or 'random' split",
                      choices=SPLITS)
-    task_ids: Optional[str] = arg(None, "comma-separated task numbers (`cerlla tasks`) to train on instead (quick checks)")
+    task_ids: str | None = arg(None, "comma-separated task numbers (`cerlla tasks`) to train on instead (quick checks)")
     steps: int = arg(150_000, "budget of environment steps for validation rollouts")
     seed: int = arg(0, "random seed (task draws, sampling, layouts, the half split)")
     out: str = arg("runs/learn", "run directory: examples.jsonl, log.csv, curve.png, the parser's weights")
-    wvf: Optional[str] = arg(None, "WVF checkpoint directory (default: the shipped one)")
-    base_url: Optional[str] = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
+    wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    base_url: str | None = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
     timeout: float = arg(60.0, "seconds to wait for an openai:MODEL server's reply (its connection: 10 s)")
     beam: int = arg(10, "candidates sampled per learning episode")
     temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
-    rollouts: Optional[int] = arg(None, "validation episodes per candidate "
+    rollouts: int | None = arg(None, "validation episodes per candidate "
                                         f"(default: {PAPER_ROLLOUTS} paper, {CERLLA_ROLLOUTS} cerlla)")
-    threshold: Optional[float] = arg(None, "success rate that makes a candidate a verified example "
+    threshold: float | None = arg(None, "success rate that makes a candidate a verified example "
                                            f"(default: {PAPER_THRESHOLD} paper, {CERLLA_THRESHOLD} cerlla)")
     eval_every: int = arg(25_000, "learning steps between temperature-0 evaluations on all tasks of the set")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
     finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
+    finetune_every: float = arg(0.0, "cerlla: fine-tune once the examples verified since the last fine-tune number "
+                                       "this fraction of those fitted before (0: after every new example; "
+                                       "always before an evaluation)")
     finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
     augment: bool = arg(True, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
                                "word and its symbol for another of its kind (ExampleStore.substitutions)")
@@ -166,11 +176,11 @@ class LearnConfig:
     overwrite: bool = arg(False, "start again in an --out that holds a run (its examples, state, log and parser are "
                                  "deleted); without it or --resume such an --out is refused")
 
-    def effective(self) -> "LearnConfig":
+    def effective(self) -> LearnConfig:
         """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
         their protocol's defaults."""
         paper = self.protocol == "paper"
-        changes = dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off") if paper else {}
+        changes: dict[str, Any] = dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off") if paper else {}
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
         if self.rollouts is None:
@@ -228,13 +238,20 @@ class Learner:
 
     def __init__(self, cfg: LearnConfig, progress=print, llm=None):
         """``llm``: an already loaded language model to use instead of loading ``cfg.llm``."""
-        from cerlla.parser.llm import make_model
-        from cerlla.parser.parsers import FinetunedParser, InContextParser
+        from cerlla.parser.llm import LocalModel, make_model
         from cerlla.wvf.checkpoint import load_wvf
 
         self.cfg = cfg.effective()
+        assert self.cfg.threshold is not None and self.cfg.rollouts is not None   # effective() sets both
+        self.threshold: float = self.cfg.threshold
+        self.rollouts: int = self.cfg.rollouts
         self.out = Path(cfg.out)
-        self.progress = progress
+        self.beat = Heartbeat(progress, self.status, PROGRESS_EVERY)
+        self.progress = self.beat.line
+        self.activity = "starting"
+        """What the loop is doing now (the heartbeat's status says it)."""
+        self.started = (time.perf_counter(), 0)
+        """``(perf_counter, validation steps)`` when this process's :meth:`run` began (steps/s, ETA)."""
         check_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # every check before any file is touched
         state = read_state(self.out / STATE_FILE) if cfg.resume and (self.out / STATE_FILE).exists() else None
         if state is not None:                              # and before the model loads
@@ -243,12 +260,19 @@ class Learner:
             if differ:
                 raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(
                     f"--{k.replace('_', '-')} {saved.get(k)} (now {getattr(self.cfg, k)})" for k in differ))
-        self.wvf = load_wvf(cfg.wvf)
         self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
+        self.progress(f"cerlla learn: {len(self.train_tasks)} training tasks ({cfg.family}, --tasks {cfg.tasks}), "
+                      f"{len(self.held_out)} held out, {cfg.steps:,} steps at most, seed {cfg.seed}; "
+                      f"loading the WVFs and the language model ({cfg.llm})")
+        self.wvf = load_wvf(cfg.wvf)
         self.llm = llm or make_model(cfg.llm, cfg.base_url, progress, cfg.timeout)
-        start_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)
+        self.lock = start_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # held until the process ends
         self.store = ExampleStore(self.out / STORE_FILE)
+        self.parser: FinetunedParser | InContextParser
         if self.cfg.finetune:
+            if not isinstance(self.llm, LocalModel):
+                raise ValueError("the cerlla protocol fine-tunes the local model; use --protocol paper with "
+                                 "openai:MODEL (or --no-finetune)")
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
                                           constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
                                           seed=cfg.seed, layers=self.cfg.finetune_layers, augment=self.cfg.augment)
@@ -273,6 +297,12 @@ class Learner:
         """Validation steps at the last evaluation (the run's end skips a second one there)."""
         self.eval_row: dict = {}
         """The last evaluation's row of the log."""
+        self.unfitted: list[tuple[str, str]] = []
+        """Examples verified since the last fine-tune (``finetune_every``)."""
+        self.eval_rates: dict[str, float] = {}
+        """Success rates measured at the evaluations so far (see :func:`evaluate_parser`): every
+        evaluation plays the same layouts (``EVAL_SEED + seed``), so a parse measured once is not
+        played again."""
         if state is not None:
             self.counter = StepCounter(state["counter"])
             self.episodes, self.wall_s = state["episodes"], state["wall_s"]
@@ -281,17 +311,24 @@ class Learner:
             self.attempts, self.seconds = state["attempts"], state["seconds"]
             self.challenges = state["challenges"]
             self.last_eval, self.evaluated_at = state["last_eval"], state["evaluated_at"]
-            self.eval_row = state["eval_row"]
+            self.eval_row, self.eval_rates = state["eval_row"], state["eval_rates"]
+            self.unfitted = [tuple(p) for p in state["unfitted"]]
             if self.cfg.finetune:
                 self.restore_parser()
             progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
+
+    @property
+    def finetuned(self) -> FinetunedParser:
+        """The parser, in a run that fine-tunes it (``finetune``)."""
+        assert isinstance(self.parser, FinetunedParser), "only a --finetune run fine-tunes its parser"
+        return self.parser
 
     def save_parser(self) -> None:
         """The fine-tuned weights to ``out/parser/`` (swapped in whole, so a kill leaves a loadable copy)."""
         final, tmp, old = (self.out / PARSER_DIR, self.out / f"{PARSER_DIR}.tmp", self.out / f"{PARSER_DIR}.old")
         shutil.rmtree(tmp, ignore_errors=True)
-        self.parser.llm.model.save_pretrained(tmp)
-        self.parser.llm.tokenizer.save_pretrained(tmp)
+        self.finetuned.llm.model.save_pretrained(tmp)
+        self.finetuned.llm.tokenizer.save_pretrained(tmp)
         if final.exists():
             final.rename(old)
         tmp.rename(final)
@@ -305,17 +342,40 @@ class Learner:
         saved = self.out / PARSER_DIR
         if saved.exists():
             weights = AutoModelForCausalLM.from_pretrained(saved, dtype=torch.float32).state_dict()
-            self.parser.llm.model.load_state_dict(weights)
+            self.finetuned.llm.model.load_state_dict(weights)
         if len(self.store):
-            self.refit(None, max_rounds=8)
+            self.unfitted = self.store.pairs()               # the saved weights may predate any of them
+            self.refit(max_rounds=8)
 
     @contextmanager
-    def timed(self, part: str):
-        start = time.perf_counter()
+    def doing(self, activity: str):
+        """Say ``activity`` is what the loop does now (the heartbeat's status names it)."""
+        before, self.activity = self.activity, activity
         try:
             yield
         finally:
-            self.seconds[part] += time.perf_counter() - start
+            self.activity = before
+
+    @contextmanager
+    def timed(self, part: str):
+        """Time ``part`` of the loop into :attr:`seconds` (and say the loop is doing it)."""
+        start = time.perf_counter()
+        with self.doing(part):
+            try:
+                yield
+            finally:
+                self.seconds[part] += time.perf_counter() - start
+
+    def status(self, last: str = "") -> str:
+        """The progress line: steps, episodes, tasks solved, steps/s and ETA since this process
+        started, where the loop's time went, what it is doing now, and ``last``."""
+        c, steps = self.cfg, self.counter["validate"]
+        elapsed = time.perf_counter() - self.started[0]
+        sps = (steps - self.started[1]) / max(elapsed, 1e-9)
+        eta = f"{(c.steps - steps) / sps / 60:.1f} min" if sps > 0 else "unknown (no step yet)"
+        parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
+        return (f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved {len(self.store)}/"
+                f"{len(self.train_tasks)}  {sps:,.0f} steps/s  ETA {eta}  ({parts})  [{self.activity}]  {last}").rstrip()
 
     # ------------------------------------------------------------ one learning episode
 
@@ -385,7 +445,7 @@ class Learner:
         by :meth:`signature`), shortest first (``sequential``), at most ``limit`` of them."""
         stored = self.store.examples.get(task.instruction)
         tried = self.tried.setdefault(task.instruction, set())
-        keep = []
+        keep: list[str] = []
         for text in texts:
             if limit is not None and len(keep) == limit:
                 break
@@ -413,7 +473,7 @@ class Learner:
             pool = [t for t, r in zip(pool, rank) if r == min(rank)]
         return pool[self.rng.integers(len(pool))]
 
-    def learning_episode(self) -> Optional[Example]:
+    def learning_episode(self) -> Example | None:
         """Draw a task, try its candidates; the example it verified and stored, if any."""
         c = self.cfg
         task = self.draw_task()
@@ -424,7 +484,7 @@ class Learner:
                           if (tree := parse_or_none(text)) is not None]   # a failed candidate costs no step
         for i, (text, tree) in enumerate(candidates):
             seed = int(self.rng.integers(2**31))
-            trial = self.validate(task, tree, c.threshold, seed, stop_on_pass=not c.challenge)
+            trial = self.validate(task, tree, self.threshold, seed, stop_on_pass=not c.challenge)
             if trial.passed:
                 if c.challenge:
                     text, trial = self.challenged(task, text, trial, seed, candidates[i + 1:])
@@ -442,7 +502,7 @@ class Learner:
 
         c = self.cfg
         with self.timed("rollouts"):
-            return validate(self.wvf.q_values, task, tree, c.rollouts, threshold, seed=seed, counter=self.counter,
+            return validate(self.wvf.q_values, task, tree, self.rollouts, threshold, seed=seed, counter=self.counter,
                             symbols=self.wvf.basis, stop_early=c.sequential, stop_on_pass=stop_on_pass,
                             loop_guard=c.loop_guard, order=order)
 
@@ -453,7 +513,7 @@ class Learner:
         fewest of those episodes (the earlier on a tie).  Each challenger plays the episodes the
         best so far lost first, then the rest, and stops once it has lost as many: one that
         loses all of those costs just them."""
-        episodes = self.cfg.rollouts
+        episodes = self.rollouts
         for challenger, challenger_tree in rest[:CHALLENGERS]:
             lost = np.flatnonzero(trial.outcomes == 0)
             if len(lost) == 0:
@@ -470,57 +530,78 @@ class Learner:
                 text, trial = challenger, attempt
         return text, trial
 
-    def refit(self, example: Optional[Example], max_rounds: int = 4) -> tuple[float, int]:
-        """Fine-tune on the store (with ``example``, if given, in every batch) until the greedy
-        parse reproduces (:meth:`FinetunedParser.reproduces`) the stored expressions of a check
-        set, or ``max_rounds`` rounds; ``(last loss, rounds)``.  The check set is ``example`` and
-        up to ``REFIT_CHECKS`` other stored pairs drawn at random, so its cost does not grow with
-        the store (on resume, the whole store).  There is always a first round, even when the
-        model already writes the new example: two 162-task runs that skipped it (for 29% and 40%
-        of their examples) had 76 and 79 tasks verified by 89k steps, a run that did not had 93
-        (seed 0 each, README)."""
+    def refit_due(self) -> bool:
+        """Have enough examples been verified since the last fine-tune: at least one, and at least
+        ``finetune_every`` times the examples fitted before them?"""
+        fitted = len(self.store) - len(self.unfitted)
+        return bool(self.unfitted) and len(self.unfitted) >= self.cfg.finetune_every * max(fitted, 1)
+
+    def refit(self, max_rounds: int = 4) -> tuple[float, int]:
+        """Fine-tune on the store, each batch leading with the examples verified since the last
+        fine-tune (:attr:`unfitted`; all of them on resume), until the greedy parse reproduces
+        (:meth:`FinetunedParser.reproduces`) the stored expressions of a check set, or
+        ``max_rounds`` rounds; ``(last loss, rounds)``.  The check set is those new examples and up
+        to ``REFIT_CHECKS`` other stored pairs drawn at random, so its cost does not grow with the
+        store.  There is always a first round, even when the model already writes the new
+        examples: two 162-task runs that skipped it (for 29% and 40% of their examples) had 76 and
+        79 tasks verified by 89k steps, a run that did not had 93 (seed 0 each, docs/HISTORY.md)."""
         pairs = self.store.pairs()
-        newest = (example.instruction, example.expression) if example is not None else None
-        check = pairs
-        if newest is not None:
-            others = [p for p in pairs if p != newest]
-            check = [newest] + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]
-        for rounds in range(1, max_rounds + 1):
-            loss = self.parser.fit(newest)
-            if self.parser.reproduces(check):
+        stored = set(pairs)
+        new = [p for p in self.unfitted if p in stored] or pairs   # a replaced example is not in the store
+        others = [p for p in pairs if p not in set(new)]
+        check = new + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]
+        rounds = 0
+        while rounds < max_rounds:
+            rounds += 1
+            loss = self.finetuned.fit(new)
+            if self.finetuned.reproduces(check):
                 break
+        self.unfitted = []
         return loss, rounds
+
+    def refit_now(self) -> None:
+        """:meth:`refit` with its progress line and its time."""
+        with self.timed("fine-tuning"):
+            count = len(self.unfitted)
+            loss, rounds = self.refit()
+        self.progress(f"  fine-tuned on {len(self.store)} examples, {count} new ({rounds} rounds), loss {loss:.3f}")
 
     # ------------------------------------------------------------ evaluation
 
     def evaluate(self) -> dict:
         """T=0 parse of every task of each set, ``eval_episodes`` episodes each; the oracle on the same layouts."""
         result = evaluate_parser(self.parser, self.wvf, {"train": self.train_tasks, "held_out": self.held_out},
-                                 self.cfg.eval_episodes, 50_000 + self.episodes, self.counter, self.cfg.loop_guard)
+                                 self.cfg.eval_episodes, EVAL_SEED + self.cfg.seed, self.counter, self.cfg.loop_guard,
+                                 self.eval_rates)
         self.last_eval, self.evaluated_at = result, self.counter["validate"]
         return result
 
     # ------------------------------------------------------------ the run
 
     def save(self) -> None:
-        from cerlla.wvf.checkpoint import atomic_write_text
+        from cerlla.io import atomic_write_text
 
         state = {"config": asdict(self.cfg), "counter": self.counter.to_dict(), "episodes": self.episodes,
                  "wall_s": self.wall_s, "rng": self.rng.bit_generator.state,
                  "tried": {k: sorted(v) for k, v in self.tried.items()}, "attempts": self.attempts,
                  "seconds": self.seconds, "challenges": self.challenges,
-                 "last_eval": self.last_eval, "evaluated_at": self.evaluated_at, "eval_row": self.eval_row}
+                 "last_eval": self.last_eval, "evaluated_at": self.evaluated_at, "eval_row": self.eval_row,
+                 "eval_rates": self.eval_rates, "unfitted": self.unfitted}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:
-        from cerlla.wvf.checkpoint import append_csv_row
+        from cerlla.io import append_csv_row
 
         append_csv_row(self.out / LOG_FILE, LOG_FIELDS, row)
 
     def eval_and_log(self) -> None:
-        """Evaluate, save the parser and the state (which holds the evaluation and its log row),
-        then log the row: a run killed in between logs it on resume instead of evaluating again."""
-        result = self.evaluate()
+        """Fine-tune on any examples not fitted yet, evaluate, save the parser and the state
+        (which holds the evaluation and its log row), then log the row: a run killed in between
+        logs it on resume instead of evaluating again."""
+        if self.cfg.finetune and self.unfitted:
+            self.refit_now()
+        with self.doing("evaluating"):
+            result = self.evaluate()
         train = result["train"]
         row = {"env_steps": self.counter["validate"], "learning_episodes": self.episodes,
                "solved": len(self.store), "eval_mean": round(train["eval_mean"], 4),
@@ -549,9 +630,17 @@ class Learner:
         """Learning episodes until every training task is solved or the step budget is spent,
         with an evaluation every ``eval_every`` steps; the summary (see the CLI's ``--json``).
         ``wall_s`` counts everything: sampling, rollouts, fine-tuning and evaluations."""
+        try:
+            with self.beat:
+                return self._run()
+        finally:
+            self.lock.close()                              # the run directory is free again
+
+    def _run(self) -> dict:
         c = self.cfg
         mark = time.perf_counter()
-        wall0, steps0 = self.wall_s, self.counter["validate"]
+        self.started = (mark, self.counter["validate"])
+        self.activity = "learning"
 
         def mark_after(steps: int) -> int:
             """The first evaluation mark (a multiple of ``eval_every`` validation steps) after ``steps``."""
@@ -582,19 +671,13 @@ class Learner:
                 break
             self.save()                                    # the steps behind what the store holds now
             if example is not None and c.finetune:
-                with self.timed("fine-tuning"):
-                    loss, rounds = self.refit(example)
-                self.progress(f"  fine-tuned on {len(self.store)} examples ({rounds} rounds), loss {loss:.3f}")
+                self.unfitted.append((example.instruction, example.expression))
+                if self.refit_due():
+                    self.refit_now()
             tick()
             steps = self.counter["validate"]
-            sps = (steps - steps0) / max(self.wall_s - wall0, 1e-9)
-            if example is not None or self.episodes % 10 == 0:
-                last = f"new: {example.instruction!r} -> {example.expression}" if example else ""
-                parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
-                eta = f"{(c.steps - steps) / sps / 60:.1f} min" if sps > 0 else "unknown (no step yet)"
-                self.progress(f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved "
-                              f"{len(self.store)}/{len(self.train_tasks)}  {sps:,.0f} steps/s  "
-                              f"ETA {eta}  ({parts})  {last}")
+            if example is not None:
+                self.progress(self.status(f"new: {example.instruction!r} -> {example.expression}"))
             if steps >= next_eval:
                 next_eval = mark_after(steps)
                 self.eval_and_log()
@@ -619,24 +702,44 @@ class Learner:
 
 
 def evaluate_parser(parser, wvf, sets: dict[str, list[Task]], episodes: int, seed: int, counter: StepCounter,
-                    loop_guard: bool = True) -> dict:
+                    loop_guard: bool = True, rates: dict[str, float] | None = None) -> dict:
     """``{set: {"eval_mean", "oracle_mean", "parses", "success"}}``: ``parser``'s T=0 parse of every
     task of each (non-empty) set, composed through ``wvf``, ``episodes`` episodes each, and the
-    oracle on the same layouts (steps counted as ``eval`` and ``eval_oracle``)."""
+    oracle on the same layouts (steps counted as ``eval`` and ``eval_oracle``).
+
+    ``rates``: success rates already measured with these ``episodes``, ``seed``, ``loop_guard``
+    and ``wvf``, by instruction and :func:`~cerlla.wvf.compose.composition_key` (filled in here).
+    A task's episodes do not depend on the rest of the batch, so a parse that composes as one
+    measured before (the same parse as at the last evaluation, or the oracle's own) costs no step.
+    """
+    from cerlla.wvf.compose import composition_key
     from cerlla.wvf.evaluate import rollout_success
+
+    rates = {} if rates is None else rates
+
+    def measure(tasks: list[Task], trees: list, purpose: str) -> np.ndarray:
+        keys = [None if tree is None else f"{task.instruction}\t{composition_key(tree, wvf.basis)}"
+                for task, tree in zip(tasks, trees)]
+        first: dict[str, int] = {}
+        for i, key in enumerate(keys):
+            if key is not None and key not in rates:
+                first.setdefault(key, i)
+        new = list(first.values())
+        measured = rollout_success(wvf.q_values, [tasks[i] for i in new], [trees[i] for i in new], episodes,
+                                   seed, counter, purpose, wvf.basis, loop_guard)
+        rates.update({key: float(r) for key, r in zip((keys[i] for i in new), measured) if key is not None})
+        return np.array([0.0 if key is None else rates[key] for key in keys])
 
     result = {}
     for name, tasks in sets.items():
         if not tasks:
             continue
         parses = parser.greedy([t.instruction for t in tasks])
-        trees = [parse_or_none(p) for p in parses]
-        rates = rollout_success(wvf.q_values, tasks, trees, episodes, seed, counter, "eval", wvf.basis, loop_guard)
-        oracle = rollout_success(wvf.q_values, tasks, [t.tree for t in tasks], episodes, seed, counter,
-                                 "eval_oracle", loop_guard=loop_guard)
-        result[name] = {"eval_mean": float(rates.mean()), "oracle_mean": float(oracle.mean()),
+        oracle = measure(tasks, [t.tree for t in tasks], "eval_oracle")
+        success = measure(tasks, [parse_or_none(p) for p in parses], "eval")
+        result[name] = {"eval_mean": float(success.mean()), "oracle_mean": float(oracle.mean()),
                         "parses": dict(zip([t.instruction for t in tasks], parses)),
-                        "success": dict(zip([t.instruction for t in tasks], rates.tolist()))}
+                        "success": dict(zip([t.instruction for t in tasks], success.tolist()))}
     return result
 
 
@@ -671,7 +774,7 @@ class RunParser:
         run has learnt nothing it names."""
         from cerlla.domain.attributes import goals_of_mask
 
-        rows = []
+        rows: list[dict] = []
         greedy = self.parser.greedy(instructions) if not beam else [None] * len(instructions)
         for instruction, expression in zip(instructions, greedy):
             if not self.store.associated_symbols(instruction):
@@ -692,7 +795,7 @@ class RunParser:
         return rows
 
 
-def goal_relation(goals: list[list[str]], task: Optional[Task]) -> Optional[str]:
+def goal_relation(goals: list[list[str]], task: Task | None) -> str | None:
     """How ``goals`` (``[[colour, type], ...]``) relate to ``task``'s goal set: ``"exact"``,
     ``"narrower"`` (a proper subset: "a key" for "a key or a red object"), ``"broader"`` (a
     proper superset), or ``"other"``; ``None`` without a task.  For evaluation only."""
@@ -706,16 +809,17 @@ def goal_relation(goals: list[list[str]], task: Optional[Task]) -> Optional[str]
     return "narrower" if mask & want == mask else "broader" if mask & want == want else "other"
 
 
-def judged(goals: list[list[str]], task: Optional[Task]) -> dict:
+def judged(goals: list[list[str]], task: Task | None) -> dict:
     """``{"relation": goal_relation(...), "right": relation == "exact"}``, ``right`` ``None``
     (like ``relation``) without a task."""
     relation = goal_relation(goals, task)
     return {"relation": relation, "right": None if relation is None else relation == "exact"}
 
 
-STATE_TYPES = {"config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict,
-               "tried": dict, "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict,
-               "evaluated_at": int, "eval_row": dict}
+STATE_TYPES: dict[str, type | tuple[type, ...]] = {
+    "config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict, "tried": dict,
+    "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
+    "eval_row": dict, "eval_rates": dict, "unfitted": list}
 """The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
 
 
@@ -773,6 +877,7 @@ def load_run_parser(run_dir: str | Path):
 
     run, cfg = Path(run_dir), run_config(run_dir)
     store = ExampleStore(run / STORE_FILE)
+    parser: FinetunedParser | InContextParser
     if cfg.finetune:
         if not (run / PARSER_DIR).exists():
             raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written when the run ends)")

@@ -13,7 +13,7 @@
 from __future__ import annotations
 
 import re
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -21,7 +21,6 @@ from cerlla.domain.expression import extract_candidates
 from cerlla.parser.llm import LanguageModel, LocalModel
 from cerlla.parser.prompt import paper_messages, sentence_prompt
 from cerlla.parser.store import ExampleStore
-
 
 EXPRESSION_TOKENS = 32
 """The longest expression a parser writes, in tokens (a task of the domain needs two symbols, each maybe negated)."""
@@ -73,7 +72,7 @@ class FinetunedParser:
 
     Fine-tuning is incremental: each refresh takes ``steps`` gradient steps on
     batches of ``batch_size`` pairs drawn from the store, each batch holding
-    the newest example, so its cost does not grow with the store.
+    the newest examples, so its cost does not grow with the store.
 
     With ``layers`` > 0 only the top ``layers`` transformer blocks learn.  The
     frozen blocks below them then map a pair's tokens to the same hidden states
@@ -111,6 +110,12 @@ class FinetunedParser:
                 weight.requires_grad_(True)
         self.optimizer = torch.optim.AdamW(trained, lr=lr, weight_decay=0.0)
         self._trunk: dict[tuple[str, str], torch.Tensor] = {}
+        self.vocabulary = llm.grammar_vocabulary() if constrained else None
+        """``(k,)`` token ids the loss and the checks score (None: the whole vocabulary)."""
+        self.vocabulary_index = torch.full((llm.model.config.vocab_size,), -1, dtype=torch.long)
+        """Token id -> its position in :attr:`vocabulary` (-1: not in it)."""
+        if self.vocabulary is not None:
+            self.vocabulary_index[self.vocabulary] = torch.arange(len(self.vocabulary))
 
     def pair_tokens(self, pair: tuple[str, str]) -> tuple[list[int], list[int]]:
         """Token ids of prompt + expression + EOS, and labels (-100 on the prompt)."""
@@ -142,7 +147,11 @@ class FinetunedParser:
 
     def target_logits(self, pairs: Sequence[tuple[str, str]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher-forced next-token logits at the expression's positions: ``(logits (n, vocab),
-        targets (n,), row (n,))``, ``n`` the expression and EOS tokens of all pairs.
+        targets (n,), row (n,))``, ``n`` the expression and EOS tokens of all pairs.  When
+        ``constrained``, ``vocab`` is the grammar's (:meth:`LocalModel.grammar_vocabulary`, 223
+        tokens; ``targets`` index it), the only tokens constrained decoding can pick: the argmax
+        and the sampling distribution over them are what decoding uses, and the projection costs
+        a 220th of the full one.
 
         Rows are right-padded and attention is causal, so no real token ever sees padding.
         """
@@ -158,9 +167,15 @@ class FinetunedParser:
             hidden = block(hidden, position_embeddings=rope, position_ids=positions)
         targets = labels[:, 1:]
         scored = targets != -100                           # position t predicts token t + 1
-        logits = self.llm.model.lm_head(model.norm(hidden[:, :-1][scored]))
+        states = model.norm(hidden[:, :-1][scored])
         row = torch.arange(len(pairs))[:, None].expand_as(targets)[scored]
-        return logits, targets[scored], row
+        targets = targets[scored]
+        if self.vocabulary is not None and bool((self.vocabulary_index[targets] >= 0).all()):
+            head = self.llm.model.lm_head
+            bias = None if head.bias is None else head.bias[self.vocabulary]
+            return torch.nn.functional.linear(states, head.weight[self.vocabulary], bias), \
+                self.vocabulary_index[targets], row
+        return self.llm.model.lm_head(states), targets, row
 
     def made_pairs(self) -> list[tuple[str, str]]:
         """The store's substitutions (``augment``), recomputed only when the store has changed."""
@@ -168,9 +183,10 @@ class FinetunedParser:
             self._made = (self.store.version, self.store.substitutions())
         return self._made[1]
 
-    def fit(self, newest: tuple[str, str] | None = None, steps: int | None = None) -> float:
-        """``steps`` gradient steps on the store (each batch holds ``newest``, and with
-        ``augment`` half of it made pairs); the mean loss (cross-entropy per expression token, nats)."""
+    def fit(self, newest: Sequence[tuple[str, str]] = (), steps: int | None = None) -> float:
+        """``steps`` gradient steps on the store (each batch leads with the ``newest`` pairs, at
+        most half of it, and with ``augment`` half of the rest is made pairs); the mean loss
+        (cross-entropy per expression token, nats)."""
         pairs = self.store.pairs()
         if not pairs:
             return float("nan")
@@ -184,8 +200,8 @@ class FinetunedParser:
                 half = self.batch_size // 2
                 pick = torch.randint(len(made), (half,), generator=self.generator).tolist()
                 batch[-half:] = [made[i] for i in pick]
-            if newest is not None:
-                batch[0] = newest
+            lead = [newest[i] for i in torch.randperm(len(newest), generator=self.generator)[:self.batch_size // 2]]
+            batch[:len(lead)] = lead
             logits, targets, _ = self.target_logits(batch)
             loss = torch.nn.functional.cross_entropy(logits, targets)
             self.optimizer.zero_grad(set_to_none=True)
@@ -196,22 +212,35 @@ class FinetunedParser:
         return sum(losses) / len(losses)
 
     @torch.no_grad()
-    def reproduces(self, pairs: Sequence[tuple[str, str]], batch_size: int = 32) -> bool:
+    def reproduced(self, pairs: Sequence[tuple[str, str]], batch_size: int = 32) -> list[bool]:
         """Would the greedy parse of each instruction be exactly its expression?  Checked in one
         teacher-forced pass: greedy decoding yields the expression if every expression token
         (and the EOS after it) is the argmax given the tokens before it (grammar-constrained
         decoding only removes tokens, so it then yields the expression too).  A little stricter
         than decoding, which could reach the same text by another tokenization."""
+        out: list[bool] = []
         for start in range(0, len(pairs), batch_size):
-            logits, targets, _ = self.target_logits(pairs[start:start + batch_size])
-            if not bool((logits.argmax(-1) == targets).all()):
-                return False
-        return True
+            chunk = pairs[start:start + batch_size]
+            logits, targets, row = self.target_logits(chunk)
+            wrong = torch.zeros(len(chunk), dtype=torch.long).index_add_(0, row, (logits.argmax(-1) != targets).long())
+            out += (wrong == 0).tolist()
+        return out
+
+    def reproduces(self, pairs: Sequence[tuple[str, str]]) -> bool:
+        """Does the greedy parse of every pair come back exactly (:meth:`reproduced`)?"""
+        return all(self.reproduced(pairs))
 
     def greedy(self, instructions: Sequence[str]) -> list[str]:
-        """The temperature-0 parse of each instruction, batched."""
-        return self.llm.greedy_batch([sentence_prompt(i) for i in instructions], max_new_tokens=EXPRESSION_TOKENS,
-                                     constrained=self.constrained)
+        """The temperature-0 parse of each instruction, batched.  Where the store holds the
+        instruction and the model reproduces its expression (:meth:`reproduced`, one
+        teacher-forced pass), that is the parse; only the others are decoded."""
+        stored = [(i, self.store.examples[i].expression) for i in dict.fromkeys(instructions) if i in self.store]
+        known = {i: e for (i, e), ok in zip(stored, self.reproduced(stored)) if ok}
+        rest = list(dict.fromkeys(i for i in instructions if i not in known))
+        decoded = self.llm.greedy_batch([sentence_prompt(i) for i in rest], max_new_tokens=EXPRESSION_TOKENS,
+                                        constrained=self.constrained) if rest else []
+        known.update(zip(rest, decoded))
+        return [known[i] for i in instructions]
 
     def samples(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
         """The model's ``n`` answers as they come (repeats kept), after the greedy one when ``greedy_first``."""

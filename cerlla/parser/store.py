@@ -13,9 +13,12 @@ import json
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cerlla.domain.expression import length, operands_of, parse
 
+if TYPE_CHECKING:
+    import bm25s
 
 ASSOCIATION_FLOOR = 0.3
 """Least association (a difference of two frequencies) that ties a symbol to a word."""
@@ -44,7 +47,7 @@ def example_of(entry) -> Example:
     """The :class:`Example` a line of the store holds, or a ValueError saying what is wrong with it."""
     if not isinstance(entry, dict):
         raise ValueError(f"expected an object, got {type(entry).__name__}")
-    expected = {"instruction": str, "expression": str, "success": (int, float), "env_steps": int}
+    expected: dict[str, type | tuple[type, ...]] = {"instruction": str, "expression": str, "success": (int, float), "env_steps": int}
     for key in entry:
         if key not in expected:
             raise ValueError(f"unknown key {key!r}")
@@ -66,15 +69,16 @@ class ExampleStore:
         self.examples: dict[str, Example] = {}
         self.version = 0
         """Counts the changes to ``examples``."""
-        self._index = None
+        self._index: bm25s.BM25 | None = None
         if self.path and self.path.exists():
             self._load(report)
 
     def _load(self, report) -> None:
         """Read the JSONL file; a line that is not a whole example is a ValueError naming it, except
         a torn last line, which is dropped from the file (rewritten atomically) and reported."""
-        from cerlla.wvf.checkpoint import atomic_write_text
+        from cerlla.io import atomic_write_text
 
+        assert self.path is not None                       # only a store backed by a file is loaded
         text = self.path.read_text()
         lines = text.splitlines()
         for number, line in enumerate(lines, start=1):
@@ -166,11 +170,12 @@ class ExampleStore:
         """``{word: symbol}`` for the words and symbols of the store that are each other's strongest
         association (:meth:`associations`): "red" and the red symbol, once verified red tasks use it."""
         strength = self.associations(self.vocabulary())
-        best_symbol, best_word = {}, {}
+        best_symbol: dict[str, str] = {}
+        best_word: dict[str, str] = {}
         for (word, symbol), value in sorted(strength.items()):
-            if value > strength.get((word, best_symbol.get(word)), -1.0):
+            if value > strength.get((word, best_symbol.get(word, "")), -1.0):
                 best_symbol[word] = symbol
-            if value > strength.get((best_word.get(symbol), symbol), -1.0):
+            if value > strength.get((best_word.get(symbol, ""), symbol), -1.0):
                 best_word[symbol] = word
         return {w: s for w, s in best_symbol.items() if best_word.get(s) == w}
 

@@ -9,28 +9,21 @@ names what is wrong.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 
 from cerlla.domain.attributes import ATTRIBUTES
 from cerlla.domain.expression import SYMBOLS, Expr
+from cerlla.io import CheckpointError, atomic_save, read_safetensors
 from cerlla.wvf.compose import Basis, compose, goal_signature, symbol_basis
 from cerlla.wvf.network import WVFNetwork
 
 FORMAT = "cerlla-wvf-1"
 WVF_FILE = "wvf.safetensors"
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that is missing, corrupted or does not match this code."""
 
 
 def default_wvf_dir() -> Path:
@@ -42,74 +35,6 @@ def random_symbol_map(seed: int) -> dict[str, str]:
     """``{"Symbol_k": attribute}``: a seeded random permutation of the nine attributes."""
     order = np.random.default_rng(seed).permutation(len(ATTRIBUTES))
     return {SYMBOLS[k]: ATTRIBUTES[i] for k, i in enumerate(order)}
-
-
-def atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
-    """Write a safetensors file so that a crash leaves the old file or the new, never half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; a checkpoint is meant to be shared
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str = "adam.") -> tuple[dict[str, torch.Tensor], str]:
-    """An optimizer's state as flat tensors ``{prefix}{param}.{name}`` and its param groups as JSON."""
-    opt = optimizer.state_dict()
-    tensors = {f"{prefix}{idx}.{k}": v.reshape(-1) if k == "step" else v
-               for idx, state in opt["state"].items() for k, v in state.items()}
-    return tensors, json.dumps(opt["param_groups"])
-
-
-def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], param_groups: str,
-                   prefix: str = "adam.") -> None:
-    """Inverse of :func:`optimizer_tensors` (``tensors`` may hold other keys too)."""
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, value in tensors.items():
-        if key.startswith(prefix):
-            idx, name = key[len(prefix):].split(".", 1)
-            state.setdefault(int(idx), {})[name] = value.reshape(()) if name == "step" else value
-    optimizer.load_state_dict({"state": state, "param_groups": json.loads(param_groups)})
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a text file so that a crash leaves the old file or the new, never half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def append_csv_row(path: Path, fields: tuple[str, ...], row: dict) -> None:
-    """Append ``row`` to the CSV log at ``path``, writing the header first if the file is new."""
-    import csv
-
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-
-
-def read_safetensors(path: Path, tensors: bool = True) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Tensors and metadata of a safetensors file (without ``tensors``, the metadata only and no
-    tensor read), or a :class:`CheckpointError` saying why not."""
-    from safetensors import safe_open
-
-    if not path.exists():
-        raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-        return (load_file(str(path)) if tensors else {}), metadata
-    except (SafetensorError, OSError, ValueError) as err:
-        raise CheckpointError(f"{path} is corrupted or not a safetensors file: {err}") from err
 
 
 PROBE_ROOMS = 64

@@ -6,7 +6,7 @@ Boolean task algebra: or = max, and = min, not = (Q_max + Q_min) - Q.
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 
@@ -51,6 +51,19 @@ def compose(tree: Expr, q_min: torch.Tensor, q_max: torch.Tensor, symbols: Basis
         return basis(q_min, q_max, name)
 
     return fold(tree, leaf, lambda q: q_max + q_min - q, torch.minimum, torch.maximum)
+
+
+def composition_key(tree: Expr, symbols: Basis | None = None) -> str:
+    """What :func:`compose` makes of ``tree``, as text: two trees with the same key compose to
+    the same tensor, bit for bit (each leaf is named by the goals of its basis WVF, and the
+    operands of & and | are sorted: min and max commute exactly).  ``"Symbol_5 & ~Symbol_7"``
+    and its oracle ``"~red & box"`` share a key when the symbols mean box and red."""
+    def leaf(name: str) -> str:
+        goals = symbols[name] if symbols is not None and name in symbols else goal_vector(attribute_mask(name))
+        return f"{sum(1 << g for g, on in enumerate(goals.tolist()) if on):05x}"
+
+    return fold(tree, leaf, lambda key: f"~{key}", lambda a, b: "&({},{})".format(*sorted((a, b))),
+                lambda a, b: "|({},{})".format(*sorted((a, b))))
 
 
 def goal_signature(composed: torch.Tensor, q_min: torch.Tensor, q_max: torch.Tensor) -> int:

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Sequence
+import zlib
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from cerlla.domain.expression import Expr
 from cerlla.domain.tasks import TASKS, Task
-from cerlla.env.layout import sample_layouts
+from cerlla.env.layout import Layouts, sample_layouts
 from cerlla.env.loop_guard import LoopGuard
 from cerlla.env.pickup import goal_table
 from cerlla.env.vector import PickUpVectorEnv
@@ -26,15 +28,23 @@ of each env, given the index of the (task, agent) pair it plays; the agent acts
 greedily on them."""
 
 
+def episode_layouts(tasks: Sequence[Task], env_tasks: Sequence[Task], episodes: int, seed: int) -> Layouts:
+    """``episodes`` layouts for each of ``tasks`` in turn, their ``task`` indexing ``env_tasks``.
+    A task's episodes depend on ``seed``, its instruction and ``episodes`` alone, not on the other
+    tasks of the batch, so a rate measured once holds for any batch it is part of."""
+    table = goal_table(env_tasks)
+    return Layouts.join([sample_layouts(np.random.default_rng([seed, zlib.crc32(t.instruction.encode())]),
+                                        np.full(episodes, env_tasks.index(t)), table) for t in tasks])
+
+
 def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: int, counter: StepCounter,
               purpose: str = "eval", loop_guard: bool = True) -> np.ndarray:
     """Success rate of each pair ``i``: ``episodes`` episodes of ``tasks[i]``, all at once.
 
-    Each env slot plays exactly one episode, acting greedily on ``policy``'s
-    values (through a :class:`~cerlla.env.loop_guard.LoopGuard` unless
-    ``loop_guard`` is false); every step taken is added to ``counter`` under
-    ``purpose``.  Layouts depend only on ``seed`` and the tasks, so agents run
-    with the same seed face the same episodes.
+    Each env slot plays exactly one episode (:func:`episode_layouts`: the same for every agent
+    run with the same seed), acting greedily on ``policy``'s values (through a
+    :class:`~cerlla.env.loop_guard.LoopGuard` unless ``loop_guard`` is false); every step taken
+    is added to ``counter`` under ``purpose``.
 
     Returns ``(len(tasks),) float``: success rates in [0, 1].
     """
@@ -43,7 +53,7 @@ def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: 
     env_tasks = list(dict.fromkeys(tasks))
     vec = PickUpVectorEnv(len(tasks) * episodes, tasks=env_tasks)
     pair = np.repeat(np.arange(len(tasks)), episodes)
-    obs, _ = vec.reset(seed=seed, options={"task": np.array([env_tasks.index(t) for t in tasks])[pair]})
+    obs, _ = vec.reset(seed=seed, options={"layouts": episode_layouts(tasks, env_tasks, episodes, seed)})
     running = np.ones(vec.num_envs, dtype=bool)
     won = np.zeros(vec.num_envs, dtype=bool)
     actions = np.zeros(vec.num_envs, dtype=np.int64)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 from torch import nn
@@ -101,8 +103,8 @@ class WVFNetwork(nn.Module):
     def init_values(self, value: float) -> None:
         """Start every output at ``value`` (e.g. the return of never finishing)."""
         with torch.no_grad():
-            self.cell_values[-1].bias.fill_(value)
-            self.absent_values[-1].bias.fill_(value)
+            cast(nn.Linear, self.cell_values[-1]).bias.fill_(value)
+            cast(nn.Linear, self.absent_values[-1]).bias.fill_(value)
 
     @torch.no_grad()
     def q_values(self, frames: np.ndarray, chunk: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,8 +112,8 @@ class WVFNetwork(nn.Module):
 
         Runs ``chunk`` frames at a time, so memory stays bounded for any ``B``.
         """
-        frames = torch.from_numpy(np.ascontiguousarray(frames))
-        q = torch.cat([self(part) for part in frames.split(chunk)]) if len(frames) else self(frames)
+        batch = torch.from_numpy(np.ascontiguousarray(frames))
+        q = torch.cat([self(part) for part in batch.split(chunk)]) if len(batch) else self(batch)
         return q[:, MIN_TASK], q[:, MAX_TASK]
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:

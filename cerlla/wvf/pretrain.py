@@ -32,6 +32,7 @@ from __future__ import annotations
 import csv
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,8 +43,7 @@ from cerlla.domain.attributes import ATTRIBUTES, NUM_OBJECTS, attribute_mask
 from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
 from cerlla.env.render import FrameCodec
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
-from cerlla.env.vector import LEFT, RIGHT
-from cerlla.env.vector import PickUpVectorEnv
+from cerlla.env.vector import LEFT, RIGHT, PickUpVectorEnv
 from cerlla.io import check_run_dir
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
@@ -92,6 +92,8 @@ class Replay:
     that the state ``k`` steps later in the same episode can be looked up:
     transitions of env slot ``e`` sit ``num_envs`` counts apart.
     """
+
+    arrays: dict[str, np.ndarray]
 
     def __init__(self, capacity: int, num_envs: int):
         self.capacity, self.num_envs, self.size, self.added = capacity, num_envs, 0, 0
@@ -214,12 +216,14 @@ def td_targets(online: WVFNetwork, target: WVFNetwork, next_frames: torch.Tensor
         best = online(next_frames).argmax(dim=-1, keepdim=True)            # (B, 2, 18, 1)
         bootstrap = target(next_frames).gather(-1, best).squeeze(-1)        # (B, 2, 18)
         y = STEP_REWARD + gamma * bootstrap
-        if ahead_frames is not None and bool(ahead_valid.any()):
-            rows = torch.nonzero(ahead_valid).squeeze(-1)
-            far = target(ahead_frames[rows]).amax(dim=-1)                     # (n, 2, 18)
-            discount = gamma ** lookahead
-            k_step = STEP_REWARD * (1 - discount) / (1 - gamma) + discount * far
-            y[rows] = torch.maximum(y[rows], k_step)
+        if ahead_frames is not None:
+            assert ahead_valid is not None                                    # given with ahead_frames
+            if ahead_valid.any():
+                rows = torch.nonzero(ahead_valid).squeeze(-1)
+                far = target(ahead_frames[rows]).amax(dim=-1)                 # (n, 2, 18)
+                discount = gamma ** lookahead
+                k_step = STEP_REWARD * (1 - discount) / (1 - gamma) + discount * far
+                y[rows] = torch.maximum(y[rows], k_step)
         y = torch.minimum(y.clamp(min=lower), upper)
         ended = picked >= 0
         hit = F.one_hot(picked.clamp(min=0), NUM_OBJECTS).bool()             # (B, 18)
@@ -228,6 +232,7 @@ def td_targets(online: WVFNetwork, target: WVFNetwork, next_frames: torch.Tensor
         y_end[:, MIN_TASK] = torch.where(hit, STEP_REWARD, penalty)
         y = torch.where(ended[:, None, None], y_end, y)
         if end_goal is not None:
+            assert steps_to_end is not None                                   # given with end_goal
             rows = torch.nonzero(end_goal >= 0).squeeze(-1)
             goals = end_goal[rows]
             bound = achieved_returns(steps_to_end[rows], gamma)               # (n, 2)
@@ -242,6 +247,11 @@ class Pretrainer(OffPolicyTrainer):
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
     resume_keys = ("num_envs", "channels", "hidden", "buffer_size", "seed")
     loop_arrays = ("behaviour_task", "episode_start", "frames", "direction")
+    cfg: PretrainConfig
+    online: WVFNetwork
+    target: WVFNetwork
+    replay: Replay
+    env: PickUpVectorEnv
 
     def __init__(self, cfg: PretrainConfig):
         self.cfg = cfg
@@ -304,7 +314,7 @@ class Pretrainer(OffPolicyTrainer):
         frames = torch.from_numpy(self.codec.decode(batch["obs"]))
         next_frames = torch.from_numpy(self.codec.decode(batch["next_obs"]))
         picked = torch.from_numpy(batch["picked"])
-        ahead = {}
+        ahead: dict[str, Any] = {}
         if c.lookahead:
             ahead = {"ahead_frames": torch.from_numpy(self.codec.decode(batch["obs_ahead"])),
                      "ahead_valid": torch.from_numpy(batch["ahead_valid"]), "lookahead": c.lookahead}
