@@ -56,3 +56,57 @@ def test_trained_wvfs_composed_reach_only_goal_objects():
     rates = rollout_success(wvf.q_values, tasks, [t.tree for t in tasks], 50, seed=3, counter=counter)
     assert rates.min() >= 0.9, dict(zip([t.instruction for t in tasks], rates))
     assert counter["eval"] < 4 * 50 * 20   # short, direct episodes: well under 20 steps each on average
+
+
+def test_a_tasks_rate_does_not_depend_on_the_rest_of_the_batch():
+    """episode_layouts: a task's episodes come from the seed and its instruction alone."""
+    from cerlla.wvf.checkpoint import load_wvf
+
+    wvf = load_wvf()
+    tasks = [task_by_instruction(i) for i in ("pick up a red key", "pick up a box that is not yellow",
+                                              "pick up an object that is not blue")]
+    together = rollout_success(wvf.q_values, tasks, [t.tree for t in tasks], 30, seed=5, counter=StepCounter())
+    alone = rollout_success(wvf.q_values, tasks[1:2], [tasks[1].tree], 30, seed=5, counter=StepCounter())
+    assert alone[0] == together[1]
+    from cerlla.domain.tasks import TASKS
+    from cerlla.wvf.evaluate import episode_layouts
+
+    first, second = (episode_layouts(tasks[1:2], TASKS, 30, seed) for seed in (5, 6))
+    assert (first.object_pos != second.object_pos).any()             # another seed, other episodes
+
+
+class FixedParser:
+    """A parser that always writes the same expressions (the interface evaluate_parser reads)."""
+
+    def __init__(self, parses: dict[str, str]):
+        self.parses = parses
+
+    def greedy(self, instructions):
+        return [self.parses[i] for i in instructions]
+
+
+def test_an_evaluation_plays_no_parse_it_has_measured_before():
+    from cerlla.parser.learn import evaluate_parser
+    from cerlla.wvf.checkpoint import load_wvf
+
+    wvf = load_wvf()
+    to_symbol = {attribute: symbol for symbol, attribute in wvf.symbol_map.items()}   # evaluation only
+    tasks = [task_by_instruction(i) for i in ("pick up a red key", "pick up a box that is not yellow")]
+    right = f"{to_symbol['key']} & {to_symbol['red']}"                  # the oracle's, operands swapped
+    parser = FixedParser({tasks[0].instruction: right, tasks[1].instruction: to_symbol["box"]})
+    rates: dict[str, float] = {}
+    counter = StepCounter()
+    first = evaluate_parser(parser, wvf, {"train": tasks}, 20, 7, counter, rates=rates)
+    assert first["train"]["success"][tasks[0].instruction] == rates[next(k for k in rates if k.startswith(
+        tasks[0].instruction))]
+    played = counter["eval"]
+    assert played > 0 and counter["eval_oracle"] > 0
+    again = evaluate_parser(parser, wvf, {"train": tasks}, 20, 7, counter, rates=rates)
+    assert again == first and counter["eval"] == played            # nothing new: not one step
+    fresh = StepCounter()
+    alone = evaluate_parser(parser, wvf, {"train": tasks}, 20, 7, fresh)
+    assert alone == first                                           # the same episodes without the memo
+    # "red key" composes as its oracle does: it took the oracle's rate, so only "box" was played
+    only_box = StepCounter()
+    evaluate_parser(FixedParser({tasks[1].instruction: to_symbol["box"]}), wvf, {"train": tasks[1:]}, 20, 7, only_box)
+    assert fresh["eval"] == only_box["eval"]

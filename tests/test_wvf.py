@@ -324,3 +324,20 @@ def test_a_flipped_bit_in_the_shipped_checkpoint_is_refused_by_its_sha256(tmp_pa
     flip_a_tensor_bit(tmp_path / "wvf.safetensors", at=0.9)
     with pytest.raises(CheckpointError, match=r"damaged: its content \(wvf.safetensors.sha256\)"):
         load_wvf(tmp_path)
+
+
+def test_trees_with_one_composition_key_compose_to_the_same_tensor(values):
+    from cerlla.wvf.compose import composition_key
+
+    q_min, q_max = values
+    smap = random_symbol_map(3)
+    symbols = symbol_basis(smap)
+    to_symbol = {a: s for s, a in smap.items()}
+    same = [parse(f"{to_symbol['red']} & ~{to_symbol['key']}"), parse(f"~{to_symbol['key']} & {to_symbol['red']}"),
+            parse("~key & red")]
+    keys = {composition_key(tree, symbols) for tree in same}
+    assert len(keys) == 1
+    first = compose(same[0], q_min, q_max, symbols)
+    assert all(torch.equal(first, compose(tree, q_min, q_max, symbols)) for tree in same[1:])
+    others = [parse("red & key"), parse("red | ~key"), parse("~(red & ~key)"), parse("red")]
+    assert len({composition_key(t, symbols) for t in others} | keys) == len(others) + 1
