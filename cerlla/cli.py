@@ -250,7 +250,9 @@ def run_bench_env(cfg: BenchEnvConfig) -> None:
     else:
         speedup = result["vector_steps_per_s"] / result["minigrid_steps_per_s"]
         print(f"minigrid: {result['minigrid_steps_per_s']:,.0f} steps/s\n"
-              f"batched twin ({cfg.num_envs} envs): {result['vector_steps_per_s']:,.0f} steps/s ({speedup:.0f}x)")
+              f"batched twin ({cfg.num_envs} envs): {result['vector_steps_per_s']:,.0f} steps/s ({speedup:.0f}x), "
+              f"{result['vector_of_bound']:.1%} of copying a frame a step "
+              f"({result['copy_bound_frames_per_s']:,.0f} frames/s)")
 
 
 @dataclass

@@ -74,7 +74,11 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 
 def test_bench_env_json():
     out = json.loads(cerlla("bench", "env", "--json", "--seconds", "0.2", "--num-envs", "8").stdout)
-    assert set(out) == {"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"} and out["num_envs"] == 8
+    assert out["num_envs"] == 8
+    bound = out["copy_bound_frames_per_s"]
+    assert bound > out["vector_steps_per_s"] > out["minigrid_steps_per_s"] > 0      # copying a frame is the floor
+    for name in ("minigrid", "vector"):
+        assert out[f"{name}_of_bound"] == pytest.approx(out[f"{name}_steps_per_s"] / bound, abs=1e-4)
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ import pytest
 
 from cerlla.domain.expression import ExpressionError, parse
 from cerlla.parser.llm import LocalModel
+from cerlla.parser.prompt import sentence_prompt
 
 
 @pytest.fixture(scope="module")
@@ -252,8 +253,9 @@ def test_a_run_killed_before_an_evaluation_it_owed_makes_it_on_resume(tmp_path, 
 def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, layers):
     """The cached path (frozen blocks run once per pair, the trained ones and the vocabulary
     projection only where the loss is) gives the loss transformers computes for the whole
-    model, on a padded batch; after fine-tuning, the one-pass ``reproduces`` check agrees
-    with real greedy decoding."""
+    model, on a padded batch (over the grammar's tokens, the same logits at those columns);
+    after fine-tuning, the one-pass ``reproduces`` check agrees with real greedy decoding, and
+    so does ``greedy``, which takes a stored expression the model reproduces as its parse."""
     import torch
 
     from cerlla.parser.parsers import FinetunedParser
@@ -265,7 +267,7 @@ def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, l
              ("pick up a box that is not yellow", "~Symbol_5 & Symbol_0")]
     for instruction, expression in pairs:
         store.add(Example(instruction, expression, 1.0, 0))
-    parser = FinetunedParser(model, store, layers=layers)
+    parser = FinetunedParser(model, store, layers=layers, constrained=False)   # scored over every token
     rows = [parser.pair_tokens(p) for p in pairs]
     width = max(len(ids) for ids, _ in rows)
     pad = model.tokenizer.eos_token_id
@@ -278,13 +280,20 @@ def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, l
         cached = torch.nn.functional.cross_entropy(logits, targets)
     assert torch.allclose(cached, full, atol=1e-4), (cached, full)
     assert row.tolist() == sorted(row.tolist()) and set(row.tolist()) == {0, 1, 2}
+    parser = FinetunedParser(model, store, layers=layers)                     # the grammar's tokens only
+    with torch.no_grad():
+        grammar_logits, grammar_targets, _ = parser.target_logits(pairs)
+    assert torch.allclose(grammar_logits, logits[:, parser.vocabulary], atol=1e-4)
+    assert (parser.vocabulary[grammar_targets] == targets).all()
     assert not parser.reproduces(pairs)                   # the untrained model writes none of them
     for _ in range(6):
         parser.fit()
         if parser.reproduces(pairs):
             break
     assert parser.reproduces(pairs)
-    assert parser.greedy([i for i, _ in pairs]) == [e for _, e in pairs]
+    decoded = model.greedy_batch([sentence_prompt(i) for i, _ in pairs], max_new_tokens=32, constrained=True)
+    assert decoded == [e for _, e in pairs]
+    assert parser.greedy([i for i, _ in pairs]) == decoded
 
 
 @pytest.mark.slow

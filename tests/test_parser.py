@@ -222,6 +222,7 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
     learner.cfg = LearnConfig(out=str(tmp_path), challenge=True, rollouts=100).effective()
     learner.wvf, learner.counter, learner.seconds = wvf, StepCounter(), {"rollouts": 0.0}
     learner.progress, learner.challenges = (lambda line: None), {"steps": 0, "replaced": 0}
+    learner.rollouts, learner.activity = 100, "learning"
 
     def full(tree):
         counter = StepCounter()

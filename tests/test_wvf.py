@@ -341,3 +341,12 @@ def test_trees_with_one_composition_key_compose_to_the_same_tensor(values):
     assert all(torch.equal(first, compose(tree, q_min, q_max, symbols)) for tree in same[1:])
     others = [parse("red & key"), parse("red | ~key"), parse("~(red & ~key)"), parse("red")]
     assert len({composition_key(t, symbols) for t in others} | keys) == len(others) + 1
+
+
+@pytest.mark.slow
+def test_resume_before_the_first_checkpoint_says_so_and_starts_from_step_0(tmp_path):
+    lines: list[str] = []
+    trainer = Pretrainer(tiny(tmp_path, 256, resume=True))             # nothing saved here yet
+    trainer.run(progress=lines.append)
+    assert any("has no checkpoint yet" in line and "starting from step 0" in line for line in lines)
+    assert trainer.counter["train"] == 256 and (tmp_path / STATE_FILE).exists()

@@ -18,10 +18,21 @@ def _steps_per_second(step, batch: int, seconds: float) -> float:
     return steps / elapsed
 
 
-def bench_env(num_envs: int = 256, seconds: float = 3.0, seed: int = 0) -> dict:
-    """Environment steps per second of both implementations, RGB observations on.
+def copy_bound(num_envs: int, seconds: float) -> float:
+    """Frames per second this machine can copy, ``num_envs`` 56x56x3 uint8 frames at a time
+    into a preallocated buffer: the memory-bandwidth bound of any environment that hands out a
+    fresh RGB observation per step (one frame written, 9,408 bytes)."""
+    frames = np.random.default_rng(0).integers(0, 256, size=(num_envs, 56, 56, 3), dtype=np.uint8)
+    out = np.empty_like(frames)
+    return _steps_per_second(lambda: np.copyto(out, frames), num_envs, seconds)
 
-    Returns ``{"minigrid_steps_per_s", "vector_steps_per_s", "num_envs"}``.
+
+def bench_env(num_envs: int = 256, seconds: float = 3.0, seed: int = 0) -> dict:
+    """Environment steps per second of both implementations, RGB observations on, and the
+    memory-bandwidth bound measured in the same run (:func:`copy_bound`), each as a ratio of it.
+
+    Returns ``{"minigrid_steps_per_s", "vector_steps_per_s", "copy_bound_frames_per_s",
+    "minigrid_of_bound", "vector_of_bound", "num_envs"}``.
     """
     rng = np.random.default_rng(seed)
     env = PickUpObjectEnv()
@@ -40,6 +51,9 @@ def bench_env(num_envs: int = 256, seconds: float = 3.0, seed: int = 0) -> dict:
     def vector_step():
         vec.step(actions[next(counter) % len(actions)])
 
-    return {"minigrid_steps_per_s": round(_steps_per_second(minigrid_step, 1, seconds), 1),
-            "vector_steps_per_s": round(_steps_per_second(vector_step, num_envs, seconds), 1),
-            "num_envs": num_envs}
+    minigrid = _steps_per_second(minigrid_step, 1, seconds)
+    vector = _steps_per_second(vector_step, num_envs, seconds)
+    bound = copy_bound(num_envs, seconds)
+    return {"minigrid_steps_per_s": round(minigrid, 1), "vector_steps_per_s": round(vector, 1),
+            "copy_bound_frames_per_s": round(bound, 1), "minigrid_of_bound": round(minigrid / bound, 4),
+            "vector_of_bound": round(vector / bound, 4), "num_envs": num_envs}

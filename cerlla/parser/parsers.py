@@ -137,13 +137,22 @@ class FinetunedParser:
         return ids, mask, labels
 
     @torch.no_grad()
-    def trunk_states(self, pair: tuple[str, str]) -> torch.Tensor:
-        """``(tokens, hidden)`` float32: the pair's hidden states entering the first trained block, cached."""
-        if pair not in self._trunk:
-            ids = torch.tensor([self.pair_tokens(pair)[0]])
-            out = self.llm.model.model(input_ids=ids, output_hidden_states=True)
-            self._trunk[pair] = out.hidden_states[self.frozen][0]
-        return self._trunk[pair]
+    def trunk_states(self, pairs: Sequence[tuple[str, str]]) -> list[torch.Tensor]:
+        """Each pair's hidden states entering the first trained block, ``(tokens, hidden)`` float32,
+        cached: the pairs not met before go through the frozen blocks together, right-padded
+        (attention is causal, so no real token sees the padding), and only through those blocks."""
+        missing = list(dict.fromkeys(p for p in pairs if p not in self._trunk))
+        if missing:
+            model = self.llm.model.model
+            ids, mask, _ = self.padded_batch(missing)
+            hidden = model.embed_tokens(ids)
+            positions = torch.arange(ids.shape[1])[None]
+            rope = model.rotary_emb(hidden, positions)
+            for block in model.layers[:self.frozen]:
+                hidden = block(hidden, position_embeddings=rope, position_ids=positions)
+            for pair, states, tokens in zip(missing, hidden, mask.sum(dim=1).tolist()):
+                self._trunk[pair] = states[:tokens].clone()
+        return [self._trunk[p] for p in pairs]
 
     def target_logits(self, pairs: Sequence[tuple[str, str]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher-forced next-token logits at the expression's positions: ``(logits (n, vocab),
@@ -158,7 +167,7 @@ class FinetunedParser:
         model = self.llm.model.model
         ids, _, labels = self.padded_batch(pairs)
         if self.frozen:
-            hidden = torch.nn.utils.rnn.pad_sequence([self.trunk_states(p) for p in pairs], batch_first=True)
+            hidden = torch.nn.utils.rnn.pad_sequence(self.trunk_states(pairs), batch_first=True)
         else:
             hidden = model.embed_tokens(ids)
         positions = torch.arange(ids.shape[1])[None]
