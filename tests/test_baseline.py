@@ -40,7 +40,7 @@ def test_mpnet_encoder_gives_unit_sentence_embeddings_that_know_similar_sentence
         make_encoder("bert", INSTRUCTIONS)
 
 
-@pytest.mark.parametrize("encoder", ["gru", "mpnet"])
+@pytest.mark.parametrize("encoder", ["gru", pytest.param("mpnet", marks=pytest.mark.slow)])
 def test_babyai_network_gives_one_value_per_action(encoder):
     net = BabyAIQNetwork(make_encoder(encoder, INSTRUCTIONS), channels=16)
     obs, info = PickUpVectorEnv(5).reset(seed=0)

@@ -146,11 +146,16 @@ def test_learn_rejects_an_unknown_model(tmp_path):
     (("learn", "--temperature", "nan"), "argument --temperature: nan is not a number"),
     (("learn", "--steps", "ten"), "argument --steps: 'ten' is not an integer"),
 ])
-def test_bad_numbers_are_refused_as_flags_are_parsed(args, message):
-    proc = cerlla(*args, check=False)
-    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+def test_bad_numbers_are_refused_as_flags_are_parsed(args, message, capsys):
+    from cerlla.cli import main
+
+    with pytest.raises(SystemExit) as exit_:                # the command's own parser, in this process
+        main(list(args))
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_tasks_of_a_file_and_the_oracle_on_them(wvf_dir, tmp_path):
     path = tmp_path / "mine.jsonl"
     path.write_text(json.dumps({"instruction": "grab a red or blue key", "goals": [["red", "key"], ["blue", "key"]]})
@@ -166,6 +171,7 @@ def test_tasks_of_a_file_and_the_oracle_on_them(wvf_dir, tmp_path):
     assert proc.returncode == 2 and "line 1" in proc.stderr and "unknown colour 'pink'" in proc.stderr
 
 
+@pytest.mark.slow
 def test_an_existing_run_is_never_emptied_without_resume_or_overwrite(tmp_path):
     """`learn --llm foo --out DIR` on a run's directory used to empty it before failing; now an
     existing run is refused before anything is touched, whatever else is wrong."""
