@@ -42,10 +42,6 @@ BASELINE_ENCODERS = {"baseline": "gru", "lm-baseline": "mpnet"}
 """The baseline agents and their instruction encoders (``train-baseline --encoder``)."""
 KINDS = ("simultaneous", "heldout")
 SUMMARY_FILE = "summary.json"
-T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
-         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
-         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
-"""Two-sided 95% critical values of Student's t for 1..30 degrees of freedom (1.96 beyond)."""
 
 
 @dataclass
@@ -238,8 +234,10 @@ def mean_and_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n = present.sum(axis=0)
     mean = np.where(present, values, 0.0).sum(axis=0) / np.maximum(n, 1)
     variance = (np.where(present, values - mean, 0.0) ** 2).sum(axis=0) / np.maximum(n - 1, 1)
-    t = np.array([0.0 if k < 2 else T_975[k - 2] if k - 1 <= len(T_975) else 1.96 for k in n])
-    return mean, t * np.sqrt(variance / np.maximum(n, 1))
+    from scipy.stats import t as student_t
+
+    critical = np.where(n >= 2, student_t.ppf(0.975, np.maximum(n - 1, 1)), 0.0)   # two-sided 95%
+    return mean, critical * np.sqrt(variance / np.maximum(n, 1))
 
 
 def combine(trials: list[tuple[np.ndarray, np.ndarray]], bounds: tuple[float, float] | None = None,

@@ -30,11 +30,14 @@ def test_95_percent_interval_of_the_mean():
     values = np.array([[0.5, 1.0], [0.7, 1.0], [0.9, 1.0]])
     mean, half = mean_and_interval(values)
     assert np.allclose(mean, [0.7, 1.0])
-    assert np.isclose(half[0], 4.303 * 0.2 / np.sqrt(3)) and half[1] == 0.0
+    assert np.isclose(half[0], 4.303 * 0.2 / np.sqrt(3), rtol=1e-3) and half[1] == 0.0     # t(2) = 4.303
     assert mean_and_interval(values[:1])[1].tolist() == [0.0, 0.0]
     gaps = np.array([[0.5, np.nan], [0.7, 1.0], [0.9, 0.8]])              # NaN: no value there
     mean, half = mean_and_interval(gaps)
-    assert np.allclose(mean, [0.7, 0.9]) and np.isclose(half[1], 12.706 * np.std([1.0, 0.8], ddof=1) / np.sqrt(2))
+    assert np.allclose(mean, [0.7, 0.9])
+    assert np.isclose(half[1], 12.706 * np.std([1.0, 0.8], ddof=1) / np.sqrt(2), rtol=1e-3)   # t(1) = 12.706
+    forty = np.linspace(0.0, 1.0, 40)[:, None]                                                  # t(39) = 2.023
+    assert np.isclose(mean_and_interval(forty)[1][0], 2.023 * np.std(forty, ddof=1) / np.sqrt(40), rtol=1e-3)
     joined = combine([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.2, 0.4]))])
     assert joined["steps"] == [0.0, 5.0, 10.0] and joined["trials"] == 2
     assert np.allclose(joined["mean"], [0.1, 0.45, 0.7])        # the shorter trial holds its last value
