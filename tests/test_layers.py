@@ -12,7 +12,7 @@ LAYERS = [
     ("env", ("cerlla.env",)),
     ("wvf", ("cerlla.wvf",)),
     ("parser", ("cerlla.parser",)),
-    ("agents", ("cerlla.baseline",)),
+    ("agents", ("cerlla.baseline", "cerlla.agents")),
     ("experiments", ("cerlla.experiments", "cerlla.ablation")),
     ("cli", ("cerlla.cli", "cerlla.__main__")),
 ]

@@ -109,6 +109,12 @@ def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
         assert set(result) == {"train"} and set(result["train"]["success"]) == {
             "pick up a red object", "pick up a key"}
         assert result["train"]["eval_mean"] >= result["train"]["oracle_mean"] - 0.05 > 0.5
+        from cerlla.agents import cerlla_agent, run_agent
+        from cerlla.domain.tasks import task_by_instruction
+
+        tasks = [task_by_instruction(i) for i in result["train"]["success"]]   # the run's agent, acting
+        acted = run_agent(cerlla_agent(tmp_path, loop_guard=guard), tasks, 20, seed=3)
+        assert acted.tolist() == [result["train"]["success"][t.instruction] for t in tasks]
 
 
 class HiddenMap:

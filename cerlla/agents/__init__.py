@@ -1,0 +1,12 @@
+"""Agents: what acts in a room given its frame and an instruction.
+
+Every agent has one interface (:class:`Agent`): ``act(frames, instructions)`` on a batch,
+``reset(envs)`` when episodes start anew.  CERLLA and the oracle act greedily on the world
+value functions composed from an instruction's expression (:class:`ComposedWVFAgent`: the
+learned parser's expression, or the ground truth); the baselines on their Q-network
+(:class:`BaselineAgent`).  All of them act through the loop guard unless told not to.
+"""
+
+from cerlla.agents.agents import Agent, BaselineAgent, ComposedWVFAgent, cerlla_agent, oracle_agent, run_agent
+
+__all__ = ["Agent", "BaselineAgent", "ComposedWVFAgent", "cerlla_agent", "oracle_agent", "run_agent"]
