@@ -301,3 +301,13 @@ def test_fuzzed_run_states_raise_only_value_errors(tmp_path_factory, state):
     path.write_text(json.dumps(state))
     with pytest.raises(ValueError, match=str(path)):
         read_state(path)                                   # no fuzzed value is a whole run state
+
+
+def test_a_state_saved_before_the_evaluation_memo_and_the_fine_tune_schedule_reads_with_their_defaults(tmp_path):
+    from cerlla.parser.learn import STATE_DEFAULTS, STATE_TYPES, read_state
+
+    old = {key: (0.0 if kind == (int, float) else kind()) for key, kind in STATE_TYPES.items()
+           if key not in STATE_DEFAULTS}
+    path = tmp_path / "state.json"
+    path.write_text(json.dumps(old))
+    assert read_state(path) == {**old, "eval_rates": {}, "unfitted": []}

@@ -821,6 +821,8 @@ STATE_TYPES: dict[str, type | tuple[type, ...]] = {
     "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
     "eval_row": dict, "eval_rates": dict, "unfitted": list}
 """The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
+STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": []}
+"""Keys a run saved before they existed lacks (2026-12-17), and what such a run resumes with."""
 
 
 def read_state(path: Path) -> dict:
@@ -834,6 +836,8 @@ def read_state(path: Path) -> dict:
     for key in state:
         if key not in STATE_TYPES:
             raise ValueError(f"{path}: unknown key {key!r}")
+    for key, default in STATE_DEFAULTS.items():
+        state.setdefault(key, type(default)(default))
     for key, kind in STATE_TYPES.items():
         if key not in state or not isinstance(state[key], kind) or isinstance(state[key], bool):
             raise ValueError(f"{path}: {key!r} is missing or not a {getattr(kind, '__name__', 'number')}")
