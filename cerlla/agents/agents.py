@@ -12,9 +12,11 @@ import torch
 from cerlla.domain.expression import Expr
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.loop_guard import LoopGuard
-from cerlla.env.vector import DONE, PickUpVectorEnv
+from cerlla.env.vector import DONE
+from cerlla.steps import StepCounter
 from cerlla.wvf.checkpoint import WVF
 from cerlla.wvf.compose import action_values
+from cerlla.wvf.evaluate import play_episodes
 
 
 class Agent(Protocol):
@@ -80,10 +82,12 @@ class ComposedWVFAgent(GuardedAgent):
     def values(self, frames: np.ndarray, instructions: Sequence[str]) -> torch.Tensor:
         q_min, q_max = self.wvf.q_values(frames)
         values = torch.zeros(len(frames), q_min.shape[-1])
-        for instruction in dict.fromkeys(instructions):
+        rows_of: dict[str, list[int]] = {}
+        for i, text in enumerate(instructions):
+            rows_of.setdefault(text, []).append(i)
+        for instruction, rows in rows_of.items():
             tree = self.tree(instruction)
             if tree is not None:
-                rows = [i for i, text in enumerate(instructions) if text == instruction]
                 values[rows] = action_values(self.wvf.compose(tree, q_min[rows], q_max[rows]))
         return values
 
@@ -132,24 +136,12 @@ class BaselineAgent(GuardedAgent):
         return self.trainer.action_values(frames, np.array([self.index[i] for i in instructions]))
 
 
-def run_agent(agent: Agent, tasks: Sequence[Task], episodes: int, seed: int) -> np.ndarray:
-    """``(len(tasks),)`` success rate of ``agent`` on each task: ``episodes`` episodes of each in
-    the batched twin, one per room, on the layouts every agent run with ``seed`` meets
-    (:func:`cerlla.wvf.evaluate.episode_layouts`)."""
-    from cerlla.wvf.evaluate import episode_layouts
-
-    env_tasks = list(dict.fromkeys(tasks))
-    vec = PickUpVectorEnv(len(tasks) * episodes, tasks=env_tasks)
-    obs, _ = vec.reset(seed=seed, options={"layouts": episode_layouts(tasks, env_tasks, episodes, seed)})
-    agent.reset(vec.num_envs)
-    running = np.ones(vec.num_envs, dtype=bool)
-    won = np.zeros(vec.num_envs, dtype=bool)
-    actions = np.zeros(vec.num_envs, dtype=np.int64)
-    while running.any():
-        active = np.flatnonzero(running)
-        actions[active] = agent.act(obs["image"][active], [obs["mission"][i] for i in active], active)
-        obs, _, terminated, truncated, info = vec.step(actions)
-        ended = running & (terminated | truncated)
-        won[ended] = info["success"][ended]
-        running &= ~ended
-    return won.reshape(len(tasks), episodes).mean(axis=1)
+def run_agent(agent: Agent, tasks: Sequence[Task], episodes: int, seed: int,
+              counter: StepCounter | None = None) -> np.ndarray:
+    """``(len(tasks),) float`` success rate of ``agent`` on each task: ``episodes`` episodes of
+    each in the batched twin, one per room, on the layouts every agent run with ``seed`` meets
+    (:func:`~cerlla.wvf.evaluate.play_episodes`); its steps are added to ``counter`` (``eval``)."""
+    agent.reset(len(tasks) * episodes)
+    return play_episodes(lambda active, obs: agent.act(obs["image"][active], [obs["mission"][i] for i in active],
+                                                       active),
+                         tasks, episodes, seed, StepCounter() if counter is None else counter)

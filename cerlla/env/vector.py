@@ -85,12 +85,17 @@ class PickUpVectorEnv(VectorEnv):
     # than the 50 validation episodes it would describe take to play)
 
     @cached_property
+    def _reference(self) -> PickUpObjectEnv:
+        """One Minigrid env of the same tasks, whose spaces these are."""
+        return PickUpObjectEnv(tasks=self.tasks, max_steps=self.max_steps)
+
+    @cached_property
     def single_observation_space(self):
-        return PickUpObjectEnv(tasks=self.tasks, max_steps=self.max_steps).observation_space
+        return self._reference.observation_space
 
     @cached_property
     def single_action_space(self):
-        return PickUpObjectEnv(tasks=self.tasks, max_steps=self.max_steps).action_space
+        return self._reference.action_space
 
     @cached_property
     def observation_space(self):

@@ -548,7 +548,8 @@ class Learner:
         pairs = self.store.pairs()
         stored = set(pairs)
         new = [p for p in self.unfitted if p in stored] or pairs   # a replaced example is not in the store
-        others = [p for p in pairs if p not in set(new)]
+        fresh = set(new)
+        others = [p for p in pairs if p not in fresh]
         check = new + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]
         rounds = 0
         while rounds < max_rounds:

@@ -67,6 +67,16 @@ def top_level_prefixes(expression: str) -> list[str]:
     return out + [expression.strip()]
 
 
+def run_blocks(model, hidden: torch.Tensor, blocks) -> torch.Tensor:
+    """``hidden`` ``(rows, tokens, width)``, right-padded, through transformer ``blocks`` of the
+    base ``model`` (causal attention, positions from 0)."""
+    positions = torch.arange(hidden.shape[1])[None]
+    rope = model.rotary_emb(hidden, positions)
+    for block in blocks:
+        hidden = block(hidden, position_embeddings=rope, position_ids=positions)
+    return hidden
+
+
 class FinetunedParser:
     """The local model, fine-tuned (AdamW) on the store's verified pairs.
 
@@ -145,11 +155,7 @@ class FinetunedParser:
         if missing:
             model = self.llm.model.model
             ids, mask, _ = self.padded_batch(missing)
-            hidden = model.embed_tokens(ids)
-            positions = torch.arange(ids.shape[1])[None]
-            rope = model.rotary_emb(hidden, positions)
-            for block in model.layers[:self.frozen]:
-                hidden = block(hidden, position_embeddings=rope, position_ids=positions)
+            hidden = run_blocks(model, model.embed_tokens(ids), model.layers[:self.frozen])
             for pair, states, tokens in zip(missing, hidden, mask.sum(dim=1).tolist()):
                 self._trunk[pair] = states[:tokens].clone()
         return [self._trunk[p] for p in pairs]
@@ -170,10 +176,7 @@ class FinetunedParser:
             hidden = torch.nn.utils.rnn.pad_sequence(self.trunk_states(pairs), batch_first=True)
         else:
             hidden = model.embed_tokens(ids)
-        positions = torch.arange(ids.shape[1])[None]
-        rope = model.rotary_emb(hidden, positions)
-        for block in model.layers[self.frozen:]:
-            hidden = block(hidden, position_embeddings=rope, position_ids=positions)
+        hidden = run_blocks(model, hidden, model.layers[self.frozen:])
         targets = labels[:, 1:]
         scored = targets != -100                           # position t predicts token t + 1
         states = model.norm(hidden[:, :-1][scored])

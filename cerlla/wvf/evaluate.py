@@ -37,14 +37,14 @@ def episode_layouts(tasks: Sequence[Task], env_tasks: Sequence[Task], episodes: 
                                         np.full(episodes, env_tasks.index(t)), table) for t in tasks])
 
 
-def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: int, counter: StepCounter,
-              purpose: str = "eval", loop_guard: bool = True) -> np.ndarray:
-    """Success rate of each pair ``i``: ``episodes`` episodes of ``tasks[i]``, all at once.
-
-    Each env slot plays exactly one episode (:func:`episode_layouts`: the same for every agent
-    run with the same seed), acting greedily on ``policy``'s values (through a
-    :class:`~cerlla.env.loop_guard.LoopGuard` unless ``loop_guard`` is false); every step taken
-    is added to ``counter`` under ``purpose``.
+def play_episodes(act: Callable[[np.ndarray, dict], np.ndarray], tasks: Sequence[Task], episodes: int,
+                  seed: int, counter: StepCounter, purpose: str = "eval") -> np.ndarray:
+    """Success rate of each task: ``episodes`` episodes of ``tasks[i]`` in env slots
+    ``i * episodes ...``, all at once in the batched twin, each slot playing exactly one episode
+    (:func:`episode_layouts`: the same for every agent run with the same seed).
+    ``act(active, obs)`` gives the ``(n,)`` actions of the slots ``active`` (``(n,)``, those
+    whose episode runs) from the twin's observation ``obs``; every step taken is added to
+    ``counter`` under ``purpose``.
 
     Returns ``(len(tasks),) float``: success rates in [0, 1].
     """
@@ -52,22 +52,34 @@ def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: 
         return np.zeros(0)
     env_tasks = list(dict.fromkeys(tasks))
     vec = PickUpVectorEnv(len(tasks) * episodes, tasks=env_tasks)
-    pair = np.repeat(np.arange(len(tasks)), episodes)
     obs, _ = vec.reset(seed=seed, options={"layouts": episode_layouts(tasks, env_tasks, episodes, seed)})
     running = np.ones(vec.num_envs, dtype=bool)
     won = np.zeros(vec.num_envs, dtype=bool)
     actions = np.zeros(vec.num_envs, dtype=np.int64)
-    guard = LoopGuard(vec.num_envs, enabled=loop_guard)
     while running.any():
         active = np.flatnonzero(running)
-        frames = obs["image"][active]
-        actions[active] = guard.act(active, frames, policy(frames, pair[active]))
+        actions[active] = act(active, obs)
         obs, _, terminated, truncated, info = vec.step(actions)
         counter.add(purpose, len(active))
         ended = running & (terminated | truncated)
         won[ended] = info["success"][ended]
         running &= ~ended
     return won.reshape(len(tasks), episodes).mean(axis=1)
+
+
+def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: int, counter: StepCounter,
+              purpose: str = "eval", loop_guard: bool = True) -> np.ndarray:
+    """:func:`play_episodes`, acting greedily on ``policy``'s values (through a
+    :class:`~cerlla.env.loop_guard.LoopGuard` unless ``loop_guard`` is false); pair ``i`` is
+    ``tasks[i]``.  Returns ``(len(tasks),) float``: success rates in [0, 1]."""
+    pair = np.repeat(np.arange(len(tasks)), episodes)
+    guard = LoopGuard(len(pair), enabled=loop_guard)
+
+    def act(active: np.ndarray, obs: dict) -> np.ndarray:
+        frames = obs["image"][active]
+        return guard.act(active, frames, policy(frames, pair[active]))
+
+    return play_episodes(act, tasks, episodes, seed, counter, purpose)
 
 
 def rollout_success(q_values: QFunction, tasks: Sequence[Task], trees: Sequence[Expr | None],
