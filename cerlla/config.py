@@ -34,6 +34,8 @@ def bounded(kind: type, name: str):
             raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
         if value != value:                                 # NaN
             raise argparse.ArgumentTypeError("nan is not a number")
+        if kind is float and abs(value) == float("inf"):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text}")
         if name not in BOUNDS and kind is float and value <= 0:
             raise argparse.ArgumentTypeError(f"must be above 0, got {text}")
         if low is not None and value < low or high is not None and value > high:

@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import tempfile
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
@@ -64,17 +65,40 @@ def claim_run_dir(out: Path) -> IO[str]:
 
 
 def start_run_dir(out: Path, run_files: tuple[str, ...], resume: bool, overwrite: bool) -> IO[str]:
-    """Create ``out``, lock it (:func:`claim_run_dir`; keep what it returns) and, with
-    ``overwrite`` (not ``resume``), remove the run files it holds.  Call :func:`check_run_dir`
-    first, before the work that may fail on bad input."""
+    """Create ``out``, lock it (:func:`claim_run_dir`; keep what it returns), remove the
+    half-written ``*.tmp`` files a killed owner left (the lock says none is being written now)
+    and, with ``overwrite`` (not ``resume``), remove the run files it holds.  Call
+    :func:`check_run_dir` first, before the work that may fail on bad input."""
     held = check_run_dir(out, run_files, resume, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     lock = claim_run_dir(out)
+    for stale in out.glob("*.tmp"):
+        if stale.is_file():
+            stale.unlink()
     if overwrite:
         for name in held:
             path = out / name
             shutil.rmtree(path) if path.is_dir() else path.unlink()
     return lock
+
+
+KILL_AT = "CERLLA_KILL_AT"
+"""Environment variable naming the moment at which :func:`failpoint` kills the process."""
+
+_arrivals: dict[str, int] = {}
+
+
+def failpoint(moment: str) -> None:
+    """A named moment of a long command (``atomic-save``, ``atomic-write``, ``append``,
+    ``fine-tuning``, ``rollouts``, ``parser-save``) where the crash tests end the process with
+    SIGKILL, as the kernel's OOM killer or a lost machine would: when ``$CERLLA_KILL_AT`` is
+    ``moment`` (the first arrival) or ``moment:N`` (the N-th).  Does nothing otherwise."""
+    wanted = os.environ.get(KILL_AT)
+    if not wanted or wanted.partition(":")[0] != moment:
+        return
+    _arrivals[moment] = _arrivals.get(moment, 0) + 1
+    if _arrivals[moment] == int(wanted.partition(":")[2] or 1):
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 class CheckpointError(RuntimeError):
@@ -118,6 +142,7 @@ def atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str
 
         save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
         os.chmod(tmp, 0o644)  # mkstemp makes files private; a checkpoint is meant to be shared
+        failpoint("atomic-save")
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -148,6 +173,7 @@ def atomic_write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text)
+    failpoint("atomic-write")
     os.replace(tmp, path)
 
 

@@ -121,6 +121,9 @@ class OffPolicyTrainer:
     updates: int
     wall_s: float
     last_eval: dict
+    losses: list[float]
+    """The losses of the updates since the last evaluation (their mean is logged there; saved
+    in checkpoints, so a resumed run logs the same mean)."""
 
     def epsilon(self) -> float:
         """Linearly decayed exploration rate at the current step."""
@@ -170,7 +173,7 @@ class OffPolicyTrainer:
                 "replay_added": str(self.replay.added), "counter": json.dumps(self.counter.to_dict()),
                 "updates": str(self.updates), "wall_s": repr(self.wall_s),
                 "rng": json.dumps(self.rng.bit_generator.state), "env": json.dumps(env_extra),
-                "last_eval": json.dumps(self.last_eval)}
+                "last_eval": json.dumps(self.last_eval), "losses": json.dumps(self.losses)}
         atomic_save(tensors, self.out / self.state_file, meta)
 
     def load(self) -> None:
@@ -198,6 +201,7 @@ class OffPolicyTrainer:
             setattr(self, name, value.numpy().copy())
         torch.set_rng_state(tensors["torch_rng"])
         self.rng.bit_generator.state = json.loads(meta["rng"])
+        self.losses = json.loads(meta.get("losses", "[]"))     # a checkpoint older than this key: the mean restarts
         self.counter = StepCounter(json.loads(meta["counter"]))
         self.updates, self.wall_s = int(meta["updates"]), float(meta["wall_s"])
         self.last_eval = json.loads(meta["last_eval"])
@@ -252,6 +256,7 @@ class OffPolicyTrainer:
 
     def _run(self, progress) -> dict:
         c = self.cfg
+        self.losses = []
         if c.resume and (self.out / self.state_file).exists():
             self.load()
             self.forget_log_after(self.counter["train"])
@@ -261,7 +266,7 @@ class OffPolicyTrainer:
                 progress(f"--resume: {self.out} has no checkpoint yet (the first is written at "
                          f"{min(c.checkpoint_every, c.steps):,} steps): starting from step 0")
             (self.out / self.log_file).unlink(missing_ok=True)
-        start, start_steps, losses = time.perf_counter(), self.counter["train"], []
+        start, start_steps = time.perf_counter(), self.counter["train"]
         next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
         next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every
         debt, shown_at, last_text = 0, start, "not evaluated since start"
@@ -270,7 +275,7 @@ class OffPolicyTrainer:
             debt += c.num_envs
             if self.counter["train"] >= c.learning_starts:
                 while debt >= c.steps_per_update:
-                    losses.append(self.update())
+                    self.losses.append(self.update())
                     debt -= c.steps_per_update
             else:
                 debt = 0
@@ -280,13 +285,13 @@ class OffPolicyTrainer:
                 metrics, last_text = self.evaluation_row()
                 elapsed = time.perf_counter() - start
                 row = {"env_steps": steps, "updates": self.updates, "wall_s": round(self.wall_s + elapsed, 1),
-                       "loss": round(mean_loss(losses), 5), "epsilon": round(self.epsilon(), 3), **metrics}
+                       "loss": round(mean_loss(self.losses), 5), "epsilon": round(self.epsilon(), 3), **metrics}
                 self.log(row)
-                progress(self.progress_line(steps - start_steps, elapsed, losses, last_text))
-                losses, shown_at = [], time.perf_counter()
+                progress(self.progress_line(steps - start_steps, elapsed, self.losses, last_text))
+                self.losses, shown_at = [], time.perf_counter()
             elif time.perf_counter() - shown_at >= c.progress_every:
                 shown_at = time.perf_counter()
-                progress(self.progress_line(steps - start_steps, shown_at - start, losses,
+                progress(self.progress_line(steps - start_steps, shown_at - start, self.losses,
                                             f"last evaluation: {last_text}"))
             if steps >= next_ckpt or steps >= c.steps:
                 next_ckpt += c.checkpoint_every

@@ -311,3 +311,29 @@ def test_a_state_saved_before_the_evaluation_memo_and_the_fine_tune_schedule_rea
     path = tmp_path / "state.json"
     path.write_text(json.dumps(old))
     assert read_state(path) == {**old, "eval_rates": {}, "unfitted": []}
+
+
+def test_a_fine_tuned_parser_is_checked_against_its_checksum_and_a_half_done_swap_is_undone(tmp_path):
+    """What :meth:`Learner.save_parser` leaves: the weights and their SHA-256 beside them; one
+    flipped byte is refused, and a kill between its two renames (only ``parser.old``) is
+    recovered from."""
+    from cerlla.io import CheckpointError, file_digest
+    from cerlla.parser.learn import PARSER_DIR, PARSER_WEIGHTS, parser_dir
+
+    assert parser_dir(tmp_path) is None                               # no parser yet
+    saved = tmp_path / PARSER_DIR
+    saved.mkdir()
+    weights = saved / PARSER_WEIGHTS
+    weights.write_bytes(bytes(range(256)) * 64)
+    (saved / f"{PARSER_WEIGHTS}.sha256").write_text(f"{file_digest(weights)}  {PARSER_WEIGHTS}\n")
+    assert parser_dir(tmp_path) == saved
+    saved.rename(tmp_path / f"{PARSER_DIR}.old")                      # killed between the renames
+    assert parser_dir(tmp_path) == saved and weights.exists()
+    data = bytearray(weights.read_bytes())
+    data[1000] ^= 0x10
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"model.safetensors is damaged: .*checksum"):
+        parser_dir(tmp_path)
+    weights.unlink()
+    with pytest.raises(CheckpointError, match="model.safetensors is missing"):
+        parser_dir(tmp_path)

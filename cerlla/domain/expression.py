@@ -95,6 +95,8 @@ def _tokenize(text: str) -> list[tuple[str, int]]:
 class _Parser:
     def __init__(self, text: str, operands: frozenset[str]):
         self.text, self.operands = text, operands
+        if len(text) > MAX_LENGTH:                         # before tokenizing: a megabyte is refused at once
+            self.fail(f"expression longer than {MAX_LENGTH} characters", MAX_LENGTH)
         self.tokens = _tokenize(text)
         self.i = 0
         self.open_parens = 0
@@ -153,8 +155,6 @@ class _Parser:
         return Var(tok)
 
     def parse(self) -> Expr:
-        if len(self.text) > MAX_LENGTH:
-            self.fail(f"expression longer than {MAX_LENGTH} characters", MAX_LENGTH)
         node = self.expression(0)
         tok, pos = self.peek()
         if tok == ")":
@@ -349,7 +349,7 @@ def extract_candidates(reply: str) -> list[str]:
     if text.startswith("["):
         try:
             items = json.loads(text)
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):               # not JSON, an integer too long, or nested too deep
             items = None
         if isinstance(items, list) and all(isinstance(s, str) for s in items):
             return [s.strip() for s in items]

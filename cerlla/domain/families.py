@@ -41,7 +41,7 @@ def task_of_entry(entry, where: str) -> Task:
     instruction = entry.get("instruction")
     if not isinstance(instruction, str) or not instruction.strip():
         raise TaskFileError(f"{where}: \"instruction\" must be a non-empty string")
-    if "goals" not in entry and "expression" not in entry:
+    if "goals" not in entry and entry.get("expression") is None:       # "expression": null is no expression
         raise TaskFileError(f"{where}: {instruction!r} has neither \"goals\" nor \"expression\"")
     mask = None
     if "goals" in entry:
@@ -80,6 +80,22 @@ def goal_mask_of(goals, where: str = "goals") -> int:
     return mask
 
 
+def _decode(text: str, path: Path, number: int | None = None):
+    """The JSON value of ``text`` (line ``number`` of a JSONL file, or a whole JSON file), or a
+    :class:`TaskFileError` naming the file and line: not JSON, an integer too long to convert, or
+    lists and objects nested deeper than the decoder goes."""
+    line: int | None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        problem, line = err.msg, number or err.lineno
+    except RecursionError:
+        problem, line = "nested too deeply", number
+    except ValueError as err:                              # e.g. an integer of more than 4300 digits
+        problem, line = str(err), number
+    raise TaskFileError(f"{path}{'' if line is None else f', line {line}'}: not valid JSON: {problem}")
+
+
 def load_tasks(path: str | Path) -> list[Task]:
     """The tasks of a JSON or JSONL task file, in file order; an exact repeat of an entry is
     kept once, an instruction given two different goal sets is an error."""
@@ -92,28 +108,21 @@ def load_tasks(path: str | Path) -> list[Task]:
         raise TaskFileError(f"{path}: cannot be read: {err}") from None
     entries: list[tuple[str, object]] = []
     if path.suffix == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise TaskFileError(f"{path}, line {err.lineno}: not valid JSON: {err.msg}") from None
+        data = _decode(text, path)
         if not isinstance(data, list):
             raise TaskFileError(f"{path}: a .json task file holds a list of tasks, got {type(data).__name__}")
         entries = [(f"{path}, entry {n}", entry) for n, entry in enumerate(data, start=1)]
     else:
-        for number, line in enumerate(text.splitlines(), start=1):
-            if not line.strip():
-                continue
-            try:
-                entries.append((f"{path}, line {number}", json.loads(line)))
-            except json.JSONDecodeError as err:
-                raise TaskFileError(f"{path}, line {number}: not valid JSON: {err.msg}") from None
+        for number, line in enumerate(text.split("\n"), start=1):     # not splitlines: U+2028 may be in a string
+            if line.strip():
+                entries.append((f"{path}, line {number}", _decode(line, path, number)))
     tasks: dict[str, tuple[Task, str]] = {}
     for where, entry in entries:
         task = task_of_entry(entry, where)
         if task.instruction in tasks:
             first, first_where = tasks[task.instruction]
             if first.goal_mask != task.goal_mask:
-                raise TaskFileError(f"{where}: {task.instruction!r} is also at {first_where.split(', ', 1)[1]} "
+                raise TaskFileError(f"{where}: {task.instruction!r} is also at {first_where.rsplit(', ', 1)[1]} "
                                     "with another goal set")
             continue
         tasks[task.instruction] = (task, where)

@@ -14,8 +14,8 @@ Protocols:
 - ``cerlla`` (the default, local model): the model is fine-tuned on the
   verified examples, decoding is grammar-constrained, and no step is wasted:
   candidates whose goal set equals one already tried for the task are dropped
-  (the goal set comes from the WVF's hidden map, which the parser never
-  sees), candidates no shorter than the stored example are skipped,
+  (the goal set is read off the composed WVF's values over its 18 goals, with
+  no colour or type name attached), candidates no shorter than the stored example are skipped,
   candidates run shortest first until one passes, and each stops as soon as
   its verdict is decided.  On top of those: a curriculum (unsolved tasks with
   the fewest words and attempts first), the model's temperature-0 parse as
@@ -57,7 +57,7 @@ from cerlla.domain.expression import SYMBOLS, ExpressionError, length, parse
 from cerlla.domain.families import SPLITS, split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
-from cerlla.io import check_run_dir, start_run_dir
+from cerlla.io import CheckpointError, check_run_dir, failpoint, file_digest, start_run_dir
 from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.progress import Heartbeat
@@ -67,7 +67,8 @@ STORE_FILE = "examples.jsonl"
 STATE_FILE = "state.json"
 LOG_FILE = "log.csv"
 PARSER_DIR = "parser"
-"""The fine-tuned model's weights, written when a cerlla-protocol run ends."""
+"""The fine-tuned model's weights (``model.safetensors`` and its ``.sha256``), written at each
+evaluation and when a cerlla-protocol run ends."""
 RUN_FILES = (STORE_FILE, STATE_FILE, LOG_FILE, PARSER_DIR)
 REFIT_CHECKS = 15
 """Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
@@ -313,6 +314,9 @@ class Learner:
             self.last_eval, self.evaluated_at = state["last_eval"], state["evaluated_at"]
             self.eval_row, self.eval_rates = state["eval_row"], state["eval_rates"]
             self.unfitted = [tuple(p) for p in state["unfitted"]]
+            verified_at = max((e.env_steps for e in self.store.examples.values()), default=0)
+            if verified_at > self.counter["validate"]:      # killed between an example's append and the save after it
+                self.counter.add("validate", verified_at - self.counter["validate"])
             if self.cfg.finetune:
                 self.restore_parser()
             progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
@@ -324,13 +328,18 @@ class Learner:
         return self.parser
 
     def save_parser(self) -> None:
-        """The fine-tuned weights to ``out/parser/`` (swapped in whole, so a kill leaves a loadable copy)."""
+        """The fine-tuned weights to ``out/parser/`` with the SHA-256 of ``model.safetensors``
+        beside it, swapped in whole: a kill leaves the old copy or the new (``parser.old``
+        between the two renames, which :func:`parser_dir` takes back)."""
         final, tmp, old = (self.out / PARSER_DIR, self.out / f"{PARSER_DIR}.tmp", self.out / f"{PARSER_DIR}.old")
         shutil.rmtree(tmp, ignore_errors=True)
         self.finetuned.llm.model.save_pretrained(tmp)
         self.finetuned.llm.tokenizer.save_pretrained(tmp)
+        weights = tmp / PARSER_WEIGHTS
+        weights.with_name(f"{PARSER_WEIGHTS}.sha256").write_text(f"{file_digest(weights)}  {PARSER_WEIGHTS}\n")
         if final.exists():
             final.rename(old)
+        failpoint("parser-save")
         tmp.rename(final)
         shutil.rmtree(old, ignore_errors=True)
 
@@ -339,8 +348,8 @@ class Learner:
         fine-tuning until the greedy parse reproduces the store, which may have grown since."""
         from transformers import AutoModelForCausalLM
 
-        saved = self.out / PARSER_DIR
-        if saved.exists():
+        saved = parser_dir(self.out)
+        if saved is not None:
             weights = AutoModelForCausalLM.from_pretrained(saved, dtype=torch.float32).state_dict()
             self.finetuned.llm.model.load_state_dict(weights)
         if len(self.store):
@@ -502,9 +511,11 @@ class Learner:
 
         c = self.cfg
         with self.timed("rollouts"):
-            return validate(self.wvf.q_values, task, tree, self.rollouts, threshold, seed=seed, counter=self.counter,
-                            symbols=self.wvf.basis, stop_early=c.sequential, stop_on_pass=stop_on_pass,
-                            loop_guard=c.loop_guard, order=order)
+            trial = validate(self.wvf.q_values, task, tree, self.rollouts, threshold, seed=seed, counter=self.counter,
+                             symbols=self.wvf.basis, stop_early=c.sequential, stop_on_pass=stop_on_pass,
+                             loop_guard=c.loop_guard, order=order)
+        failpoint("rollouts")                                    # steps counted, not saved yet
+        return trial
 
     def challenged(self, task: Task, text: str, trial, seed: int, rest: list):
         """The candidate that passed (``text``; ``trial``, its :class:`Validation` on all
@@ -555,6 +566,7 @@ class Learner:
         while rounds < max_rounds:
             rounds += 1
             loss = self.finetuned.fit(new)
+            failpoint("fine-tuning")
             if self.finetuned.reproduces(check):
                 break
         self.unfitted = []
@@ -830,8 +842,9 @@ def read_state(path: Path) -> dict:
     """A run's ``state.json``, or a ValueError naming the file and what is wrong with it."""
     try:
         state = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not a readable run state ({err}); --overwrite starts the run again") from None
+    except (OSError, ValueError, RecursionError) as err:   # ValueError: bad JSON or UTF-8, a 5,000-digit number
+        raise ValueError(f"{path}: not a readable run state ({type(err).__name__}: {str(err)[:200]}); "
+                         "--overwrite starts the run again") from None
     if not isinstance(state, dict):
         raise ValueError(f"{path}: a run state is a JSON object, got {type(state).__name__}")
     for key in state:
@@ -873,6 +886,28 @@ def audit_examples(run_dir: str | Path) -> list[dict]:
     return rows
 
 
+PARSER_WEIGHTS = "model.safetensors"
+
+
+def parser_dir(run: Path) -> Path | None:
+    """The run's fine-tuned parser folder (``run/parser``), checked against the SHA-256 saved
+    beside its weights (a :class:`~cerlla.io.CheckpointError` if it does not match); ``None`` if
+    the run has none yet.  A kill between :meth:`Learner.save_parser`'s two renames leaves only
+    ``parser.old``: it is put back."""
+    saved, old = run / PARSER_DIR, run / f"{PARSER_DIR}.old"
+    if not saved.exists() and old.exists():
+        old.rename(saved)
+    if not saved.exists():
+        return None
+    weights, sidecar = saved / PARSER_WEIGHTS, saved / f"{PARSER_WEIGHTS}.sha256"
+    if not weights.exists():
+        raise CheckpointError(f"{weights} is missing: --overwrite starts the run again")
+    if sidecar.exists() and file_digest(weights) != sidecar.read_text().split()[0]:
+        raise CheckpointError(f"{weights} is damaged: it does not match the checksum it was saved with ({sidecar.name}); "
+                              "restore it, or resume the run without it (delete the folder: the store refits it)")
+    return saved
+
+
 def load_run_parser(run_dir: str | Path):
     """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
     else its language model with its example store in the prompt."""
@@ -884,9 +919,11 @@ def load_run_parser(run_dir: str | Path):
     store = ExampleStore(run / STORE_FILE)
     parser: FinetunedParser | InContextParser
     if cfg.finetune:
-        if not (run / PARSER_DIR).exists():
-            raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written when the run ends)")
-        parser = FinetunedParser(LocalModel(path=run / PARSER_DIR), store, constrained=cfg.constrained)
+        saved = parser_dir(run)
+        if saved is None:
+            raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written at its first "
+                                    "evaluation and when the run ends)")
+        parser = FinetunedParser(LocalModel(path=saved), store, constrained=cfg.constrained)
     else:
         parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
                                  constrained=cfg.constrained)

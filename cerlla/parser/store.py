@@ -56,6 +56,10 @@ def example_of(entry) -> Example:
             raise ValueError(f"missing key {key!r}")
         if not isinstance(entry[key], kind) or isinstance(entry[key], bool):
             raise ValueError(f"{key!r} has the wrong type ({type(entry[key]).__name__})")
+    if not 0 <= entry["success"] <= 1:                     # NaN fails both
+        raise ValueError(f"'success' is a rate in [0, 1], got {entry['success']}")
+    if entry["env_steps"] < 0:
+        raise ValueError(f"'env_steps' is a step count, got {entry['env_steps']}")
     parse(entry["expression"])                             # an ExpressionError (a ValueError) names the position
     return Example(**entry)
 
@@ -79,14 +83,18 @@ class ExampleStore:
         from cerlla.io import atomic_write_text
 
         assert self.path is not None                       # only a store backed by a file is loaded
-        text = self.path.read_text()
-        lines = text.splitlines()
+        try:
+            text = self.path.read_text()
+        except UnicodeDecodeError as err:
+            number = self.path.read_bytes().count(b"\n", 0, err.start) + 1
+            raise ValueError(f"{self.path}, line {number}: not a verified example (not UTF-8 text: {err.reason})") from None
+        lines = text.split("\n")                           # not splitlines: U+2028 may be in a string
         for number, line in enumerate(lines, start=1):
             if not line.strip():
                 continue
             try:
                 self._keep(example_of(json.loads(line)))
-            except (json.JSONDecodeError, TypeError, ValueError) as err:
+            except (TypeError, ValueError, RecursionError) as err:    # RecursionError: nested too deeply
                 torn = number == len(lines) and not text.endswith("\n") and isinstance(err, json.JSONDecodeError)
                 if not torn:
                     raise ValueError(f"{self.path}, line {number}: not a verified example ({err})") from None
@@ -112,8 +120,14 @@ class ExampleStore:
         """Store ``example`` unless the instruction already has one at most as long; True if kept."""
         kept = self._keep(example)
         if kept and self.path:
+            from cerlla.io import failpoint
+
+            line = json.dumps(asdict(example)) + "\n"
             with self.path.open("a") as f:
-                f.write(json.dumps(asdict(example)) + "\n")
+                f.write(line[: len(line) // 2])
+                f.flush()
+                failpoint("append")                    # the crash tests' torn line
+                f.write(line[len(line) // 2:])
         return kept
 
     def pairs(self) -> list[tuple[str, str]]:

@@ -346,11 +346,13 @@ class Pretrainer(OffPolicyTrainer):
     # ------------------------------------------------------------ checkpoints
 
     def save(self) -> None:
-        """Write the training state, then the WVF (each atomically)."""
-        super().save()
+        """Write the WVF, then the training state (each atomically): a kill between the two
+        resumes from the older state and, resuming exactly, writes the same WVF again (in the
+        other order, a kill after the last state would leave the WVF one checkpoint behind)."""
         save_wvf(self.out, self.online, self.symbol_map, self.counter["train"], self.cfg.seed,
                  extra={"config": asdict(self.cfg), "counter": self.counter.to_dict(),
                         "wall_s": round(self.wall_s, 1), "basis": self.last_eval})
+        super().save()
 
     # ------------------------------------------------------------ the run
 
