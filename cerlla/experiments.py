@@ -132,39 +132,60 @@ def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: boo
     Each writes ``run_dir/stdout.log``; its last JSON line becomes ``run_dir/summary.json``
     (which marks the trial finished: finished trials are skipped).  A run directory with
     something in it but no summary is an unfinished trial: without ``resume`` it is an error,
-    raised before any trial starts.  Every process gets ``cores / jobs`` threads, counting the
-    cores this process may run on (``taskset``, a batch system's CPU set), not the machine's.
+    raised before any trial starts.  A trial that fails (or Ctrl-C) stops the others, which
+    ``--resume`` then continues from their last saves.  Every process gets ``cores / jobs``
+    threads, counting the cores this process may run on (``taskset``, a batch system's CPU
+    set), not the machine's.
     """
+    import threading
+    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+
+    from cerlla.io import atomic_write_text
+
     queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
     for _, run_dir, _ in queue:
         if not resume and run_dir.exists() and any(run_dir.iterdir()):
             raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
     threads = str(max(1, usable_cores() // max(1, jobs)))
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
-    running: list[tuple[subprocess.Popen[bytes], str, Path, float]]
-    total, running, done = len(queue), [], 0
-    while queue or running:
-        while queue and len(running) < jobs:
-            name, run_dir, args = queue.pop(0)
-            run_dir.mkdir(parents=True, exist_ok=True)
-            with (run_dir / "stdout.log").open("a") as log:       # the child keeps its own handle
-                cmd = [sys.executable, "-m", "cerlla", *args]
-                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-            running.append((proc, name, run_dir, time.perf_counter()))
-            progress(f"started {name}: cerlla {' '.join(args)}")
-        time.sleep(1.0)
-        for item in list(running):
-            proc, name, run_dir, start = item
-            if proc.poll() is None:
-                continue
-            running.remove(item)
-            lines = (run_dir / "stdout.log").read_text().splitlines()
-            result = next((line for line in reversed(lines) if line.startswith("{")), None)
-            if proc.returncode != 0 or result is None:
-                raise RuntimeError(f"{name} failed (exit {proc.returncode}); see {run_dir / 'stdout.log'}")
-            (run_dir / SUMMARY_FILE).write_text(result)
-            done += 1
-            progress(f"finished {name} in {time.perf_counter() - start:,.0f} s ({done}/{total}): {result}")
+    running: dict[str, subprocess.Popen[bytes]] = {}
+    finished: list[str] = []
+    stopping, starting = threading.Event(), threading.Lock()
+
+    def trial(name: str, run_dir: Path, args: list[str]) -> None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        with starting:                                          # none starts once the others are being stopped
+            if stopping.is_set():
+                return
+            with (run_dir / "stdout.log").open("a") as log:   # the child keeps its own handle
+                running[name] = subprocess.Popen([sys.executable, "-m", "cerlla", *args], stdout=log,
+                                                 stderr=subprocess.STDOUT, env=env)
+        progress(f"started {name}: cerlla {' '.join(args)}")
+        code = running[name].wait()
+        lines = (run_dir / "stdout.log").read_text().splitlines()
+        result = next((line for line in reversed(lines) if line.startswith("{")), None)
+        if code != 0 or result is None:
+            raise RuntimeError(f"{name} failed (exit {code}); see {run_dir / 'stdout.log'}")
+        atomic_write_text(run_dir / SUMMARY_FILE, result)
+        finished.append(name)
+        progress(f"finished {name} in {time.perf_counter() - start:,.0f} s ({len(finished)}/{len(queue)}): {result}")
+
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+    futures = [pool.submit(trial, *t) for t in queue]
+    try:
+        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+        for future in done:
+            future.result()                                     # the first failure, raised here
+    finally:                                                    # done, failed or interrupted: stop the rest
+        with starting:
+            stopping.set()
+            for future in futures:
+                future.cancel()
+            for proc in running.values():
+                if proc.poll() is None:
+                    proc.terminate()
+        pool.shutdown(wait=True)
 
 
 def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
@@ -179,19 +200,32 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
         extra_args(cfg, agent)
     out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     out.mkdir(parents=True, exist_ok=True)
+    from cerlla.io import claim_run_dir
+
+    lock = claim_run_dir(out)                                # a second experiment on the same --out is refused
+    try:
+        trials = experiment_trials(cfg, agents, out)
+        run_trials(trials, cfg.jobs, cfg.resume, progress)
+    finally:
+        lock.close()
+    return plot_experiment(out)
+
+
+def experiment_trials(cfg: ExperimentConfig, agents: list[str], out: Path) -> list[tuple[str, Path, list[str]]]:
+    """Check ``out`` against the experiment it holds, record this one, and list its trials."""
+    from cerlla.io import atomic_write_text
+
     record = out / "experiment.json"
     before = json.loads(record.read_text()) if record.exists() else {}
     views = baseline_views(out, before)
     if views and views != {cfg.baseline_view}:
         view = sorted(views - {cfg.baseline_view})[0]
         raise ValueError(f"{out}'s baselines see the {view!r} view: pass --baseline-view {view}, or another --out")
-    record.write_text(json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
-                                  "baseline_view": cfg.baseline_view}))
-    trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))   # seed by seed, so
-              for seed in range(cfg.trials) for agent in agents if agent != "oracle"        # a cut run has every
-              for run_dir in [out / agent / f"trial-{seed}"]]                               # agent's first trials
-    run_trials(trials, cfg.jobs, cfg.resume, progress)
-    return plot_experiment(out)
+    atomic_write_text(record, json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
+                                          "baseline_view": cfg.baseline_view}))
+    return [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))    # seed by seed, so
+            for seed in range(cfg.trials) for agent in agents if agent != "oracle"         # a cut run has every
+            for run_dir in [out / agent / f"trial-{seed}"]]                                # agent's first trials
 
 
 # ---------------------------------------------------------------- curves and figures

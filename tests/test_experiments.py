@@ -272,3 +272,26 @@ def test_an_experiment_recorded_before_the_view_flag_keeps_its_checkpoints_view(
     assert log.read_text() == before and "baseline_view" not in json.loads(record.read_text())
     assert run_experiment(tiny(tmp_path, trials=1, resume=True, baseline_view="room"),
                           progress=lambda _: None)["baseline/train"]["trials"] == 1
+
+
+@pytest.mark.slow
+def test_a_failed_trial_stops_the_others_and_a_second_experiment_on_the_same_out_is_refused(tmp_path):
+    """One trial fails at once (a flag out of bounds); its sibling, a pretraining of a million
+    steps, is stopped instead of left running; neither is marked finished."""
+    from cerlla.experiments import run_trials
+    from cerlla.io import claim_run_dir
+
+    long, bad = tmp_path / "long", tmp_path / "bad"
+    trials = [("long", long, ["pretrain", "--steps", "1000000", "--num-envs", "4", "--out", str(long)]),
+              ("bad", bad, ["pretrain", "--steps", "0", "--out", str(bad)])]
+    started = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"bad failed \(exit 2\)"):
+        run_trials(trials, jobs=2, resume=False, progress=lambda line: None)
+    assert time.monotonic() - started < 120                     # not the million steps
+    assert not (long / SUMMARY_FILE).exists() and not (bad / SUMMARY_FILE).exists()
+    held = claim_run_dir(tmp_path)                              # as a running experiment holds its --out
+    try:
+        with pytest.raises(ValueError, match="is in use by process"):
+            run_experiment(ExperimentConfig(agents="baseline", trials=1, out=str(tmp_path), resume=True))
+    finally:
+        held.close()
