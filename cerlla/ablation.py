@@ -21,7 +21,8 @@ import numpy as np
 
 from cerlla.config import arg
 from cerlla.experiments import SUMMARY_FILE, run_trials
-from cerlla.parser.learn import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD, STATE_FILE
+from cerlla.parser.protocol import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD
+from cerlla.parser.run import STATE_FILE
 
 
 def variant_flags() -> dict[str, list[str]]:

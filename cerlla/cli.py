@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,6 +46,21 @@ def run_tasks(cfg: TasksConfig) -> None:
 
 # ---------------------------------------------------------------- episode
 
+def check_out_file(out: str) -> None:
+    """A ValueError naming ``--out`` unless a file can be written there: called before the work
+    whose result it is, so that a missing folder is said at once, not after the episode."""
+    path = Path(out)
+    folder = path.parent
+    if path.is_dir():
+        raise ValueError(f"--out {out} is a directory: give a file name, e.g. --out {path / 'episode.gif'}")
+    if not folder.exists():
+        raise ValueError(f"--out {out}: the folder {folder} does not exist; create it or choose another --out")
+    if not folder.is_dir():
+        raise ValueError(f"--out {out}: {folder} is a file, not a folder; choose another --out")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: the folder {folder} is not writable; choose another --out")
+
+
 @dataclass
 class EpisodeConfig:
     """Play one episode in the Minigrid environment and save it as a GIF."""
@@ -61,6 +77,7 @@ def run_episode(cfg: EpisodeConfig) -> None:
     from cerlla.env.pickup import PickUpObjectEnv
     from cerlla.env.render import caption_frame, save_gif
 
+    check_out_file(cfg.out)
     env = PickUpObjectEnv(task=cfg.task)
     obs, _ = env.reset(seed=cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -109,7 +126,7 @@ class EvaluateConfig:
 
 def run_evaluate(cfg: EvaluateConfig) -> None:
     if cfg.run:
-        from cerlla.parser.learn import evaluate_run
+        from cerlla.parser.evaluation import evaluate_run
 
         result = evaluate_run(cfg.run, cfg.episodes, cfg.seed, cfg.loop_guard, cfg.family)
         summary = {name: {k: round(v[k], 4) for k in ("eval_mean", "oracle_mean")} for name, v in result.items()}
@@ -139,10 +156,11 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
 
         train = {"gamma": PretrainConfig.gamma, "penalty": PretrainConfig.penalty, **wvf.pretrain_config}
         q_values = partial(optimal_q, gamma=train["gamma"], penalty=train["penalty"])
+    family = family_tasks(cfg.family or "paper") if cfg.oracle else []      # a bad task file: said before the work
     counter, start = StepCounter(), time.perf_counter()
     basis = basis_success(q_values, cfg.episodes, cfg.seed, counter, loop_guard=cfg.loop_guard)
-    tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, family_tasks(cfg.family or "paper"),
-                            loop_guard=cfg.loop_guard) if cfg.oracle else {})
+    tasks = (oracle_success(q_values, cfg.episodes, cfg.seed + 1, counter, family, loop_guard=cfg.loop_guard)
+             if cfg.oracle else {})
     scores = list((tasks or basis).values())
     result = {"basis": basis, "tasks": tasks, "mean": float(np.mean(scores)),
               "pretrain_steps": wvf.pretrain_steps, "eval_steps": counter["eval"], "loop_guard": cfg.loop_guard,
@@ -183,6 +201,7 @@ def run_render(cfg: RenderConfig) -> None:
     from cerlla.wvf.checkpoint import load_wvf
     from cerlla.wvf.compose import action_values
 
+    check_out_file(cfg.out)
     wvf = load_wvf(cfg.wvf)
     tree = parse(cfg.expression)
     env = PickUpObjectEnv(task=cfg.task)
@@ -447,7 +466,7 @@ def run_parse(cfg: ParseConfig) -> None:
     from collections import Counter
 
     from cerlla.domain.families import family_tasks, split_tasks
-    from cerlla.parser.learn import audit_examples, judged, load_run_parser, run_config
+    from cerlla.parser.run import audit_examples, judged, load_run_parser, run_config
 
     run = run_config(cfg.run)
     train, held_out = split_tasks(run.family, run.tasks, run.seed, run.task_ids)
@@ -458,7 +477,7 @@ def run_parse(cfg: ParseConfig) -> None:
         tasks = {t.instruction: t for t in family_tasks(cfg.family or run.family)}
         instructions = list(tasks) if cfg.all else list(cfg.instructions)
         if not instructions:
-            raise SystemExit("cerlla parse: give instructions, or --all, or --examples")
+            raise ValueError("give instructions, or --all, or --examples")
         parser, wvf = load_run_parser(cfg.run)
         rows = [{**row, **judged(row["goals"], tasks.get(row["instruction"]))}
                 for row in parser.parse(instructions, wvf, beam=0 if cfg.all else cfg.beam)]
@@ -552,7 +571,7 @@ def _commands() -> dict[str, tuple[type, Callable]]:
     from cerlla.ablation import AblationConfig
     from cerlla.baseline.train import BaselineConfig
     from cerlla.experiments import ExperimentConfig
-    from cerlla.parser.learn import LearnConfig
+    from cerlla.parser.protocol import LearnConfig
     from cerlla.wvf.pretrain import PretrainConfig
 
     more = {"pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
@@ -585,6 +604,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def error_message(err: Exception) -> str:
+    """The one line a failed command prints: the message it was raised with, or for an error of
+    the operating system (``[Errno 2]``-style, with no message of cerlla's), the file and its problem."""
+    if isinstance(err, OSError) and err.strerror:
+        return f"{err.filename}: {err.strerror}" if err.filename else err.strerror
+    return str(err.args[0]) if err.args else str(err)
+
+
+DEBUG = "CERLLA_DEBUG"
+"""Set (to anything), a failure shows its traceback instead of the one-line error."""
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cfg = config_from_args(args._config_cls, args)
@@ -592,8 +623,10 @@ def main(argv: list[str] | None = None) -> int:
         args._run(cfg)
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
-    except (KeyError, ValueError, RuntimeError, FileNotFoundError) as err:
-        print(f"cerlla {args.command}: error: {err.args[0] if err.args else err}", file=sys.stderr)
+    except (KeyError, ValueError, RuntimeError, OSError) as err:
+        if os.environ.get(DEBUG):
+            raise
+        print(f"cerlla {args.command}: error: {error_message(err)}", file=sys.stderr)
         return 2
     return 0
 

@@ -75,3 +75,22 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
 
 def config_from_args(config_cls: type, args: argparse.Namespace):
     return config_cls(**{f.name: getattr(args, f.name) for f in fields(config_cls)})
+
+
+def check_values(config_cls: type, values: dict, where: str) -> None:
+    """A ValueError naming ``where`` and the key unless every value of ``values`` whose key is a
+    field of ``config_cls`` (a dataclass) has the field's type (``None`` for an optional one; an
+    int for a float)."""
+    hints = typing.get_type_hints(config_cls)
+    for f in fields(config_cls):
+        if f.name not in values:
+            continue
+        kind, value = hints[f.name], values[f.name]
+        kinds = typing.get_args(kind) if typing.get_origin(kind) in (typing.Union, types.UnionType) else (kind,)
+        allowed = tuple(k for k in kinds if isinstance(k, type))
+        if float in allowed:
+            allowed += (int,)
+        if not isinstance(value, allowed) or isinstance(value, bool) and bool not in allowed:
+            names = " or ".join("null" if k is type(None) else k.__name__ for k in kinds if isinstance(k, type))
+            raise ValueError(f"{where}: {f.name!r} is {type(value).__name__} {value!r:.40}, not {names}")
+

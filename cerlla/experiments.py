@@ -91,7 +91,7 @@ def extra_args(cfg: ExperimentConfig, agent: str) -> list[str]:
     starts (a ValueError names the flag that is unknown or the experiment's own)."""
     from cerlla.baseline.train import BaselineConfig
     from cerlla.config import add_config
-    from cerlla.parser.learn import LearnConfig
+    from cerlla.parser.protocol import LearnConfig
 
     option, command = ("learn-args", "learn") if agent == "cerlla" else ("baseline-args", "train-baseline")
     args = shlex.split(cfg.learn_args if agent == "cerlla" else cfg.baseline_args)
@@ -126,6 +126,16 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def unfinished(trials: list[tuple[str, Path, list[str]]], resume: bool) -> list[tuple[str, Path, list[str]]]:
+    """The trials without a ``summary.json``; a FileExistsError if one of them has started and
+    ``resume`` is off (an unfinished trial is only ever continued)."""
+    queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
+    for _, run_dir, _ in queue:
+        if not resume and run_dir.exists() and any(run_dir.iterdir()):
+            raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
+    return queue
+
+
 def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: bool, progress=print) -> None:
     """Run ``(name, run_dir, cerlla arguments)`` trials as processes, ``jobs`` at a time.
 
@@ -142,10 +152,7 @@ def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: boo
 
     from cerlla.io import atomic_write_text
 
-    queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
-    for _, run_dir, _ in queue:
-        if not resume and run_dir.exists() and any(run_dir.iterdir()):
-            raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
+    queue = unfinished(trials, resume)
     threads = str(max(1, usable_cores() // max(1, jobs)))
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
     running: dict[str, subprocess.Popen[bytes]] = {}
@@ -221,11 +228,13 @@ def experiment_trials(cfg: ExperimentConfig, agents: list[str], out: Path) -> li
     if views and views != {cfg.baseline_view}:
         view = sorted(views - {cfg.baseline_view})[0]
         raise ValueError(f"{out}'s baselines see the {view!r} view: pass --baseline-view {view}, or another --out")
+    trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))   # seed by seed, so
+              for seed in range(cfg.trials) for agent in agents if agent != "oracle"        # a cut run has every
+              for run_dir in [out / agent / f"trial-{seed}"]]                               # agent's first trials
+    unfinished(trials, cfg.resume)                           # refused before the record changes
     atomic_write_text(record, json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
                                           "baseline_view": cfg.baseline_view}))
-    return [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))    # seed by seed, so
-            for seed in range(cfg.trials) for agent in agents if agent != "oracle"         # a cut run has every
-            for run_dir in [out / agent / f"trial-{seed}"]]                                # agent's first trials
+    return trials
 
 
 # ---------------------------------------------------------------- curves and figures
@@ -318,10 +327,11 @@ def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
     """A trial's last evaluation, task by task: ``{split: {instruction: success}}`` (from a cerlla
     run's ``state.json``, a baseline's checkpoint; empty when the trial has none yet)."""
     if agent == "cerlla":
-        from cerlla.parser.learn import STATE_FILE as LEARN_STATE
+        from cerlla.parser.run import STATE_FILE as LEARN_STATE
+        from cerlla.parser.run import read_state
 
         path = run_dir / LEARN_STATE
-        last_eval = json.loads(path.read_text())["last_eval"] if path.exists() else {}
+        last_eval = read_state(path)["last_eval"] if path.exists() else {}
     else:
         from cerlla.baseline.train import STATE_FILE
         from cerlla.io import read_safetensors
@@ -336,7 +346,7 @@ def task_success_rows(run_dir: str | Path) -> list[dict]:
     task and split: ``{"task", "instruction", "right_objects", "split", "success"}``, in task order."""
     from cerlla.baseline.train import STATE_FILE
     from cerlla.domain.tasks import TASKS
-    from cerlla.parser.learn import STATE_FILE as LEARN_STATE
+    from cerlla.parser.run import STATE_FILE as LEARN_STATE
 
     run_dir = Path(run_dir)
     agent = "cerlla" if (run_dir / LEARN_STATE).exists() else "baseline" if (run_dir / STATE_FILE).exists() else None

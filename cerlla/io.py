@@ -205,11 +205,18 @@ def read_safetensors(path: Path, tensors: bool = True) -> tuple[dict[str, torch.
         loaded = load_file(str(path)) if tensors else {}
     except (SafetensorError, OSError, ValueError) as err:
         raise CheckpointError(f"{path} is corrupted or not a safetensors file: {err}") from err
-    damaged = f"{path} is damaged: its {{}} does not match the checksum it was saved with; restore it or train it again"
     if tensors and CHECKSUM_KEY in metadata and tensor_digest(loaded) != metadata[CHECKSUM_KEY]:
-        raise CheckpointError(damaged.format("tensor data"))
-    sidecar = path.with_name(path.name + ".sha256")
-    if tensors and CHECKSUM_KEY not in metadata and sidecar.exists():
-        if file_digest(path) != sidecar.read_text().split()[0]:
-            raise CheckpointError(damaged.format(f"content ({sidecar.name})"))
+        raise CheckpointError(f"{path} is damaged: its tensor data does not match the checksum it was saved with; "
+                              "restore it or train it again")
+    if tensors and CHECKSUM_KEY not in metadata:
+        check_sidecar(path)
     return loaded, metadata
+
+
+def check_sidecar(path: Path) -> None:
+    """A :class:`CheckpointError` if a ``PATH.sha256`` beside ``path`` holds another SHA-256
+    than its bytes' (an empty one matches nothing); nothing if there is none."""
+    sidecar = path.with_name(path.name + ".sha256")
+    if sidecar.exists() and file_digest(path) != (sidecar.read_text().split() or [""])[0]:
+        raise CheckpointError(f"{path} is damaged: its content ({sidecar.name}) does not match the checksum it was "
+                              "saved with; restore it or train it again")

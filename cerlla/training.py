@@ -16,6 +16,7 @@ the subclass's loop).  Steps are counted under ``"train"``; evaluation apart.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import Field, asdict, dataclass, fields
 from pathlib import Path
@@ -105,6 +106,8 @@ class OffPolicyTrainer:
     state_file: str = "train_state.safetensors"
     log_file: str = "log.csv"
     log_fields: tuple[str, ...] = ()
+    extra_files: tuple[str, ...] = ()
+    """The run's other files and folders (``--overwrite`` removes them with the state and the log)."""
     resume_keys: tuple[str, ...] = ()
     """Config fields a resumed run must share with the saved one."""
     loop_arrays: tuple[str, ...] = ()
@@ -124,6 +127,11 @@ class OffPolicyTrainer:
     losses: list[float]
     """The losses of the updates since the last evaluation (their mean is logged there; saved
     in checkpoints, so a resumed run logs the same mean)."""
+
+    @property
+    def run_files(self) -> tuple[str, ...]:
+        """Everything the run writes in ``out``."""
+        return (self.state_file, self.log_file, *self.extra_files)
 
     def epsilon(self) -> float:
         """Linearly decayed exploration rate at the current step."""
@@ -181,9 +189,11 @@ class OffPolicyTrainer:
         tensors, meta = read_safetensors(self.out / self.state_file)
         saved = json.loads(meta["config"])
         defaults = {f.name: f.default for f in fields(self.cfg)}    # a key newer than the run: its default then
-        mismatched = {k for k in self.resume_keys if saved.get(k, defaults[k]) != getattr(self.cfg, k)}
+        mismatched = sorted(k for k in self.resume_keys if saved.get(k, defaults[k]) != getattr(self.cfg, k))
         if mismatched:
-            raise CheckpointError(f"cannot resume {self.out}: {', '.join(sorted(mismatched))} differ from the saved run")
+            raise CheckpointError(f"cannot resume {self.out}: it was started with other settings: " + ", ".join(
+                f"{k} (--{k.replace('_', '-')} {saved.get(k, defaults[k])}, now {getattr(self.cfg, k)})"
+                for k in mismatched))
 
         def group(prefix):
             return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
@@ -248,7 +258,7 @@ class OffPolicyTrainer:
     def run(self, progress=print) -> dict:
         """Train to ``steps``, evaluating, logging and checkpointing as the config says; the
         summary.  The run directory is locked while it runs (:func:`~cerlla.io.claim_run_dir`)."""
-        lock = start_run_dir(self.out, (self.state_file, self.log_file), self.cfg.resume, self.cfg.overwrite)
+        lock = start_run_dir(self.out, self.run_files, self.cfg.resume, self.cfg.overwrite)
         try:
             return self._run(progress)
         finally:
@@ -265,7 +275,9 @@ class OffPolicyTrainer:
             if c.resume:                                   # killed before its first checkpoint: say so, start anew
                 progress(f"--resume: {self.out} has no checkpoint yet (the first is written at "
                          f"{min(c.checkpoint_every, c.steps):,} steps): starting from step 0")
-            (self.out / self.log_file).unlink(missing_ok=True)
+            for name in (self.log_file, *self.extra_files):   # what a killed life before it left
+                path = self.out / name
+                shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
         start, start_steps = time.perf_counter(), self.counter["train"]
         next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
         next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every

@@ -216,6 +216,33 @@ def campaign(command: str, root: Path, kills: list[str | float], straight: Path 
     return lives, check_lives(command, out, lives, straight)
 
 
+def random_kills(command: str, root: Path, count: int, rng, straight: Life) -> tuple[list[tuple], list[str]]:
+    """``count`` SIGKILLs of ``command``, each at a time drawn uniformly between 1 s and the
+    ``straight`` (uninterrupted) run's duration after a life's start; a life that ends first is
+    no kill, and the next kills go to a fresh run.  ``(table rows, problems)``."""
+    rows, problems, kills, chain = [], [], 0, 0
+    while kills < count:
+        out, lives = root / f"chain-{chain}" / "run", []
+        while kills < count:
+            lives.append(run_life(command, out, resume=bool(lives), kill_after_s=round(rng.uniform(1.0, straight.seconds), 1)))
+            if lives[-1].killed_at is None:                     # it ended before its kill
+                break
+            kills += 1
+            tail = lives[-1].output.strip().splitlines()[-1:] or ["(nothing yet)"]
+            record = lives[-1].record
+            rows.append((command, chain, lives[-1].killed_at, record["steps"], len(record.get("examples", {})) or "-",
+                         tail[0][:90]))
+        if lives[-1].killed_at is not None:
+            lives.append(run_life(command, out, resume=True))
+        found = check_lives(command, out, lives, root / "straight")
+        problems += found
+        end = lives[-1].record
+        rows.append((command, chain, "- (ran to the end)", end["steps"], len(end.get("examples", {})) or "-",
+                     "checks passed" if not found else "; ".join(found)))
+        chain += 1
+    return rows, problems
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kills", type=int, default=20, help="random kills, spread evenly over the four commands")
@@ -229,33 +256,34 @@ def main() -> None:
     rng = random.Random(args.seed)
     root = Path(args.root)
     shutil.rmtree(root, ignore_errors=True)
-    rows, total_problems = [], 0
+    rows, problems, durations = [], [], {}
     per = [args.kills // len(COMMANDS) + (i < args.kills % len(COMMANDS)) for i in range(len(COMMANDS))]
     for command, count in zip(COMMANDS, per):
         straight = run_life(command, root / command / "straight", resume=False)
         assert straight.returncode == 0, straight.output[-2000:]
-        kills = [round(rng.uniform(1.0, straight.seconds), 1) for _ in range(count)]
-        lives, problems = campaign(command, root / command, kills, root / command / "straight")
-        total_problems += len(problems)
-        for life in lives[:-1]:
-            record = life.record
-            rows.append((command, life.killed_at, record["steps"], len(record.get("examples", {})) or "-"))
-        end = lives[-1].record
-        print(f"{command}: uninterrupted {straight.seconds:.0f} s, kills at {kills}: "
-              f"{'OK' if not problems else problems}", flush=True)
-        rows.append((command, f"end ({'checks passed' if not problems else '; '.join(problems)})", end["steps"],
-                     len(end.get("examples", {})) or "-"))
+        durations[command] = straight.seconds
+        found_rows, found = random_kills(command, root / command, count, rng, straight)
+        rows += found_rows
+        problems += found
+        print(f"{command}: uninterrupted {straight.seconds:.0f} s, {count} kills: {found or 'OK'}", flush=True)
     if args.markdown:
         lines = [f"# SIGKILL at random moments: {args.kills} kills, seed {args.seed}", "",
                  f"Written by `python -m tests.crash --kills {args.kills} --seed {args.seed} --markdown {args.markdown}` "
-                 f"on {time.strftime('%Y-%m-%d')} (2-core CPU machine).  Each command ran once uninterrupted, then "
-                 "again killed (whole process group, SIGKILL) at times drawn uniformly over the uninterrupted run's "
-                 "duration, each life resumed with `--resume`; checks: see `tests/crash.py`.", "",
-                 "| command | killed at (since the life's start) | steps on record | examples on record |", "|---|---|---|---|"]
-        lines += [f"| {c} | {k} | {s if s is not None else 'none yet'} | {e} |" for c, k, s, e in rows]
-        lines += ["", f"Problems found: {total_problems}."]
+                 f"on {time.strftime('%Y-%m-%d')} (2-core CPU machine, beside other jobs).  Each command (in the small "
+                 "configuration of `tests/crash.py`) ran once uninterrupted ("
+                 + ", ".join(f"{c} {d:.0f} s" for c, d in durations.items()) + "), then again, its whole process group "
+                 "killed with SIGKILL at a time drawn uniformly between 1 s and that duration after each life's start, "
+                 "each next life resumed with `--resume`; a life that ended before its kill is no kill, and the next "
+                 "kills went to a fresh run (chain).  Checks after each run's end (`tests/crash.py`): no verified example "
+                 "lost, each life resumed at exactly the steps on record, the trainers' final state tensors and logs and "
+                 "the experiment trial's summary equal to the uninterrupted run's.", "",
+                 "| command | run | killed at (since the life's start) | steps on record | examples on record | "
+                 "its last line of output / the checks |", "|---|---|---|---|---|---|"]
+        lines += ["| " + " | ".join("none yet" if v is None else str(v).replace("|", "\\|") for v in row) + " |"
+                  for row in rows]
+        lines += ["", f"Kills: {sum(1 for r in rows if not str(r[2]).startswith('-'))}; problems found: {len(problems)}."]
         Path(args.markdown).write_text("\n".join(lines) + "\n")
-    sys.exit(1 if total_problems else 0)
+    sys.exit(1 if problems else 0)
 
 
 if __name__ == "__main__":

@@ -104,7 +104,7 @@ def test_bench_parse_times_the_beam_and_both_ways_of_fine_tuning():
 
 def test_parse_examples_audits_a_runs_store_against_its_tasks(tmp_path):
     """Each verified example's goals, read off the composed WVF's values, against its task's."""
-    from cerlla.parser.learn import STATE_TYPES
+    from cerlla.parser.run import STATE_TYPES
     from cerlla.parser.store import Example, ExampleStore
     from cerlla.wvf.checkpoint import load_wvf
 
@@ -134,6 +134,17 @@ def test_parse_names_a_directory_that_is_not_a_run(tmp_path):
 def test_learn_rejects_an_unknown_model(tmp_path):
     proc = cerlla("learn", "--llm", "nonsense", "--out", str(tmp_path), check=False)
     assert proc.returncode == 2 and "unknown --llm 'nonsense'" in proc.stderr
+
+
+def test_cerlla_debug_shows_the_traceback_behind_the_one_line_error(tmp_path, capsys, monkeypatch):
+    from cerlla.cli import DEBUG, main
+
+    args = ["parse", "pick up a red ball", "--run", str(tmp_path)]
+    assert main(args) == 2
+    assert capsys.readouterr().err.startswith(f"cerlla parse: error: {tmp_path} is not a learning run")
+    monkeypatch.setenv(DEBUG, "1")
+    with pytest.raises(FileNotFoundError, match="is not a learning run"):
+        main(args)
 
 
 @pytest.mark.parametrize("args, message", [

@@ -86,7 +86,7 @@ class FixedParser:
 
 
 def test_an_evaluation_plays_no_parse_it_has_measured_before():
-    from cerlla.parser.learn import evaluate_parser
+    from cerlla.parser.evaluation import evaluate_parser
     from cerlla.wvf.checkpoint import load_wvf
 
     wvf = load_wvf()

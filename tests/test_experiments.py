@@ -138,7 +138,7 @@ def test_learn_args_reach_every_cerlla_trial_and_bad_ones_stop_the_experiment(tm
     from cerlla.cli import build_parser
     from cerlla.config import config_from_args
     from cerlla.experiments import trial_command
-    from cerlla.parser.learn import LearnConfig
+    from cerlla.parser.protocol import LearnConfig
 
     args = build_parser().parse_args(["experiment", "heldout", "--learn-args=--no-augment --beam 5",
                                       "--out", str(tmp_path)])
@@ -215,7 +215,7 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     """Two variants of the learning loop on one easy task, each a real `cerlla learn` process;
     the table is rebuilt from their summaries alone."""
     from cerlla.ablation import AblationConfig, ablation_table, run_ablation, variant_flags
-    from cerlla.parser.learn import CERLLA_ADDITIONS
+    from cerlla.parser.protocol import CERLLA_ADDITIONS
 
     assert set(variant_flags()) == {"cerlla", "paper", "paper-threshold", "paper-rollouts", "no-search",
                                     "template-search"} | {"no-" + a.replace("_", "-") for a in CERLLA_ADDITIONS}

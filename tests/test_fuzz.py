@@ -64,7 +64,7 @@ from cerlla.domain.expression import (
 )
 from cerlla.domain.families import TaskFileError, load_tasks
 from cerlla.domain.tasks import TASKS
-from cerlla.parser.learn import STATE_DEFAULTS, STATE_TYPES, read_state
+from cerlla.parser.run import STATE_DEFAULTS, STATE_TYPES, read_state
 from cerlla.parser.store import ExampleStore
 
 FAST, SLOW_EXPRESSIONS, SLOW_FILES = 2_000, 100_000, 12_000

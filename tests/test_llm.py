@@ -94,7 +94,10 @@ def test_the_grammar_vocabulary_holds_every_token_the_grammar_allows(local):
 @pytest.mark.slow
 def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     """Two single-attribute tasks, learned from rollouts alone by the local model; then parsed."""
-    from cerlla.parser.learn import LearnConfig, Learner, evaluate_run, load_run_parser
+    from cerlla.parser.evaluation import evaluate_run
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.run import load_run_parser
 
     cfg = LearnConfig(task_ids="150,144", steps=30_000, seed=0, out=str(tmp_path), eval_every=10**9,
                       eval_episodes=20)
@@ -134,7 +137,9 @@ def test_learning_never_reads_the_hidden_symbol_map(tmp_path, local):
     """The same run with the WVF's symbol map replaced by one that raises on any access verifies
     the same examples after the same steps; its parse of a new sentence says how sure it is,
     and a sentence with no word the run has learnt gets no expression."""
-    from cerlla.parser.learn import LearnConfig, Learner, load_run_parser
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.run import load_run_parser
 
     start = {k: v.clone() for k, v in local.model.state_dict().items()}
 
@@ -172,7 +177,9 @@ def test_the_parser_package_never_names_the_symbol_map():
 def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path, local):
     """Interrupted (as by Ctrl-C) right after its first verified example, the run resumes
     with that example, its step count and its parser, and goes on to solve the rest."""
-    from cerlla.parser.learn import STATE_FILE, LearnConfig, Learner
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.run import STATE_FILE
 
     def interrupt_at_first_example(line):
         if "new:" in line:
@@ -199,7 +206,9 @@ def test_a_run_killed_after_its_last_evaluation_logs_it_on_resume_without_evalua
     run writes that row and ends: no second evaluation (whose episodes and parser would differ)."""
     import csv
 
-    from cerlla.parser.learn import LOG_FILE, LearnConfig, Learner
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.run import LOG_FILE
 
     evaluations = []
 
@@ -232,7 +241,9 @@ def test_a_run_killed_before_an_evaluation_it_owed_makes_it_on_resume(tmp_path, 
     killed at: the learning curve keeps a point at every mark."""
     import csv
 
-    from cerlla.parser.learn import LOG_FILE, LearnConfig, Learner
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.run import LOG_FILE
 
     def interrupt_while_fine_tuning(line):
         if "fine-tuned on" in line:
@@ -333,7 +344,8 @@ def test_a_stuck_task_gets_the_unused_symbols_joined_with_those_its_words_tie_to
     takes in the unused symbols once the task has taken more than STUCK_ATTEMPTS learning episodes."""
     from cerlla.domain.expression import evaluate
     from cerlla.domain.tasks import TASKS
-    from cerlla.parser.learn import STUCK_ATTEMPTS, LearnConfig, Learner
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import STUCK_ATTEMPTS, LearnConfig
     from cerlla.parser.store import Example
 
     learner = Learner(LearnConfig(out=str(tmp_path), atom_pairs=True), progress=lambda m: None, llm=local)
@@ -367,7 +379,8 @@ def test_a_task_with_one_word_new_to_the_store_gets_the_atom_pairs_at_once(tmp_p
 
     from cerlla.domain.expression import evaluate
     from cerlla.domain.tasks import TASKS
-    from cerlla.parser.learn import STUCK_ATTEMPTS, LearnConfig, Learner
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import STUCK_ATTEMPTS, LearnConfig
     from cerlla.parser.store import Example
 
     learner = Learner(LearnConfig(out=str(tmp_path)), progress=lambda m: None, llm=local)

@@ -150,11 +150,17 @@ class MisbehavingChat(BaseHTTPRequestHandler):
         pass
 
 
+def serve(handler=MisbehavingChat, port: int = 0) -> ThreadingHTTPServer:
+    """A ``handler`` server on 127.0.0.1 (``port`` 0: any free one), serving from a thread until ``shutdown()``."""
+    server = ThreadingHTTPServer(("127.0.0.1", port), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
+
+
 @pytest.fixture
 def bad_server():
     MisbehavingChat.calls, MisbehavingChat.failures = [], 0
-    server = ThreadingHTTPServer(("127.0.0.1", 0), MisbehavingChat)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    server = serve()
     yield f"http://127.0.0.1:{server.server_address[1]}/v1"
     server.shutdown()
 
@@ -206,3 +212,48 @@ def test_a_server_that_never_answers_fails_within_the_timeout(bad_server):
 def test_a_malformed_base_url_is_refused_at_once(url):
     with pytest.raises(ModelUnavailable, match="is not an http\\(s\\) URL"):
         OpenAIModel("m", base_url=url)
+
+
+def stop(server: ThreadingHTTPServer) -> None:
+    """Stop serving and close the port: a connection is refused from then on."""
+    server.shutdown()
+    server.server_close()
+
+
+def test_a_server_that_goes_away_mid_run_and_comes_back_is_retried_until_it_answers():
+    """The server answers, goes away (its port closed), and is back on the same port a second
+    later: the next ``complete`` is refused, retried with the client's back-off, and answered."""
+    MisbehavingChat.calls, MisbehavingChat.failures = [], 0
+    server = serve()
+    port = server.server_address[1]
+    model = OpenAIModel("flaky", base_url=f"http://127.0.0.1:{port}/v1", timeout=5, connect_timeout=2, max_retries=4)
+    assert model.complete("a red ball", 1, 0.0) == ["Symbol_1 & ~Symbol_2"]
+    stop(server)
+    back: list[ThreadingHTTPServer] = []
+    restart = threading.Timer(1.0, lambda: back.append(serve(port=port)))
+    start = time.monotonic()
+    restart.start()
+    try:
+        assert model.complete("a key", 1, 0.0) == ["Symbol_1 & ~Symbol_2"]
+    finally:
+        restart.join()
+        for again in back:
+            stop(again)
+    assert time.monotonic() - start >= 1.0               # it waited for the server, it did not fail
+    assert [c["messages"][0]["content"] for c in MisbehavingChat.calls] == ["a red ball", "a key"]
+
+
+def test_a_server_that_goes_away_for_good_is_a_clear_error_within_the_timeouts():
+    """Gone after its first answer and never back: one ModelUnavailable, no later than every try
+    timing out and the client's back-off between them (0.5 s, doubling)."""
+    MisbehavingChat.calls, MisbehavingChat.failures = [], 0
+    server = serve()
+    url = f"http://127.0.0.1:{server.server_address[1]}/v1"
+    timeout, retries = 2.0, 2
+    model = OpenAIModel("flaky", base_url=url, timeout=timeout, connect_timeout=1, max_retries=retries)
+    assert model.complete("a red ball", 1, 0.0) == ["Symbol_1 & ~Symbol_2"]
+    stop(server)
+    start = time.monotonic()
+    with pytest.raises(ModelUnavailable, match=rf"cannot reach the server at {url} \(2 retries\)"):
+        model.complete("a key", 1, 0.0)
+    assert time.monotonic() - start < (retries + 1) * timeout + sum(0.5 * 2**n for n in range(retries))

@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 from cerlla.domain.expression import evaluate, parse
 from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import TASKS, task_by_instruction
-from cerlla.parser.learn import grammar_search
 from cerlla.parser.parsers import top_level_prefixes
 from cerlla.parser.prompt import SYSTEM_PROMPT, paper_messages
+from cerlla.parser.search import grammar_search
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.steps import StepCounter
 from cerlla.wvf.checkpoint import load_wvf, random_symbol_map
@@ -171,7 +171,8 @@ def test_sequential_validation_gives_the_full_verdict_for_fewer_steps(wvf):
 
 def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path):
     """The draw order of the curriculum, with no language model involved."""
-    from cerlla.parser.learn import LearnConfig, Learner
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
 
     learner = Learner.__new__(Learner)
     learner.cfg = LearnConfig(out=str(tmp_path))
@@ -190,7 +191,7 @@ def test_curriculum_draws_the_fewest_words_plus_attempts_among_unsolved(tmp_path
 
 
 def test_each_protocol_has_its_threshold_and_rollouts_and_explicit_ones_win():
-    from cerlla.parser.learn import (
+    from cerlla.parser.protocol import (
         CERLLA_ADDITIONS,
         CERLLA_ROLLOUTS,
         CERLLA_THRESHOLD,
@@ -212,7 +213,8 @@ def test_a_passing_candidate_is_replaced_by_a_longer_one_that_loses_fewer_of_its
     """The challenge: "a red object" mostly works for "an object that is not grey"; the right
     "~grey", longer, loses fewer of the same episodes and replaces it; a challenger that loses
     the episodes the best so far lost costs just those; with no loss to beat, nobody is tried."""
-    from cerlla.parser.learn import LearnConfig, Learner
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
 
     inverse = {a: s for s, a in wvf.symbol_map.items()}
     task = task_by_instruction("pick up an object that is not grey")
@@ -295,7 +297,7 @@ def test_fuzzed_run_stores_raise_only_value_errors_naming_the_line(tmp_path_fact
 @settings(max_examples=400, deadline=None)
 @given(JSON_VALUES)
 def test_fuzzed_run_states_raise_only_value_errors(tmp_path_factory, state):
-    from cerlla.parser.learn import read_state
+    from cerlla.parser.run import read_state
 
     path = tmp_path_factory.mktemp("state") / "state.json"
     path.write_text(json.dumps(state))
@@ -304,7 +306,7 @@ def test_fuzzed_run_states_raise_only_value_errors(tmp_path_factory, state):
 
 
 def test_a_state_saved_before_the_evaluation_memo_and_the_fine_tune_schedule_reads_with_their_defaults(tmp_path):
-    from cerlla.parser.learn import STATE_DEFAULTS, STATE_TYPES, read_state
+    from cerlla.parser.run import STATE_DEFAULTS, STATE_TYPES, read_state
 
     old = {key: (0.0 if kind == (int, float) else kind()) for key, kind in STATE_TYPES.items()
            if key not in STATE_DEFAULTS}
@@ -318,7 +320,7 @@ def test_a_fine_tuned_parser_is_checked_against_its_checksum_and_a_half_done_swa
     flipped byte is refused, and a kill between its two renames (only ``parser.old``) is
     recovered from."""
     from cerlla.io import CheckpointError, file_digest
-    from cerlla.parser.learn import PARSER_DIR, PARSER_WEIGHTS, parser_dir
+    from cerlla.parser.run import PARSER_DIR, PARSER_WEIGHTS, parser_dir
 
     assert parser_dir(tmp_path) is None                               # no parser yet
     saved = tmp_path / PARSER_DIR
@@ -332,7 +334,7 @@ def test_a_fine_tuned_parser_is_checked_against_its_checksum_and_a_half_done_swa
     data = bytearray(weights.read_bytes())
     data[1000] ^= 0x10
     weights.write_bytes(bytes(data))
-    with pytest.raises(CheckpointError, match=r"model.safetensors is damaged: .*checksum"):
+    with pytest.raises(CheckpointError, match=r"model.safetensors is damaged: its content \(model.safetensors.sha256\) does"):
         parser_dir(tmp_path)
     weights.unlink()
     with pytest.raises(CheckpointError, match="model.safetensors is missing"):

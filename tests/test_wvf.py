@@ -350,3 +350,33 @@ def test_resume_before_the_first_checkpoint_says_so_and_starts_from_step_0(tmp_p
     trainer.run(progress=lines.append)
     assert any("has no checkpoint yet" in line and "starting from step 0" in line for line in lines)
     assert trainer.counter["train"] == 256 and (tmp_path / STATE_FILE).exists()
+
+
+@pytest.mark.slow
+def test_pretraining_keeps_the_wvf_of_its_best_evaluation_and_overwrite_drops_it(tmp_path, monkeypatch):
+    """Evaluations that rise then fall (scripted: the real ones need far longer runs to move):
+    ``best/`` holds the WVF of the best (worst basis first, then the mean), loadable with
+    ``--wvf``; the summary names it; ``--overwrite`` starts without it."""
+    from cerlla.wvf.pretrain import BEST_DIR
+
+    script = iter([0.2, 0.9, 0.6, 0.7])
+    weights = {}
+
+    def scripted(self):
+        rate = next(script)
+        weights[self.counter["train"]] = {k: v.clone() for k, v in self.online.state_dict().items()}
+        self.last_eval = dict.fromkeys(ATTRIBUTES, rate)
+        return self.last_eval
+
+    monkeypatch.setattr(Pretrainer, "evaluate", scripted)
+    cfg = tiny(tmp_path, 512)
+    cfg.eval_every = 128
+    summary = Pretrainer(cfg).run(progress=lambda _: None)
+    assert summary["best"]["env_steps"] == 256 and set(summary["best"]["basis"].values()) == {0.9}
+    best = load_wvf(tmp_path / BEST_DIR)
+    assert best.pretrain_steps == 256
+    for name, value in best.network.state_dict().items():
+        assert torch.equal(value, weights[256][name]), name
+    script = iter([0.1] * 4)
+    cfg.overwrite = True
+    assert Pretrainer(cfg).run(progress=lambda _: None)["best"]["env_steps"] == 128

@@ -100,7 +100,8 @@ class ComposedWVFAgent(GuardedAgent):
 def cerlla_agent(run_dir: str | Path, loop_guard: bool = True) -> ComposedWVFAgent:
     """CERLLA as a learning run left it: its parser's T=0 parse of each instruction, composed
     through the run's WVFs.  Any instruction, learnt or not."""
-    from cerlla.parser.learn import load_run_parser, parse_or_none
+    from cerlla.parser.run import load_run_parser
+    from cerlla.parser.search import parse_or_none
 
     run_parser, wvf = load_run_parser(run_dir)
     return ComposedWVFAgent(wvf, lambda instruction: parse_or_none(run_parser.parser.greedy([instruction])[0]),

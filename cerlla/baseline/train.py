@@ -110,7 +110,7 @@ class BaselineTrainer(OffPolicyTrainer):
     def __init__(self, cfg: BaselineConfig):
         self.cfg = cfg
         self.out = Path(cfg.out)
-        check_run_dir(self.out, (self.state_file, self.log_file), cfg.resume, cfg.overwrite)  # before any work
+        check_run_dir(self.out, self.run_files, cfg.resume, cfg.overwrite)  # before any work
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.family = family_tasks(cfg.family)

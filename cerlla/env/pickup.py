@@ -178,6 +178,8 @@ class PickUpObjectEnv(MiniGridEnv):
     def step(self, action):
         if self._ended:
             raise ResetNeeded("step() called before reset() or after the episode ended; call reset()")
+        if np.ndim(action) and np.size(action) != 1:       # Minigrid's `action == ...` would be numpy's 'ambiguous'
+            raise ValueError(f"expected one action, got an array of shape {np.shape(action)}")
         obs, _, _, truncated, _ = super().step(action)
         picked = self.carrying
         info: dict[str, Any] = {"picked": -1, "picked_object": None, "success": False}

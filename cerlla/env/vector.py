@@ -145,7 +145,10 @@ class PickUpVectorEnv(VectorEnv):
                 raise ValueError('reset options take "mission" with "goals", or "task", not both')
             options = dict(options, task=self._task_indices(options["mission"], options["goals"]))
         if "task" in options:
-            pinned = np.asarray(options["task"], dtype=np.int64).reshape(self.num_envs)
+            pinned = np.asarray(options["task"], dtype=np.int64)
+            if pinned.size != self.num_envs:
+                raise ValueError(f"got {pinned.size} task indices for {self.num_envs} envs")
+            pinned = pinned.reshape(self.num_envs)
             if pinned.min() < 0 or pinned.max() >= len(self.tasks):
                 raise ValueError(f"task indices must lie in [0, {len(self.tasks)})")
             self.pinned_task = pinned

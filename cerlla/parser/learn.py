@@ -44,194 +44,43 @@ import shutil
 import time
 from collections.abc import Iterable
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict
 from itertools import islice
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from cerlla.config import arg
-from cerlla.domain.expression import SYMBOLS, ExpressionError, length, parse
-from cerlla.domain.families import SPLITS, split_tasks
+from cerlla.domain.expression import SYMBOLS, length, parse
+from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import Task
-from cerlla.env.loop_guard import LOOP_GUARD_HELP
-from cerlla.io import CheckpointError, check_run_dir, failpoint, file_digest, start_run_dir
+from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
+from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
 from cerlla.parser.parsers import FinetunedParser, InContextParser
+from cerlla.parser.protocol import CHALLENGERS, RESUME_KEYS, STUCK_ATTEMPTS, LearnConfig
+from cerlla.parser.run import (
+    LOG_FIELDS,
+    LOG_FILE,
+    PARSER_DIR,
+    PARSER_WEIGHTS,
+    RUN_FILES,
+    STATE_FILE,
+    STORE_FILE,
+    parser_dir,
+    plot_learning,
+    read_state,
+)
+from cerlla.parser.search import MAX_LEAVES, SEARCH_POOL, SEARCH_WIDTH, grammar_search, parse_or_none
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.progress import Heartbeat
 from cerlla.steps import StepCounter
 
-STORE_FILE = "examples.jsonl"
-STATE_FILE = "state.json"
-LOG_FILE = "log.csv"
-PARSER_DIR = "parser"
-"""The fine-tuned model's weights (``model.safetensors`` and its ``.sha256``), written at each
-evaluation and when a cerlla-protocol run ends."""
-RUN_FILES = (STORE_FILE, STATE_FILE, LOG_FILE, PARSER_DIR)
 REFIT_CHECKS = 15
 """Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
-CHALLENGERS = 16
-"""Untried candidates of a beam that may challenge the one that passed (``challenge``)."""
-STUCK_ATTEMPTS = 2
-"""Learning episodes an unsolved task may take before its beam also pairs the unused symbols
-with those its words tie to (``atom_pairs``)."""
-RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search")
-"""Settings a resumed run must share with the run it continues."""
-EVAL_SEED = 50_000
-"""The evaluations' layouts come from ``EVAL_SEED + seed``: apart from every validation's."""
 PROGRESS_EVERY = 15.0
 """Most seconds between two progress lines (the heartbeat fills the gaps)."""
 STALLED_EPISODES = 50
 """Learning episodes in a row without a valid candidate (no step taken) that end a run."""
-LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
-              "held_out_oracle_mean", "wall_s")
-
-
-CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard")
-"""The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
-``paper``); the grammar search (``search``) is the other addition."""
-MAX_LEAVES = 4
-"""Most literals in an expression of the grammar search."""
-SEARCH_POOL = 4
-"""Most symbols the grammar search combines (the strongest ties first, then unused symbols)."""
-SEARCH_WIDTH = 48
-"""Most new (by goal signature) search expressions a learning episode tries."""
-PAPER_THRESHOLD = 0.92
-CERLLA_THRESHOLD = 0.96
-"""Stricter than the paper's 92 of 100: with the loop guard the right expression of every task
-wins at least 97% of its episodes (``cerlla evaluate --oracle --episodes 1000``), while a
-narrower or broader one that mostly works ("a ball" for "a ball or a green object", "a box"
-for "a box that is not red") wins less and, tried first for being shorter, can pass the
-paper's test and be kept for good (`cerlla parse --examples` audits a run's store)."""
-PAPER_ROLLOUTS = 100
-CERLLA_ROLLOUTS = 50
-"""Validation episodes per candidate.  The cerlla protocol's pass, 96% of 50 (48 wins), costs
-half the steps of 96 of 100, and the right expression, at 97-99%, passes about as often
-(P(at most 2 of 50 lost) = 0.81 at 97%, 0.92 at 98%, against P(at most 4 of 100 lost) = 0.82,
-0.95); a candidate at 90% slips through more often (11% against 2%; a challenger that loses
-fewer of its episodes still replaces it).  On the held-out splits it doubles the verified examples by
-20k steps (README, Held-out tasks)."""
-
-
-@dataclass
-class LearnConfig:
-    """Learn a semantic parser for the tasks from environment rollouts alone (CERLLA)."""
-
-    llm: str = arg("local", "language model: 'local' (SmolLM2-135M, offline) or 'openai:MODEL'")
-    protocol: str = arg("cerlla", "'cerlla' (fine-tuning and step savers) or 'paper' (in-context, as published)",
-                        choices=("cerlla", "paper"))
-    family: str = arg("paper", "the task family: 'paper' (the 162), 'extended' (cerlla.domain.extended) or a "
-                               "JSON/JSONL task file (`cerlla tasks --help`)")
-    tasks: str = arg("all", "train on every task of the family, on a seeded half (evaluated on both halves), or "
-                            "on the train half of the extended family's 'forms', 'words' or 'random' split",
-                     choices=SPLITS)
-    task_ids: str | None = arg(None, "comma-separated task numbers (`cerlla tasks`) to train on instead (quick checks)")
-    steps: int = arg(150_000, "budget of environment steps for validation rollouts")
-    seed: int = arg(0, "random seed (task draws, sampling, layouts, the half split)")
-    out: str = arg("runs/learn", "run directory: examples.jsonl, log.csv, curve.png, the parser's weights")
-    wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
-    base_url: str | None = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
-    timeout: float = arg(60.0, "seconds to wait for an openai:MODEL server's reply (its connection: 10 s)")
-    beam: int = arg(10, "candidates sampled per learning episode")
-    temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
-    rollouts: int | None = arg(None, "validation episodes per candidate "
-                                        f"(default: {PAPER_ROLLOUTS} paper, {CERLLA_ROLLOUTS} cerlla)")
-    threshold: float | None = arg(None, "success rate that makes a candidate a verified example "
-                                           f"(default: {PAPER_THRESHOLD} paper, {CERLLA_THRESHOLD} cerlla)")
-    eval_every: int = arg(25_000, "learning steps between temperature-0 evaluations on all tasks of the set")
-    eval_episodes: int = arg(100, "episodes per task at each evaluation")
-    finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
-    finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
-    finetune_every: float = arg(0.0, "cerlla: fine-tune once the examples verified since the last fine-tune number "
-                                       "this fraction of those fitted before (0: after every new example; "
-                                       "always before an evaluation)")
-    finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
-    augment: bool = arg(True, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
-                               "word and its symbol for another of its kind (ExampleStore.substitutions)")
-    focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")
-    constrained: bool = arg(True, "cerlla: grammar-constrained decoding")
-    prefixes: bool = arg(True, "cerlla: each sample's top-level prefixes are candidates too")
-    dedupe: bool = arg(True, "cerlla: drop candidates whose goal set was already tried for the task")
-    sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
-    curriculum: bool = arg(True, "cerlla: draw the unsolved tasks with the fewest words plus attempts first")
-    greedy_first: bool = arg(True, "cerlla: the model's temperature-0 parse is the beam's first candidate")
-    search: str = arg("grammar", "cerlla: an unsolved task's beam also gets expressions from a search over the "
-                                 f"grammar (up to {MAX_LEAVES} literals over the symbols its words tie to, fewest "
-                                 "first, strongest ties first); 'templates': the paper's shapes over the two "
-                                 "strongest (an ablation); 'off'", choices=("grammar", "templates", "off"))
-    atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
-                            "uses yet (the grammar's shortest expressions)")
-    atom_pairs: bool = arg(True, "cerlla: with atoms, an unsolved task whose instruction holds exactly one word that no "
-                                  f"verified instruction holds, or that is still unsolved after {STUCK_ATTEMPTS} "
-                                  "learning episodes, also searches over the unused symbols beside the tied ones: "
-                                  "a word first met beside known ones ('key' in 'a red key') is learnt there")
-    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
-                                "the same episodes; one that loses fewer of them is kept instead")
-    loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
-                                 "oracle alike")
-    json: bool = arg(False, "print a JSON summary as the last line")
-    resume: bool = arg(False, "continue the run in --out")
-    overwrite: bool = arg(False, "start again in an --out that holds a run (its examples, state, log and parser are "
-                                 "deleted); without it or --resume such an --out is refused")
-
-    def effective(self) -> LearnConfig:
-        """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
-        their protocol's defaults."""
-        paper = self.protocol == "paper"
-        changes: dict[str, Any] = dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off") if paper else {}
-        if self.threshold is None:
-            changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
-        if self.rollouts is None:
-            changes["rollouts"] = PAPER_ROLLOUTS if paper else CERLLA_ROLLOUTS
-        return replace(self, **changes)
-
-
-def grammar_search(symbols: list[str], max_leaves: int = MAX_LEAVES, wide: int = SEARCH_POOL):
-    """Expressions over ``symbols`` (strongest first), fewest literals first: each literal (a
-    symbol or its negation); two literals joined by ``&`` or ``|``; three, as a literal joined to
-    a pair (``x & (y | ~z)``); four, as two pairs (``(a & b) | (c & ~d)``, ``(a | b) & (c | d)``).
-    Negated compounds need no search of their own (De Morgan: ``~(a & b)`` is ``~a | ~b``).
-    Literals and pairs range over all ``symbols``, the larger expressions over the first
-    ``wide``; within a size, expressions of stronger symbols come first.  A generator: callers
-    take what they can afford."""
-    from itertools import combinations, product
-
-    rank = {name: i for i, name in enumerate(symbols)}
-
-    def strongest_first(size: int, names: list[str]) -> list[tuple[str, ...]]:
-        return sorted(combinations(names, size), key=lambda group: sum(rank[n] for n in group))
-
-    def signs(*names: str):
-        return product(*((n, f"~{n}") for n in names))
-
-    for name in symbols:
-        yield name
-        yield f"~{name}"
-    for a, b in strongest_first(2, symbols) if max_leaves >= 2 else ():
-        for op in ("&", "|"):
-            yield from (f"{x} {op} {y}" for x, y in signs(a, b))
-    for trio in strongest_first(3, symbols[:wide]) if max_leaves >= 3 else ():
-        for lone in trio:
-            a, b = (n for n in trio if n != lone)
-            for inner, outer in product(("&", "|"), repeat=2):
-                for x, y, z in signs(a, b, lone):
-                    yield f"{x} {inner} {y} {outer} {z}" if inner == outer else f"{z} {outer} ({x} {inner} {y})"
-    for quad in strongest_first(4, symbols[:wide]) if max_leaves >= 4 else ():
-        for b in quad[1:]:
-            c, d = (n for n in quad[1:] if n != b)
-            for inner, outer in (("&", "|"), ("|", "&")):
-                for w, x, y, z in signs(quad[0], b, c, d):
-                    yield f"({w} {inner} {x}) {outer} ({y} {inner} {z})"
-
-
-def parse_or_none(text: str):
-    try:
-        return parse(text)
-    except ExpressionError:
-        return None
 
 
 class Learner:
@@ -267,13 +116,13 @@ class Learner:
                       f"loading the WVFs and the language model ({cfg.llm})")
         self.wvf = load_wvf(cfg.wvf)
         self.llm = llm or make_model(cfg.llm, cfg.base_url, progress, cfg.timeout)
+        if self.cfg.finetune and not isinstance(self.llm, LocalModel):
+            raise ValueError("the cerlla protocol fine-tunes the local model; use --protocol paper with "
+                             "openai:MODEL (or --no-finetune)")
         self.lock = start_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # held until the process ends
         self.store = ExampleStore(self.out / STORE_FILE)
         self.parser: FinetunedParser | InContextParser
         if self.cfg.finetune:
-            if not isinstance(self.llm, LocalModel):
-                raise ValueError("the cerlla protocol fine-tunes the local model; use --protocol paper with "
-                                 "openai:MODEL (or --no-finetune)")
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
                                           constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
                                           seed=cfg.seed, layers=self.cfg.finetune_layers, augment=self.cfg.augment)
@@ -712,246 +561,3 @@ class Learner:
         summary["seconds"] = {k: round(v, 1) for k, v in self.seconds.items()}
         summary["challenges"] = dict(self.challenges)
         return summary
-
-
-def evaluate_parser(parser, wvf, sets: dict[str, list[Task]], episodes: int, seed: int, counter: StepCounter,
-                    loop_guard: bool = True, rates: dict[str, float] | None = None) -> dict:
-    """``{set: {"eval_mean", "oracle_mean", "parses", "success"}}``: ``parser``'s T=0 parse of every
-    task of each (non-empty) set, composed through ``wvf``, ``episodes`` episodes each, and the
-    oracle on the same layouts (steps counted as ``eval`` and ``eval_oracle``).
-
-    ``rates``: success rates already measured with these ``episodes``, ``seed``, ``loop_guard``
-    and ``wvf``, by instruction and :func:`~cerlla.wvf.compose.composition_key` (filled in here).
-    A task's episodes do not depend on the rest of the batch, so a parse that composes as one
-    measured before (the same parse as at the last evaluation, or the oracle's own) costs no step.
-    """
-    from cerlla.wvf.compose import composition_key
-    from cerlla.wvf.evaluate import rollout_success
-
-    rates = {} if rates is None else rates
-
-    def measure(tasks: list[Task], trees: list, purpose: str) -> np.ndarray:
-        keys = [None if tree is None else f"{task.instruction}\t{composition_key(tree, wvf.basis)}"
-                for task, tree in zip(tasks, trees)]
-        first: dict[str, int] = {}
-        for i, key in enumerate(keys):
-            if key is not None and key not in rates:
-                first.setdefault(key, i)
-        new = list(first.values())
-        measured = rollout_success(wvf.q_values, [tasks[i] for i in new], [trees[i] for i in new], episodes,
-                                   seed, counter, purpose, wvf.basis, loop_guard)
-        rates.update({key: float(r) for key, r in zip((keys[i] for i in new), measured) if key is not None})
-        return np.array([0.0 if key is None else rates[key] for key in keys])
-
-    result = {}
-    for name, tasks in sets.items():
-        if not tasks:
-            continue
-        parses = parser.greedy([t.instruction for t in tasks])
-        oracle = measure(tasks, [t.tree for t in tasks], "eval_oracle")
-        success = measure(tasks, [parse_or_none(p) for p in parses], "eval")
-        result[name] = {"eval_mean": float(success.mean()), "oracle_mean": float(oracle.mean()),
-                        "parses": dict(zip([t.instruction for t in tasks], parses)),
-                        "success": dict(zip([t.instruction for t in tasks], success.tolist()))}
-    return result
-
-
-def evaluate_run(run_dir: str | Path, episodes: int, seed: int, loop_guard: bool = True,
-                 family: str | None = None) -> dict:
-    """A learning run's parser (:func:`load_run_parser`) evaluated as :func:`evaluate_parser` on its
-    training and held-out tasks, or on every task of ``family``."""
-    cfg = run_config(run_dir)
-    run_parser, wvf = load_run_parser(run_dir)
-    if family is not None:
-        from cerlla.domain.families import family_tasks
-
-        sets = {"tasks": family_tasks(family)}
-    else:
-        train, held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
-        sets = {"train": train, "held_out": held_out}
-    return evaluate_parser(run_parser.parser, wvf, sets, episodes, seed, StepCounter(), loop_guard)
-
-
-class RunParser:
-    """A finished (or interrupted) run's parser, for ``cerlla parse``."""
-
-    def __init__(self, parser, store: ExampleStore):
-        self.parser, self.store = parser, store
-
-    def parse(self, instructions: list[str], wvf, beam: int = 0) -> list[dict]:
-        """``[{"instruction", "expression", "goals", "confidence"}]``: the T=0 parse, the goals its
-        composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when the
-        parse is not a valid expression) and, with a ``beam`` of samples at T=1, the share of
-        them that reward the same goals (``None`` without).  An instruction none of whose words
-        the store ties to a symbol gets ``expression`` ``None`` and a ``note`` saying so: the
-        run has learnt nothing it names."""
-        from cerlla.domain.attributes import goals_of_mask
-
-        rows: list[dict] = []
-        greedy = self.parser.greedy(instructions) if not beam else [None] * len(instructions)
-        for instruction, expression in zip(instructions, greedy):
-            if not self.store.associated_symbols(instruction):
-                rows.append({"instruction": instruction, "expression": None, "goals": [], "confidence": 0.0,
-                             "note": "no word of this instruction ties to a symbol this run has learnt"})
-                continue
-            samples = []
-            if beam:                                       # one pass: the T=0 parse is the beam's row 0
-                expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
-            tree = parse_or_none(expression)
-            mask = wvf.goal_signature(tree) if tree is not None else None
-            confidence = None
-            if beam and mask is not None:
-                trees = [t for t in map(parse_or_none, samples) if t is not None]
-                confidence = round(sum(wvf.goal_signature(t) == mask for t in trees) / max(len(trees), 1), 2)
-            rows.append({"instruction": instruction, "expression": expression,
-                         "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence})
-        return rows
-
-
-def goal_relation(goals: list[list[str]], task: Task | None) -> str | None:
-    """How ``goals`` (``[[colour, type], ...]``) relate to ``task``'s goal set: ``"exact"``,
-    ``"narrower"`` (a proper subset: "a key" for "a key or a red object"), ``"broader"`` (a
-    proper superset), or ``"other"``; ``None`` without a task.  For evaluation only."""
-    from cerlla.domain.attributes import mask_of_goals
-
-    if task is None:
-        return None
-    mask, want = mask_of_goals(goals), task.goal_mask
-    if mask == want:
-        return "exact"
-    return "narrower" if mask & want == mask else "broader" if mask & want == want else "other"
-
-
-def judged(goals: list[list[str]], task: Task | None) -> dict:
-    """``{"relation": goal_relation(...), "right": relation == "exact"}``, ``right`` ``None``
-    (like ``relation``) without a task."""
-    relation = goal_relation(goals, task)
-    return {"relation": relation, "right": None if relation is None else relation == "exact"}
-
-
-STATE_TYPES: dict[str, type | tuple[type, ...]] = {
-    "config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict, "tried": dict,
-    "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
-    "eval_row": dict, "eval_rates": dict, "unfitted": list}
-"""The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
-STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": []}
-"""Keys a run saved before they existed lacks (2026-12-17), and what such a run resumes with."""
-
-
-def read_state(path: Path) -> dict:
-    """A run's ``state.json``, or a ValueError naming the file and what is wrong with it."""
-    try:
-        state = json.loads(path.read_text())
-    except (OSError, ValueError, RecursionError) as err:   # ValueError: bad JSON or UTF-8, a 5,000-digit number
-        raise ValueError(f"{path}: not a readable run state ({type(err).__name__}: {str(err)[:200]}); "
-                         "--overwrite starts the run again") from None
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: a run state is a JSON object, got {type(state).__name__}")
-    for key in state:
-        if key not in STATE_TYPES:
-            raise ValueError(f"{path}: unknown key {key!r}")
-    for key, default in STATE_DEFAULTS.items():
-        state.setdefault(key, type(default)(default))
-    for key, kind in STATE_TYPES.items():
-        if key not in state or not isinstance(state[key], kind) or isinstance(state[key], bool):
-            raise ValueError(f"{path}: {key!r} is missing or not a {getattr(kind, '__name__', 'number')}")
-    return state
-
-
-def run_config(run_dir: str | Path) -> LearnConfig:
-    """The config a learning run in ``run_dir`` was started with (from its ``state.json``)."""
-    run = Path(run_dir)
-    if not (run / STATE_FILE).exists():
-        raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
-    saved = read_state(run / STATE_FILE)["config"]
-    return LearnConfig(**{f.name: saved[f.name] for f in fields(LearnConfig) if f.name in saved})
-
-
-def audit_examples(run_dir: str | Path) -> list[dict]:
-    """The run's verified examples as ``[{"instruction", "expression", "goals", "relation", "right",
-    "success", "env_steps"}]``: how the goals the expression's composed WVF rewards relate to its
-    task's (:func:`judged`, against the run's task family); for evaluation only."""
-    from cerlla.domain.attributes import goals_of_mask
-    from cerlla.domain.families import family_tasks
-    from cerlla.wvf.checkpoint import load_wvf
-
-    cfg = run_config(run_dir)
-    wvf, tasks = load_wvf(cfg.wvf), {t.instruction: t for t in family_tasks(cfg.family)}
-    rows = []
-    for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
-        goals = [list(g) for g in goals_of_mask(wvf.goal_signature(parse(example.expression)))]
-        rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
-                     **judged(goals, tasks.get(example.instruction)), "success": example.success,
-                     "env_steps": example.env_steps})
-    return rows
-
-
-PARSER_WEIGHTS = "model.safetensors"
-
-
-def parser_dir(run: Path) -> Path | None:
-    """The run's fine-tuned parser folder (``run/parser``), checked against the SHA-256 saved
-    beside its weights (a :class:`~cerlla.io.CheckpointError` if it does not match); ``None`` if
-    the run has none yet.  A kill between :meth:`Learner.save_parser`'s two renames leaves only
-    ``parser.old``: it is put back."""
-    saved, old = run / PARSER_DIR, run / f"{PARSER_DIR}.old"
-    if not saved.exists() and old.exists():
-        old.rename(saved)
-    if not saved.exists():
-        return None
-    weights, sidecar = saved / PARSER_WEIGHTS, saved / f"{PARSER_WEIGHTS}.sha256"
-    if not weights.exists():
-        raise CheckpointError(f"{weights} is missing: --overwrite starts the run again")
-    if sidecar.exists() and file_digest(weights) != sidecar.read_text().split()[0]:
-        raise CheckpointError(f"{weights} is damaged: it does not match the checksum it was saved with ({sidecar.name}); "
-                              "restore it, or resume the run without it (delete the folder: the store refits it)")
-    return saved
-
-
-def load_run_parser(run_dir: str | Path):
-    """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
-    else its language model with its example store in the prompt."""
-    from cerlla.parser.llm import LocalModel, make_model
-    from cerlla.parser.parsers import FinetunedParser, InContextParser
-    from cerlla.wvf.checkpoint import load_wvf
-
-    run, cfg = Path(run_dir), run_config(run_dir)
-    store = ExampleStore(run / STORE_FILE)
-    parser: FinetunedParser | InContextParser
-    if cfg.finetune:
-        saved = parser_dir(run)
-        if saved is None:
-            raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written at its first "
-                                    "evaluation and when the run ends)")
-        parser = FinetunedParser(LocalModel(path=saved), store, constrained=cfg.constrained)
-    else:
-        parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
-                                 constrained=cfg.constrained)
-    return RunParser(parser, store), load_wvf(cfg.wvf)
-
-
-def plot_learning(log_path: Path, png_path: Path) -> None:
-    """T=0 success and the oracle's against validation steps, with tasks solved, as PNG."""
-    import csv
-
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = list(csv.DictReader(log_path.open()))
-    if not rows:
-        return
-    x = [int(r["env_steps"]) for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(x, [float(r["eval_mean"]) for r in rows], marker="o", label="CERLLA (T=0 parse)")
-    ax.plot(x, [float(r["oracle_mean"]) for r in rows], linestyle="--", label="oracle")
-    ax.set_xlabel("environment steps (validation rollouts)")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1.02)
-    twin = ax.twinx()
-    twin.plot(x, [int(r["solved"]) for r in rows], color="grey", alpha=0.5, label="tasks solved")
-    twin.set_ylabel("tasks with a verified example")
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)

@@ -89,14 +89,31 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def load_saved(path: Path):
+    """``(model, tokenizer)`` saved by ``save_pretrained`` at ``path`` (a run's fine-tuned parser),
+    or a :class:`ModelUnavailable` naming it: missing, or damaged (a truncated or garbled file)."""
+    from safetensors import SafetensorError
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    if not (path / "config.json").is_file():
+        raise ModelUnavailable(f"{path} holds no saved parser (no config.json): is it the parser/ of a "
+                               "`cerlla learn` run?")
+    try:
+        model = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32).eval()
+        return model, AutoTokenizer.from_pretrained(path)
+    except (SafetensorError, OSError, ValueError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ModelUnavailable(f"the saved parser in {path} is damaged ({first}): restore it, or train it "
+                               "again") from err
+
+
 def load_smollm2(progress=print, path: Path | None = None):
     """``(model, tokenizer)``: SmolLM2-135M-Instruct in float32, converted once and cached;
     or the fine-tuned copy saved at ``path``."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
     if path is not None:
-        model = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32).eval()
-        return model, AutoTokenizer.from_pretrained(path)
+        return load_saved(path)
     gguf = smollm2_gguf()
     cached = cache_dir() / f"smollm2-135m-instruct-{file_digest(gguf)}"
     if not (cached / "config.json").exists():

@@ -122,7 +122,10 @@ def load_wvf(directory: str | Path | None = None) -> WVF:
                                   "damaged (pretrain it again, or use another --wvf)")
     try:
         network.load_state_dict(tensors)
-    except RuntimeError as err:
-        raise CheckpointError(f"{path} does not match the network it declares: {err}") from err
+    except RuntimeError as err:                        # torch's message: a header, then a line a problem
+        problems = [line.strip() for line in str(err).splitlines()[1:] if line.strip()] or [str(err)]
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise CheckpointError(f"{path} does not match the network it declares ({meta['network']}): "
+                              f"{problems[0]}{more}") from err
     network.eval()
     return WVF(network, symbol_map, steps, seed, meta)

@@ -30,6 +30,7 @@ whose hit targets are the sparse signal.
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -44,10 +45,10 @@ from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
 from cerlla.env.render import FrameCodec
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
 from cerlla.env.vector import LEFT, RIGHT, PickUpVectorEnv
-from cerlla.io import check_run_dir
+from cerlla.io import check_run_dir, read_safetensors
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
-from cerlla.wvf.checkpoint import random_symbol_map, save_wvf
+from cerlla.wvf.checkpoint import WVF_FILE, random_symbol_map, save_wvf
 from cerlla.wvf.compose import goal_vector, greedy_actions, select
 from cerlla.wvf.evaluate import basis_success
 from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND, INNER, MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
@@ -55,6 +56,8 @@ from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND, INNER, MAX_TASK, MIN_TASK
 BASIS_GOALS = torch.stack([goal_vector(attribute_mask(a)) for a in ATTRIBUTES])
 """``(9, 18) bool``: the goals of each basis task."""
 STATE_FILE = "train_state.safetensors"
+BEST_DIR = "best"
+"""Where a pretraining run keeps the WVF of its best evaluation (:meth:`Pretrainer.evaluation_row`)."""
 LOG_FILE = "log.csv"
 LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "basis_mean", "basis_min")
 
@@ -245,6 +248,7 @@ class Pretrainer(OffPolicyTrainer):
     checkpoints (for exact resume)."""
 
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
+    extra_files = (WVF_FILE, BEST_DIR)
     resume_keys = ("num_envs", "channels", "hidden", "buffer_size", "seed")
     loop_arrays = ("behaviour_task", "episode_start", "frames", "direction")
     cfg: PretrainConfig
@@ -256,7 +260,7 @@ class Pretrainer(OffPolicyTrainer):
     def __init__(self, cfg: PretrainConfig):
         self.cfg = cfg
         self.out = Path(cfg.out)
-        check_run_dir(self.out, (self.state_file, self.log_file), cfg.resume, cfg.overwrite)  # before any work
+        check_run_dir(self.out, self.run_files, cfg.resume, cfg.overwrite)  # before any work
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.online = WVFNetwork(cfg.channels, cfg.hidden)
@@ -357,17 +361,35 @@ class Pretrainer(OffPolicyTrainer):
     # ------------------------------------------------------------ the run
 
     def evaluation_row(self) -> tuple[dict, str]:
+        """Evaluate; an evaluation better than every earlier one (:func:`basis_score`) also
+        writes the WVF to ``out/best/`` (``--wvf OUT/best`` loads it), so a run that falls back
+        later keeps its best without a hand stopping it."""
         rates = self.evaluate()
         row = {"basis_mean": round(float(np.mean(list(rates.values()))), 4),
                "basis_min": round(float(min(rates.values())), 4)}
+        best = self.out / BEST_DIR / WVF_FILE
+        kept = read_safetensors(best, tensors=False)[1] if best.exists() else None
+        if kept is None or basis_score(rates) > basis_score(json.loads(kept["extra"])["basis"]):
+            save_wvf(best.parent, self.online, self.symbol_map, self.counter["train"], self.cfg.seed,
+                     extra={"config": asdict(self.cfg), "counter": self.counter.to_dict(), "basis": rates})
         return row, f"basis mean {row['basis_mean']:.1%} min {row['basis_min']:.1%}"
 
     def plot(self) -> None:
         plot_log(self.out / LOG_FILE, self.out / "curve.png")
 
     def summary(self) -> dict:
+        best = self.out / BEST_DIR / WVF_FILE
+        kept = read_safetensors(best, tensors=False)[1] if best.exists() else None
         return {"env_steps": self.counter["train"], "eval_steps": self.counter["eval"],
-                "updates": self.updates, "wall_s": round(self.wall_s, 1), "basis": self.last_eval}
+                "updates": self.updates, "wall_s": round(self.wall_s, 1), "basis": self.last_eval,
+                "best": {"env_steps": int(kept["pretrain_steps"]), "basis": json.loads(kept["extra"])["basis"],
+                         "wvf": str(best.parent)} if kept else None}
+
+
+def basis_score(rates: dict[str, float]) -> tuple[float, float]:
+    """How good an evaluation of the nine basis WVFs is: the worst basis first (the target is
+    every basis at 98%), then the mean."""
+    return min(rates.values()), float(np.mean(list(rates.values())))
 
 
 def plot_log(log_path: Path, png_path: Path) -> None:

@@ -1,0 +1,112 @@
+"""The learning protocols (``paper``: as published; ``cerlla``: its additions) and
+:class:`LearnConfig`, the settings of a learning run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+from cerlla.config import arg
+from cerlla.domain.families import SPLITS
+from cerlla.env.loop_guard import LOOP_GUARD_HELP
+from cerlla.parser.search import MAX_LEAVES
+
+CHALLENGERS = 16
+"""Untried candidates of a beam that may challenge the one that passed (``challenge``)."""
+STUCK_ATTEMPTS = 2
+"""Learning episodes an unsolved task may take before its beam also pairs the unused symbols
+with those its words tie to (``atom_pairs``)."""
+RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search")
+"""Settings a resumed run must share with the run it continues."""
+CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
+                    "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard")
+"""The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
+``paper``); the grammar search (``search``) is the other addition."""
+PAPER_THRESHOLD = 0.92
+CERLLA_THRESHOLD = 0.96
+"""Stricter than the paper's 92 of 100: with the loop guard the right expression of every task
+wins at least 97% of its episodes (``cerlla evaluate --oracle --episodes 1000``), while a
+narrower or broader one that mostly works ("a ball" for "a ball or a green object", "a box"
+for "a box that is not red") wins less and, tried first for being shorter, can pass the
+paper's test and be kept for good (`cerlla parse --examples` audits a run's store)."""
+PAPER_ROLLOUTS = 100
+CERLLA_ROLLOUTS = 50
+"""Validation episodes per candidate.  The cerlla protocol's pass, 96% of 50 (48 wins), costs
+half the steps of 96 of 100, and the right expression, at 97-99%, passes about as often
+(P(at most 2 of 50 lost) = 0.81 at 97%, 0.92 at 98%, against P(at most 4 of 100 lost) = 0.82,
+0.95); a candidate at 90% slips through more often (11% against 2%; a challenger that loses
+fewer of its episodes still replaces it).  On the held-out splits it doubles the verified examples by
+20k steps (README, Held-out tasks)."""
+
+
+@dataclass
+class LearnConfig:
+    """Learn a semantic parser for the tasks from environment rollouts alone (CERLLA)."""
+
+    llm: str = arg("local", "language model: 'local' (SmolLM2-135M, offline) or 'openai:MODEL'")
+    protocol: str = arg("cerlla", "'cerlla' (fine-tuning and step savers) or 'paper' (in-context, as published)",
+                        choices=("cerlla", "paper"))
+    family: str = arg("paper", "the task family: 'paper' (the 162), 'extended' (cerlla.domain.extended) or a "
+                               "JSON/JSONL task file (`cerlla tasks --help`)")
+    tasks: str = arg("all", "train on every task of the family, on a seeded half (evaluated on both halves), or "
+                            "on the train half of the extended family's 'forms', 'words' or 'random' split",
+                     choices=SPLITS)
+    task_ids: str | None = arg(None, "comma-separated task numbers (`cerlla tasks`) to train on instead (quick checks)")
+    steps: int = arg(150_000, "budget of environment steps for validation rollouts")
+    seed: int = arg(0, "random seed (task draws, sampling, layouts, the half split)")
+    out: str = arg("runs/learn", "run directory: examples.jsonl, log.csv, curve.png, the parser's weights")
+    wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
+    base_url: str | None = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
+    timeout: float = arg(60.0, "seconds to wait for an openai:MODEL server's reply (its connection: 10 s)")
+    beam: int = arg(10, "candidates sampled per learning episode")
+    temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
+    rollouts: int | None = arg(None, "validation episodes per candidate "
+                                        f"(default: {PAPER_ROLLOUTS} paper, {CERLLA_ROLLOUTS} cerlla)")
+    threshold: float | None = arg(None, "success rate that makes a candidate a verified example "
+                                           f"(default: {PAPER_THRESHOLD} paper, {CERLLA_THRESHOLD} cerlla)")
+    eval_every: int = arg(25_000, "learning steps between temperature-0 evaluations on all tasks of the set")
+    eval_episodes: int = arg(100, "episodes per task at each evaluation")
+    finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
+    finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
+    finetune_every: float = arg(0.0, "cerlla: fine-tune once the examples verified since the last fine-tune number "
+                                       "this fraction of those fitted before (0: after every new example; "
+                                       "always before an evaluation)")
+    finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
+    augment: bool = arg(True, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
+                               "word and its symbol for another of its kind (ExampleStore.substitutions)")
+    focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")
+    constrained: bool = arg(True, "cerlla: grammar-constrained decoding")
+    prefixes: bool = arg(True, "cerlla: each sample's top-level prefixes are candidates too")
+    dedupe: bool = arg(True, "cerlla: drop candidates whose goal set was already tried for the task")
+    sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
+    curriculum: bool = arg(True, "cerlla: draw the unsolved tasks with the fewest words plus attempts first")
+    greedy_first: bool = arg(True, "cerlla: the model's temperature-0 parse is the beam's first candidate")
+    search: str = arg("grammar", "cerlla: an unsolved task's beam also gets expressions from a search over the "
+                                 f"grammar (up to {MAX_LEAVES} literals over the symbols its words tie to, fewest "
+                                 "first, strongest ties first); 'templates': the paper's shapes over the two "
+                                 "strongest (an ablation); 'off'", choices=("grammar", "templates", "off"))
+    atoms: bool = arg(True, "cerlla: an unsolved task's beam also holds each symbol that no verified example "
+                            "uses yet (the grammar's shortest expressions)")
+    atom_pairs: bool = arg(True, "cerlla: with atoms, an unsolved task whose instruction holds exactly one word that no "
+                                  f"verified instruction holds, or that is still unsolved after {STUCK_ATTEMPTS} "
+                                  "learning episodes, also searches over the unused symbols beside the tied ones: "
+                                  "a word first met beside known ones ('key' in 'a red key') is learnt there")
+    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
+                                "the same episodes; one that loses fewer of them is kept instead")
+    loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
+                                 "oracle alike")
+    json: bool = arg(False, "print a JSON summary as the last line")
+    resume: bool = arg(False, "continue the run in --out")
+    overwrite: bool = arg(False, "start again in an --out that holds a run (its examples, state, log and parser are "
+                                 "deleted); without it or --resume such an --out is refused")
+
+    def effective(self) -> LearnConfig:
+        """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
+        their protocol's defaults."""
+        paper = self.protocol == "paper"
+        changes: dict[str, Any] = dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off") if paper else {}
+        if self.threshold is None:
+            changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
+        if self.rollouts is None:
+            changes["rollouts"] = PAPER_ROLLOUTS if paper else CERLLA_ROLLOUTS
+        return replace(self, **changes)

@@ -1,0 +1,212 @@
+"""A learning run's directory: its files (store, state, log, fine-tuned parser), the schema
+of its state, and reading a run back (its config, its parser, an audit of its store)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from cerlla.config import check_values
+from cerlla.domain.expression import parse
+from cerlla.domain.tasks import Task
+from cerlla.io import CheckpointError, check_sidecar
+from cerlla.parser.parsers import FinetunedParser, InContextParser
+from cerlla.parser.protocol import LearnConfig
+from cerlla.parser.search import parse_or_none
+from cerlla.parser.store import ExampleStore
+
+STORE_FILE = "examples.jsonl"
+STATE_FILE = "state.json"
+LOG_FILE = "log.csv"
+PARSER_DIR = "parser"
+"""The fine-tuned model's weights (``model.safetensors`` and its ``.sha256``), written at each
+evaluation and when a cerlla-protocol run ends."""
+RUN_FILES = (STORE_FILE, STATE_FILE, LOG_FILE, PARSER_DIR)
+LOG_FIELDS = ("env_steps", "learning_episodes", "solved", "eval_mean", "oracle_mean", "held_out_eval_mean",
+              "held_out_oracle_mean", "wall_s")
+
+
+class RunParser:
+    """A finished (or interrupted) run's parser, for ``cerlla parse``."""
+
+    def __init__(self, parser, store: ExampleStore):
+        self.parser, self.store = parser, store
+
+    def parse(self, instructions: list[str], wvf, beam: int = 0) -> list[dict]:
+        """``[{"instruction", "expression", "goals", "confidence"}]``: the T=0 parse, the goals its
+        composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when the
+        parse is not a valid expression) and, with a ``beam`` of samples at T=1, the share of
+        them that reward the same goals (``None`` without).  An instruction none of whose words
+        the store ties to a symbol gets ``expression`` ``None`` and a ``note`` saying so: the
+        run has learnt nothing it names."""
+        from cerlla.domain.attributes import goals_of_mask
+
+        rows: list[dict] = []
+        greedy = self.parser.greedy(instructions) if not beam else [None] * len(instructions)
+        for instruction, expression in zip(instructions, greedy):
+            if not self.store.associated_symbols(instruction):
+                rows.append({"instruction": instruction, "expression": None, "goals": [], "confidence": 0.0,
+                             "note": "no word of this instruction ties to a symbol this run has learnt"})
+                continue
+            samples = []
+            if beam:                                       # one pass: the T=0 parse is the beam's row 0
+                expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
+            tree = parse_or_none(expression)
+            mask = wvf.goal_signature(tree) if tree is not None else None
+            confidence = None
+            if beam and mask is not None:
+                trees = [t for t in map(parse_or_none, samples) if t is not None]
+                confidence = round(sum(wvf.goal_signature(t) == mask for t in trees) / max(len(trees), 1), 2)
+            rows.append({"instruction": instruction, "expression": expression,
+                         "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence})
+        return rows
+
+
+def goal_relation(goals: list[list[str]], task: Task | None) -> str | None:
+    """How ``goals`` (``[[colour, type], ...]``) relate to ``task``'s goal set: ``"exact"``,
+    ``"narrower"`` (a proper subset: "a key" for "a key or a red object"), ``"broader"`` (a
+    proper superset), or ``"other"``; ``None`` without a task.  For evaluation only."""
+    from cerlla.domain.attributes import mask_of_goals
+
+    if task is None:
+        return None
+    mask, want = mask_of_goals(goals), task.goal_mask
+    if mask == want:
+        return "exact"
+    return "narrower" if mask & want == mask else "broader" if mask & want == want else "other"
+
+
+def judged(goals: list[list[str]], task: Task | None) -> dict:
+    """``{"relation": goal_relation(...), "right": relation == "exact"}``, ``right`` ``None``
+    (like ``relation``) without a task."""
+    relation = goal_relation(goals, task)
+    return {"relation": relation, "right": None if relation is None else relation == "exact"}
+
+
+STATE_TYPES: dict[str, type | tuple[type, ...]] = {
+    "config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict, "tried": dict,
+    "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
+    "eval_row": dict, "eval_rates": dict, "unfitted": list}
+"""The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
+STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": []}
+"""Keys a run saved before they existed lacks (2026-12-17), and what such a run resumes with."""
+
+
+def read_state(path: Path) -> dict:
+    """A run's ``state.json``, or a ValueError naming the file and what is wrong with it."""
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError) as err:   # ValueError: bad JSON or UTF-8, a 5,000-digit number
+        raise ValueError(f"{path}: not a readable run state ({type(err).__name__}: {str(err)[:200]}); "
+                         "--overwrite starts the run again") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: a run state is a JSON object, got {type(state).__name__}")
+    for key in state:
+        if key not in STATE_TYPES:
+            raise ValueError(f"{path}: unknown key {key!r}")
+    for key, default in STATE_DEFAULTS.items():
+        state.setdefault(key, type(default)(default))
+    for key, kind in STATE_TYPES.items():
+        if key not in state or not isinstance(state[key], kind) or isinstance(state[key], bool):
+            raise ValueError(f"{path}: {key!r} is missing or not of type {getattr(kind, '__name__', 'number')}")
+    check_values(LearnConfig, state["config"], f"{path}, config")
+    return state
+
+
+def run_config(run_dir: str | Path) -> LearnConfig:
+    """The config a learning run in ``run_dir`` was started with (from its ``state.json``)."""
+    run = Path(run_dir)
+    if not (run / STATE_FILE).exists():
+        raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
+    saved = read_state(run / STATE_FILE)["config"]
+    return LearnConfig(**{f.name: saved[f.name] for f in fields(LearnConfig) if f.name in saved})
+
+
+def audit_examples(run_dir: str | Path) -> list[dict]:
+    """The run's verified examples as ``[{"instruction", "expression", "goals", "relation", "right",
+    "success", "env_steps"}]``: how the goals the expression's composed WVF rewards relate to its
+    task's (:func:`judged`, against the run's task family); for evaluation only."""
+    from cerlla.domain.attributes import goals_of_mask
+    from cerlla.domain.families import family_tasks
+    from cerlla.wvf.checkpoint import load_wvf
+
+    cfg = run_config(run_dir)
+    wvf, tasks = load_wvf(cfg.wvf), {t.instruction: t for t in family_tasks(cfg.family)}
+    rows = []
+    for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
+        goals = [list(g) for g in goals_of_mask(wvf.goal_signature(parse(example.expression)))]
+        rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
+                     **judged(goals, tasks.get(example.instruction)), "success": example.success,
+                     "env_steps": example.env_steps})
+    return rows
+
+
+PARSER_WEIGHTS = "model.safetensors"
+
+
+def parser_dir(run: Path) -> Path | None:
+    """The run's fine-tuned parser folder (``run/parser``), checked against the SHA-256 saved
+    beside its weights (a :class:`~cerlla.io.CheckpointError` if it does not match); ``None`` if
+    the run has none yet.  A kill between :meth:`Learner.save_parser`'s two renames leaves only
+    ``parser.old``: it is put back."""
+    saved, old = run / PARSER_DIR, run / f"{PARSER_DIR}.old"
+    if not saved.exists() and old.exists():
+        old.rename(saved)
+    if not saved.exists():
+        return None
+    weights = saved / PARSER_WEIGHTS
+    if not weights.exists():
+        raise CheckpointError(f"{weights} is missing: --overwrite starts the run again")
+    check_sidecar(weights)
+    return saved
+
+
+def load_run_parser(run_dir: str | Path):
+    """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
+    else its language model with its example store in the prompt."""
+    from cerlla.parser.llm import LocalModel, make_model
+    from cerlla.parser.parsers import FinetunedParser, InContextParser
+    from cerlla.wvf.checkpoint import load_wvf
+
+    run, cfg = Path(run_dir), run_config(run_dir)
+    store = ExampleStore(run / STORE_FILE)
+    parser: FinetunedParser | InContextParser
+    if cfg.finetune:
+        saved = parser_dir(run)
+        if saved is None:
+            raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written at its first "
+                                    "evaluation and when the run ends)")
+        parser = FinetunedParser(LocalModel(path=saved), store, constrained=cfg.constrained)
+    else:
+        parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
+                                 constrained=cfg.constrained)
+    return RunParser(parser, store), load_wvf(cfg.wvf)
+
+
+def plot_learning(log_path: Path, png_path: Path) -> None:
+    """T=0 success and the oracle's against validation steps, with tasks solved, as PNG."""
+    import csv
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(log_path.open()))
+    if not rows:
+        return
+    x = [int(r["env_steps"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(x, [float(r["eval_mean"]) for r in rows], marker="o", label="CERLLA (T=0 parse)")
+    ax.plot(x, [float(r["oracle_mean"]) for r in rows], linestyle="--", label="oracle")
+    ax.set_xlabel("environment steps (validation rollouts)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1.02)
+    twin = ax.twinx()
+    twin.plot(x, [int(r["solved"]) for r in rows], color="grey", alpha=0.5, label="tasks solved")
+    twin.set_ylabel("tasks with a verified example")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
