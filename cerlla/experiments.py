@@ -205,13 +205,15 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
         raise ValueError("the oracle is evaluated inside the cerlla trials: add cerlla to --agents")
     for agent in ("cerlla", "baseline"):
         extra_args(cfg, agent)
-    out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
-    out.mkdir(parents=True, exist_ok=True)
-    from cerlla.io import claim_run_dir
+    from cerlla.io import atomic_write_text, claim_run_dir
 
+    out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
+    trials = experiment_trials(cfg, agents, out)               # every check before anything is written
+    out.mkdir(parents=True, exist_ok=True)
     lock = claim_run_dir(out)                                # a second experiment on the same --out is refused
     try:
-        trials = experiment_trials(cfg, agents, out)
+        atomic_write_text(out / "experiment.json", json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
+                                                               "baseline_view": cfg.baseline_view}))
         run_trials(trials, cfg.jobs, cfg.resume, progress)
     finally:
         lock.close()
@@ -219,9 +221,8 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
 
 
 def experiment_trials(cfg: ExperimentConfig, agents: list[str], out: Path) -> list[tuple[str, Path, list[str]]]:
-    """Check ``out`` against the experiment it holds, record this one, and list its trials."""
-    from cerlla.io import atomic_write_text
-
+    """The experiment's trials, or a ValueError/FileExistsError if ``out`` holds an experiment
+    they cannot continue (baselines of another view, a started trial without ``--resume``)."""
     record = out / "experiment.json"
     before = json.loads(record.read_text()) if record.exists() else {}
     views = baseline_views(out, before)
@@ -231,9 +232,7 @@ def experiment_trials(cfg: ExperimentConfig, agents: list[str], out: Path) -> li
     trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))   # seed by seed, so
               for seed in range(cfg.trials) for agent in agents if agent != "oracle"        # a cut run has every
               for run_dir in [out / agent / f"trial-{seed}"]]                               # agent's first trials
-    unfinished(trials, cfg.resume)                           # refused before the record changes
-    atomic_write_text(record, json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
-                                          "baseline_view": cfg.baseline_view}))
+    unfinished(trials, cfg.resume)
     return trials
 
 

@@ -27,7 +27,7 @@ def straight(tmp_path_factory):
 
 
 @pytest.mark.parametrize("command, kills", [
-    ("pretrain", ["atomic-save:3", "atomic-write:1"]),   # between a checkpoint's WVF and its state; in the log's rewrite
+    ("pretrain", ["atomic-save:4", "atomic-write:1"]),   # between a checkpoint's WVF and its state; in the log's rewrite
     ("train-baseline", ["atomic-save:2"]),               # during the second checkpoint's write
     ("experiment", [6.0]),                               # the experiment and its trial, mid-trial
 ])

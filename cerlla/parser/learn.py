@@ -122,7 +122,7 @@ class Learner:
         self.lock = start_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # held until the process ends
         self.store = ExampleStore(self.out / STORE_FILE)
         self.parser: FinetunedParser | InContextParser
-        if self.cfg.finetune:
+        if self.cfg.finetune and isinstance(self.llm, LocalModel):     # (finetune without it was refused above)
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
                                           constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
                                           seed=cfg.seed, layers=self.cfg.finetune_layers, augment=self.cfg.augment)
