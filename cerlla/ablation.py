@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from cerlla.config import arg
-from cerlla.experiments import SUMMARY_FILE, run_trials
 from cerlla.parser.protocol import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD
 from cerlla.parser.run import STATE_FILE
+from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, run_trials
 
 
 def variant_flags() -> dict[str, list[str]]:
@@ -55,6 +55,8 @@ class AblationConfig:
     seeds: str | None = arg(None, "comma-separated seeds to run instead of 0..trials-1 (adds seeds to a table)")
     eval_episodes: int = arg(100, "episodes per task at the start and end evaluations")
     jobs: int = arg(1, "runs at once (each gets cores / jobs threads)")
+    backend: str = backend_arg()
+    address: str | None = address_arg()
     out: str = arg("runs/ablation", "directory: one run per variant and seed, ablation.md, ablation.json")
     resume: bool = arg(False, "resume unfinished runs, skip finished ones")
 
@@ -77,7 +79,7 @@ def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
                     *(["--task-ids", cfg.task_ids] if cfg.task_ids else []), *flags[name],
                     *(["--resume"] if cfg.resume else [])]
             trials.append((f"{name} seed {seed}", run_dir, args))
-    run_trials(trials, cfg.jobs, cfg.resume, progress)
+    run_trials(trials, cfg.jobs, cfg.resume, progress, cfg.backend, cfg.address)
     return ablation_table(out, names)
 
 

@@ -252,7 +252,8 @@ def run_explain(cfg: ExplainConfig) -> None:
 
 @dataclass
 class BenchEnvConfig:
-    """Steps per second of the Minigrid environment and of the batched twin (random actions, RGB)."""
+    """Steps per second of the Minigrid environment and of the batched twin (random actions): RGB
+    frames copied out, RGB in the twin's own buffers, and cell codes (symbolic mode)."""
 
     num_envs: int = arg(256, "environments in the batched twin")
     seconds: float = arg(3.0, "seconds to time each implementation")
@@ -267,11 +268,13 @@ def run_bench_env(cfg: BenchEnvConfig) -> None:
     if cfg.json:
         print(json.dumps(result))
     else:
-        speedup = result["vector_steps_per_s"] / result["minigrid_steps_per_s"]
+        bound = result["copy_bound_frames_per_s"]
         print(f"minigrid: {result['minigrid_steps_per_s']:,.0f} steps/s\n"
-              f"batched twin ({cfg.num_envs} envs): {result['vector_steps_per_s']:,.0f} steps/s ({speedup:.0f}x), "
-              f"{result['vector_of_bound']:.1%} of copying a frame a step "
-              f"({result['copy_bound_frames_per_s']:,.0f} frames/s)")
+              f"copying a 56x56x3 frame into a buffer (the memory-bandwidth bound): {bound:,.0f} frames/s")
+        for name, what in (("vector", "RGB, a fresh frame a step"), ("vector_view", "RGB, its own buffers"),
+                           ("symbolic", "cell codes, its own buffers")):
+            print(f"batched twin ({cfg.num_envs} envs, {what}): {result[name + '_steps_per_s']:,.0f} steps/s "
+                  f"({result[name + '_of_bound']:.1%} of the bound)")
 
 
 @dataclass

@@ -26,9 +26,6 @@ import csv
 import json
 import os
 import shlex
-import subprocess
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,12 +33,12 @@ import numpy as np
 
 from cerlla.baseline import VIEWS
 from cerlla.config import arg
+from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, run_trials, unfinished
 
 AGENTS = ("cerlla", "oracle", "baseline", "lm-baseline")
 BASELINE_ENCODERS = {"baseline": "gru", "lm-baseline": "mpnet"}
 """The baseline agents and their instruction encoders (``train-baseline --encoder``)."""
 KINDS = ("simultaneous", "heldout")
-SUMMARY_FILE = "summary.json"
 
 
 @dataclass
@@ -69,6 +66,8 @@ class ExperimentConfig:
                                            "frame CERLLA's WVF network reads it in), or 'room', the paper's frame "
                                            "from above", choices=VIEWS)
     jobs: int = arg(2, "trials run at once (each gets cores / jobs threads)")
+    backend: str = backend_arg()
+    address: str | None = address_arg()
     out: str | None = arg(None, "experiment directory: one run directory per agent and trial, figures "
                                    "(default: runs/experiment-KIND)")
     resume: bool = arg(False, "resume unfinished trials, skip finished ones")
@@ -121,80 +120,6 @@ def trial_command(cfg: ExperimentConfig, agent: str, seed: int, run_dir: Path) -
         extra_args(cfg, agent)                                               # last: they may override the decay
 
 
-def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity where the system has one)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def unfinished(trials: list[tuple[str, Path, list[str]]], resume: bool) -> list[tuple[str, Path, list[str]]]:
-    """The trials without a ``summary.json``; a FileExistsError if one of them has started and
-    ``resume`` is off (an unfinished trial is only ever continued)."""
-    queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
-    for _, run_dir, _ in queue:
-        if not resume and run_dir.exists() and any(run_dir.iterdir()):
-            raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
-    return queue
-
-
-def run_trials(trials: list[tuple[str, Path, list[str]]], jobs: int, resume: bool, progress=print) -> None:
-    """Run ``(name, run_dir, cerlla arguments)`` trials as processes, ``jobs`` at a time.
-
-    Each writes ``run_dir/stdout.log``; its last JSON line becomes ``run_dir/summary.json``
-    (which marks the trial finished: finished trials are skipped).  A run directory with
-    something in it but no summary is an unfinished trial: without ``resume`` it is an error,
-    raised before any trial starts.  A trial that fails (or Ctrl-C) stops the others, which
-    ``--resume`` then continues from their last saves.  Every process gets ``cores / jobs``
-    threads, counting the cores this process may run on (``taskset``, a batch system's CPU
-    set), not the machine's.
-    """
-    import threading
-    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
-
-    from cerlla.io import atomic_write_text
-
-    queue = unfinished(trials, resume)
-    threads = str(max(1, usable_cores() // max(1, jobs)))
-    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
-    running: dict[str, subprocess.Popen[bytes]] = {}
-    finished: list[str] = []
-    stopping, starting = threading.Event(), threading.Lock()
-
-    def trial(name: str, run_dir: Path, args: list[str]) -> None:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        start = time.perf_counter()
-        with starting:                                          # none starts once the others are being stopped
-            if stopping.is_set():
-                return
-            with (run_dir / "stdout.log").open("a") as log:   # the child keeps its own handle
-                running[name] = subprocess.Popen([sys.executable, "-m", "cerlla", *args], stdout=log,
-                                                 stderr=subprocess.STDOUT, env=env)
-        progress(f"started {name}: cerlla {' '.join(args)}")
-        code = running[name].wait()
-        lines = (run_dir / "stdout.log").read_text().splitlines()
-        result = next((line for line in reversed(lines) if line.startswith("{")), None)
-        if code != 0 or result is None:
-            raise RuntimeError(f"{name} failed (exit {code}); see {run_dir / 'stdout.log'}")
-        atomic_write_text(run_dir / SUMMARY_FILE, result)
-        finished.append(name)
-        progress(f"finished {name} in {time.perf_counter() - start:,.0f} s ({len(finished)}/{len(queue)}): {result}")
-
-    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
-    futures = [pool.submit(trial, *t) for t in queue]
-    try:
-        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
-        for future in done:
-            future.result()                                     # the first failure, raised here
-    finally:                                                    # done, failed or interrupted: stop the rest
-        with starting:
-            stopping.set()
-            for future in futures:
-                future.cancel()
-            for proc in running.values():
-                if proc.poll() is None:
-                    proc.terminate()
-        pool.shutdown(wait=True)
-
-
 def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
     """Run every unfinished trial (``jobs`` at a time), then :func:`plot_experiment`."""
     agents = [a.strip() for a in cfg.agents.split(",") if a.strip()]
@@ -214,7 +139,7 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
     try:
         atomic_write_text(out / "experiment.json", json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
                                                                "baseline_view": cfg.baseline_view}))
-        run_trials(trials, cfg.jobs, cfg.resume, progress)
+        run_trials(trials, cfg.jobs, cfg.resume, progress, cfg.backend, cfg.address)
     finally:
         lock.close()
     return plot_experiment(out)

@@ -77,7 +77,7 @@ def test_bench_env_json():
     assert out["num_envs"] == 8
     bound = out["copy_bound_frames_per_s"]
     assert bound > out["vector_steps_per_s"] > out["minigrid_steps_per_s"] > 0      # copying a frame is the floor
-    for name in ("minigrid", "vector"):
+    for name in ("minigrid", "vector", "vector_view", "symbolic"):
         assert out[f"{name}_of_bound"] == pytest.approx(out[f"{name}_steps_per_s"] / bound, abs=1e-4)
 
 

@@ -15,7 +15,6 @@ import pytest
 from cerlla.cli import main
 from cerlla.domain.tasks import TASKS
 from cerlla.experiments import (
-    SUMMARY_FILE,
     ExperimentConfig,
     combine,
     last_task_success,
@@ -24,6 +23,7 @@ from cerlla.experiments import (
     run_experiment,
     success_by_breadth,
 )
+from cerlla.trials import SUMMARY_FILE
 
 
 def test_95_percent_interval_of_the_mean():
@@ -245,7 +245,7 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
 def test_usable_cores_are_those_the_process_may_run_on_not_the_machines():
     """An experiment pinned to one core (as by ``taskset -c 0``) shares one core among its trials."""
     code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
-            "from cerlla.experiments import usable_cores; print(usable_cores())")
+            "from cerlla.trials import usable_cores; print(usable_cores())")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "1"
 
 
@@ -278,8 +278,8 @@ def test_an_experiment_recorded_before_the_view_flag_keeps_its_checkpoints_view(
 def test_a_failed_trial_stops_the_others_and_a_second_experiment_on_the_same_out_is_refused(tmp_path):
     """One trial fails at once (a flag out of bounds); its sibling, a pretraining of a million
     steps, is stopped instead of left running; neither is marked finished."""
-    from cerlla.experiments import run_trials
     from cerlla.io import claim_run_dir
+    from cerlla.trials import run_trials
 
     long, bad = tmp_path / "long", tmp_path / "bad"
     trials = [("long", long, ["pretrain", "--steps", "1000000", "--num-envs", "4", "--out", str(long)]),

@@ -13,7 +13,7 @@ LAYERS = [
     ("wvf", ("cerlla.wvf",)),
     ("parser", ("cerlla.parser",)),
     ("agents", ("cerlla.baseline", "cerlla.agents")),
-    ("experiments", ("cerlla.experiments", "cerlla.ablation")),
+    ("experiments", ("cerlla.trials", "cerlla.experiments", "cerlla.ablation")),
     ("cli", ("cerlla.cli", "cerlla.__main__")),
 ]
 ROOT = Path(cerlla.__file__).parent

@@ -5,19 +5,28 @@ import pytest
 
 from cerlla.domain.tasks import TASKS
 from cerlla.env.pickup import PickUpObjectEnv
+from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
 
 ACTION_PROBS = np.array([0.15, 0.15, 0.4, 0.2, 0.025, 0.05, 0.025])  # favour moves and pickups
 
 
-def replay_against_minigrid(num_envs, steps, seed, pinned=None, probs=ACTION_PROBS, options=None):
-    """Step the twin with auto-reset; a Minigrid env per slot replays every episode's layout."""
-    vec = PickUpVectorEnv(num_envs)
+def replay_against_minigrid(num_envs, steps, seed, pinned=None, probs=ACTION_PROBS, options=None,
+                            obs_mode="rgb", copy=True):
+    """Step the twin with auto-reset; a Minigrid env per slot replays every episode's layout.
+    In symbolic mode the twin's cell codes are compared with the codes of Minigrid's frames."""
+    vec = PickUpVectorEnv(num_envs, obs_mode=obs_mode, copy=copy)
+    key = "image" if obs_mode == "rgb" else "codes"
+    codec = FrameCodec()
+
+    def seen(ref_obs):
+        return ref_obs["image"] if obs_mode == "rgb" else codec.encode(ref_obs["image"][None])[0]
+
     obs, _ = vec.reset(seed=seed, options=options or (None if pinned is None else {"task": pinned}))
     refs = [PickUpObjectEnv(tasks=vec.tasks) for _ in range(num_envs)]
     for i, ref in enumerate(refs):
         ref_obs, _ = ref.reset(options={"layout": vec.layouts[i]})
-        assert np.array_equal(ref_obs["image"], obs["image"][i])
+        assert np.array_equal(seen(ref_obs), obs[key][i])
         assert ref_obs["mission"] == obs["mission"][i]
     rng = np.random.default_rng(seed)
     compared, pickups, successes = 0, 0, 0
@@ -26,8 +35,8 @@ def replay_against_minigrid(num_envs, steps, seed, pinned=None, probs=ACTION_PRO
         obs, rewards, terminated, truncated, info = vec.step(actions)
         for i, ref in enumerate(refs):
             ref_obs, ref_reward, ref_term, ref_trunc, ref_info = ref.step(int(actions[i]))
-            last = info["final_obs"]["image"][i] if terminated[i] or truncated[i] else obs["image"][i]
-            assert np.array_equal(ref_obs["image"], last), f"frame differs in env {i}"
+            last = info["final_obs"][key][i] if terminated[i] or truncated[i] else obs[key][i]
+            assert np.array_equal(seen(ref_obs), last), f"frame differs in env {i}"
             assert ref_obs["direction"] == (info["final_obs"] if "final_obs" in info else obs)["direction"][i]
             assert ref_reward == rewards[i]
             assert (ref_term, ref_trunc) == (terminated[i], truncated[i])
@@ -37,7 +46,7 @@ def replay_against_minigrid(num_envs, steps, seed, pinned=None, probs=ACTION_PRO
             successes += ref_info["success"]
             if ref_term or ref_trunc:
                 ref_obs, _ = ref.reset(options={"layout": vec.layouts[i]})
-                assert np.array_equal(ref_obs["image"], obs["image"][i])
+                assert np.array_equal(seen(ref_obs), obs[key][i])
     return compared, pickups, successes
 
 
@@ -68,6 +77,41 @@ def test_autoreset_and_truncation_frame_for_frame():
     assert compared == 8 * 210 and pickups == 0
     mixed, pickups, _ = replay_against_minigrid(8, 150, seed=2)
     assert pickups > 0
+
+
+@pytest.mark.parametrize("obs_mode, copy", [("symbolic", True), ("rgb", False), ("symbolic", False)])
+def test_symbolic_mode_and_own_buffers_step_as_minigrid(obs_mode, copy):
+    """Symbolic observations are the codes of Minigrid's frames; ``copy=False`` hands out the
+    env's buffers, which hold the same values as the copies until the next step."""
+    compared, pickups, successes = replay_against_minigrid(8, 150, seed=3, obs_mode=obs_mode, copy=copy)
+    assert compared == 8 * 150 and pickups > 0
+
+
+def test_symbolic_and_rgb_twins_agree_and_render_alike():
+    rgb, symbolic = PickUpVectorEnv(32), PickUpVectorEnv(32, obs_mode="symbolic")
+    a, _ = rgb.reset(seed=5)
+    b, _ = symbolic.reset(seed=5)
+    assert "image" not in b and symbolic.observation_space["codes"].contains(b["codes"])
+    rng = np.random.default_rng(5)
+    for _ in range(120):
+        act = rng.choice(7, size=32, p=ACTION_PROBS)
+        (a, ra, *_), (b, rb, *_) = rgb.step(act), symbolic.step(act)
+        assert np.array_equal(FrameCodec().encode(a["image"]), b["codes"]) and np.array_equal(ra, rb)
+    assert np.array_equal(rgb.render(), symbolic.render())
+
+
+def test_state_dict_restores_frames_and_codes():
+    vec = PickUpVectorEnv(6)
+    vec.reset(seed=2)
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        vec.step(rng.integers(0, 7, 6))
+    arrays, extra = vec.state_dict()
+    again = PickUpVectorEnv(6)
+    again.load_state_dict(arrays, extra)
+    assert np.array_equal(again.image, vec.image) and np.array_equal(again.codes, vec.codes)
+    act = rng.integers(0, 7, 6)
+    assert np.array_equal(again.step(act)[0]["image"], vec.step(act)[0]["image"])
 
 
 def test_pinned_tasks_survive_autoreset():
@@ -104,3 +148,5 @@ def test_bad_actions_and_options_are_clear_errors():
         vec.step([0, 9])
     with pytest.raises(ValueError, match="task indices"):
         vec.reset(options={"task": [0, 500]})
+    with pytest.raises(ValueError, match="obs_mode must be one of rgb, symbolic"):
+        PickUpVectorEnv(2, obs_mode="pixels")

@@ -28,11 +28,13 @@ def copy_bound(num_envs: int, seconds: float) -> float:
 
 
 def bench_env(num_envs: int = 256, seconds: float = 3.0, seed: int = 0) -> dict:
-    """Environment steps per second of both implementations, RGB observations on, and the
-    memory-bandwidth bound measured in the same run (:func:`copy_bound`), each as a ratio of it.
+    """Environment steps per second on random actions: Minigrid's own env, and the batched twin
+    handing out fresh RGB frames (``vector``), its own RGB buffers (``vector_view``, ``copy=False``)
+    and cell codes (``symbolic``, ``copy=False``); with the memory-bandwidth bound measured in the
+    same run (:func:`copy_bound`) and each rate as a ratio of it.
 
-    Returns ``{"minigrid_steps_per_s", "vector_steps_per_s", "copy_bound_frames_per_s",
-    "minigrid_of_bound", "vector_of_bound", "num_envs"}``.
+    Returns ``{"minigrid_steps_per_s", "vector_steps_per_s", "vector_view_steps_per_s",
+    "symbolic_steps_per_s", "copy_bound_frames_per_s", "<each>_of_bound", "num_envs"}``.
     """
     rng = np.random.default_rng(seed)
     env = PickUpObjectEnv()
@@ -43,17 +45,20 @@ def bench_env(num_envs: int = 256, seconds: float = 3.0, seed: int = 0) -> dict:
         if terminated or truncated:
             env.reset()
 
-    vec = PickUpVectorEnv(num_envs)
-    vec.reset(seed=seed)
     actions = rng.integers(0, 7, size=(1024, num_envs))
-    counter = iter(range(1 << 62))
 
-    def vector_step():
-        vec.step(actions[next(counter) % len(actions)])
+    def vector_rate(**kwargs) -> float:
+        vec = PickUpVectorEnv(num_envs, **kwargs)
+        vec.reset(seed=seed)
+        vec.step(actions[0])  # compiled kernels loaded before the clock starts
+        counter = iter(range(1 << 62))
+        return _steps_per_second(lambda: vec.step(actions[next(counter) % len(actions)]), num_envs, seconds)
 
-    minigrid = _steps_per_second(minigrid_step, 1, seconds)
-    vector = _steps_per_second(vector_step, num_envs, seconds)
+    rates = {"minigrid": _steps_per_second(minigrid_step, 1, seconds), "vector": vector_rate(),
+             "vector_view": vector_rate(copy=False), "symbolic": vector_rate(obs_mode="symbolic", copy=False)}
     bound = copy_bound(num_envs, seconds)
-    return {"minigrid_steps_per_s": round(minigrid, 1), "vector_steps_per_s": round(vector, 1),
-            "copy_bound_frames_per_s": round(bound, 1), "minigrid_of_bound": round(minigrid / bound, 4),
-            "vector_of_bound": round(vector / bound, 4), "num_envs": num_envs}
+    result: dict = {f"{name}_steps_per_s": round(rate, 1) for name, rate in rates.items()}
+    result["copy_bound_frames_per_s"] = round(bound, 1)
+    result.update({f"{name}_of_bound": round(rate / bound, 4) for name, rate in rates.items()})
+    result["num_envs"] = num_envs
+    return result

@@ -2,12 +2,16 @@
 
 Same dynamics, layouts, rewards and pixels as the Minigrid environment (tested
 frame by frame), at array speed.  Grids are ``(B, 7, 7)`` cell codes indexed
-``[b, y, x]``; each step re-renders only the two cells that can change (the
-agent's cell and the one in front of it).
+``[b, y, x]``.  The dynamics and the drawing run in compiled loops over the
+rooms (:func:`step_rooms`, :func:`start_rooms`; numba, ``nogil``) that write
+into preallocated buffers and redraw only the tiles a step changes: the
+agent's cell and the one in front of it when their code changed, and whole
+frames only for rooms that start an episode.
 
 Autoreset is Gymnasium's ``SAME_STEP`` mode: when an episode ends, the
 observation returned is the first of the next episode and the last one is in
-``info["final_obs"]`` (rows where ``info["_final_obs"]`` is true).
+``info["final_obs"]`` (rows where ``info["_final_obs"]`` is true; the other
+rows are zeros, or, with ``copy=False``, whatever an earlier step left there).
 """
 
 from __future__ import annotations
@@ -17,29 +21,127 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from numba import njit
 
 from cerlla.domain.attributes import TYPES
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.layout import GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts, sample_layouts
 from cerlla.env.pickup import PickUpObjectEnv, goal_table, task_of
-from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE, TILE_SIZE, WALL, render_codes, tile_table
+from cerlla.env.render import AGENT_CODE, EMPTY, NUM_CODES, OBJECT_CODE, TILE_SIZE, WALL, render_codes, tile_table
 
 DIR_TO_VEC = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.int64)
 """``(4, 2)``: the ``(dx, dy)`` of each Minigrid direction."""
 LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE, DONE = range(7)
-_BOX_CODES = np.array([OBJECT_CODE + i for i in range(18) if i % len(TYPES) == TYPES.index("box")])
+IS_BOX = np.array([OBJECT_CODE <= c < AGENT_CODE and (c - OBJECT_CODE) % len(TYPES) == TYPES.index("box")
+                   for c in range(NUM_CODES)])
+"""``(NUM_CODES,) bool``: the codes of boxes, which Minigrid's ``Box.toggle`` empties."""
+OBS_MODES = ("rgb", "symbolic")
+
+
+@njit(cache=True, nogil=True)
+def _draw(codes, image, tiles, b, x, y, code):
+    """Show ``code`` at cell ``(x, y)`` of room ``b``: in ``codes`` and, when ``image`` has
+    rooms (RGB mode), as its tile; nothing is written when the cell already shows it.
+    ``image`` and ``tiles`` come as rows of pixels ``(B, 56, 56 * 3)``, ``(NUM_CODES, 8, 8 * 3)``."""
+    if codes[b, y, x] == code:
+        return
+    codes[b, y, x] = code
+    if image.shape[0]:
+        t, row = tiles.shape[1], tiles.shape[2]
+        for i in range(t):
+            for k in range(row):
+                image[b, y * t + i, x * row + k] = tiles[code, i, k]
+
+
+@njit(cache=True, nogil=True)
+def step_rooms(actions, grid, codes, image, tiles, agent_pos, agent_dir, task, step_count, goal_table,
+               max_steps, picked, success, terminated, truncated, rewards):
+    """One step of every room, in place.
+
+    Args:
+        actions: ``(B,) int64``, checked to lie in ``0..6``.
+        grid: ``(B, 7, 7) int64`` cell codes without the agent; objects picked or toggled away are cleared.
+        codes: ``(B, 7, 7) uint8``, what each cell shows (the agent drawn in); the symbolic observation.
+        image: ``(B, 56, 56 * 3) uint8``, the frames' rows of pixels, kept equal to ``codes``
+            (``(0, 56, 168)`` in symbolic mode).
+        tiles: ``(NUM_CODES, 8, 8 * 3) uint8``, :func:`~cerlla.env.render.tile_table`'s rows of pixels.
+        agent_pos, agent_dir, task, step_count: ``(B, 2)``, ``(B,)``, ``(B,)``, ``(B,)`` int64, updated.
+        goal_table: ``(T, 18) bool``.
+        max_steps: steps after which an episode is truncated.
+        picked, success, terminated, truncated, rewards: ``(B,)`` outputs: the picked object or -1,
+            whether it satisfies the task, whether the episode ended by a pickup or by time, and
+            ``STEP_REWARD + GOAL_REWARD * success``.
+    """
+    for b in range(actions.shape[0]):
+        x0, y0, d = agent_pos[b, 0], agent_pos[b, 1], agent_dir[b]
+        fx, fy = x0 + DIR_TO_VEC[d, 0], y0 + DIR_TO_VEC[d, 1]
+        ahead = grid[b, fy, fx]
+        a = actions[b]
+        x, y = x0, y0
+        picked[b] = -1
+        if a == LEFT:
+            d = (d + 3) % 4
+        elif a == RIGHT:
+            d = (d + 1) % 4
+        elif a == FORWARD and ahead == EMPTY:
+            x, y = fx, fy
+        elif a == PICKUP and OBJECT_CODE <= ahead < AGENT_CODE:
+            picked[b] = ahead - OBJECT_CODE
+            grid[b, fy, fx] = EMPTY
+        elif a == TOGGLE and IS_BOX[ahead]:
+            grid[b, fy, fx] = EMPTY
+        agent_pos[b, 0], agent_pos[b, 1], agent_dir[b] = x, y, d
+        _draw(codes, image, tiles, b, x0, y0, AGENT_CODE + d if (x, y) == (x0, y0) else grid[b, y0, x0])
+        _draw(codes, image, tiles, b, fx, fy, AGENT_CODE + d if (x, y) == (fx, fy) else grid[b, fy, fx])
+        success[b] = picked[b] >= 0 and goal_table[task[b], picked[b]]
+        step_count[b] += 1
+        terminated[b] = picked[b] >= 0
+        truncated[b] = step_count[b] >= max_steps
+        rewards[b] = STEP_REWARD + GOAL_REWARD * success[b]
+
+
+@njit(cache=True, nogil=True)
+def start_rooms(envs, objects, object_pos, agent_pos, agent_dir, grid, codes, image, tiles):
+    """Lay out rooms ``envs`` ``(n,)`` from a layout batch of ``n`` (objects ``(n, k)``, object_pos
+    ``(n, k, 2)``, agent_pos ``(n, 2)``, agent_dir ``(n,)``) and draw them whole into ``grid``,
+    ``codes`` and ``image`` (see :func:`step_rooms`)."""
+    size = grid.shape[1]
+    for i in range(envs.shape[0]):
+        b = envs[i]
+        grid[b] = EMPTY
+        grid[b, 0, :] = WALL
+        grid[b, size - 1, :] = WALL
+        grid[b, :, 0] = WALL
+        grid[b, :, size - 1] = WALL
+        for k in range(objects.shape[1]):  # later objects overwrite earlier ones, as Minigrid's put_obj does
+            grid[b, object_pos[i, k, 1], object_pos[i, k, 0]] = OBJECT_CODE + objects[i, k]
+        codes[b] = grid[b]
+        codes[b, agent_pos[i, 1], agent_pos[i, 0]] = AGENT_CODE + agent_dir[i]
+        if image.shape[0]:                                  # row by row: the frame written in order
+            t, row = tiles.shape[1], tiles.shape[2]
+            for py in range(size * t):
+                for x in range(size):
+                    tile = tiles[codes[b, py // t, x], py % t]
+                    for k in range(row):
+                        image[b, py, x * row + k] = tile[k]
 
 
 class PickUpVectorEnv(VectorEnv):
     """``num_envs`` PickUpObject rooms as one ``gymnasium.vector.VectorEnv``.
 
     Observations are ``{"image": (B, 56, 56, 3) uint8, "direction": (B,) int64,
-    "mission": tuple of B str}``.  ``info`` always holds, for every env:
-    ``"task"`` ``(B,)`` the task index (of the episode that was stepped),
-    ``"picked"`` ``(B,)`` the picked object index or -1, ``"success"`` ``(B,)`` bool.
+    "mission": tuple of B str}``; with ``obs_mode="symbolic"``, ``"codes": (B, 7, 7)
+    uint8`` cell codes (see :mod:`cerlla.env.render`; exactly ``FrameCodec().encode``
+    of the frames) instead of ``"image"``, and no pixels are drawn at all.  With
+    ``copy=False`` (Gymnasium's flag of the same name) the arrays handed out, final
+    observations included, are the environment's own buffers, valid until the next step.  ``info`` always holds,
+    for every env: ``"task"`` ``(B,)`` the task index (of the episode that was
+    stepped), ``"picked"`` ``(B,)`` the picked object index or -1, ``"success"``
+    ``(B,)`` bool.
 
     Reset options: ``{"task": (B,) int}`` pins each env slot to a task index
     (autoresets keep it); ``{"mission": str or B str, "goals": goals or B goals}``
@@ -52,20 +154,26 @@ class PickUpVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"]}
 
     def __init__(self, num_envs: int, tasks: Sequence[Task] = TASKS, max_steps: int = MAX_STEPS,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, obs_mode: str = "rgb", copy: bool = True):
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}")
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {', '.join(OBS_MODES)}, got {obs_mode!r}")
         self.num_envs = num_envs
         self.tasks = tuple(tasks)
         self.max_steps = max_steps
         self.render_mode = render_mode
+        self.obs_mode = obs_mode
+        self.copy = copy
         self.goal_table = goal_table(self.tasks)
         self.instructions = np.array([t.instruction for t in self.tasks], dtype=object)
-        self._tiles = tile_table(TILE_SIZE)
+        self._tiles = tile_table(TILE_SIZE).reshape(NUM_CODES, TILE_SIZE, TILE_SIZE * 3)
         b = num_envs
         self.grid = np.full((b, GRID_SIZE, GRID_SIZE), EMPTY, dtype=np.int64)
+        self.codes = np.zeros((b, GRID_SIZE, GRID_SIZE), dtype=np.uint8)
+        """What each cell shows, the agent drawn in: the symbolic observation."""
         self.agent_pos = np.zeros((b, 2), dtype=np.int64)
         self.agent_dir = np.zeros(b, dtype=np.int64)
         self.task = np.zeros(b, dtype=np.int64)
@@ -76,7 +184,14 @@ class PickUpVectorEnv(VectorEnv):
                                agent_pos=np.zeros((b, 2), dtype=np.int64),
                                agent_dir=np.zeros(b, dtype=np.int64))
         """The layout each env slot's current episode started from."""
-        self.image = np.zeros((b, GRID_SIZE * TILE_SIZE, GRID_SIZE * TILE_SIZE, 3), dtype=np.uint8)
+        pixels = GRID_SIZE * TILE_SIZE
+        self.image = np.zeros((b if obs_mode == "rgb" else 0, pixels, pixels, 3), dtype=np.uint8)
+        """The frames (RGB mode; no rooms in symbolic mode)."""
+        self._rows = self.image.reshape(len(self.image), pixels, pixels * 3)   # a view: the kernels' layout
+        self._missions: tuple[str, ...] = ()
+        self._final = None if copy else np.zeros_like(self.codes if obs_mode == "symbolic" else self.image)
+        self._outputs = {"picked": np.int64, "success": np.bool_, "terminated": np.bool_,
+                         "truncated": np.bool_, "rewards": np.float64}
         self._arange = np.arange(b)
         self._started = False
 
@@ -91,7 +206,11 @@ class PickUpVectorEnv(VectorEnv):
 
     @cached_property
     def single_observation_space(self):
-        return self._reference.observation_space
+        space = self._reference.observation_space
+        if self.obs_mode == "rgb":
+            return space
+        codes = spaces.Box(0, NUM_CODES - 1, (GRID_SIZE, GRID_SIZE), np.uint8)
+        return spaces.Dict({"codes": codes, "direction": space["direction"], "mission": space["mission"]})
 
     @cached_property
     def single_action_space(self):
@@ -114,28 +233,26 @@ class PickUpVectorEnv(VectorEnv):
 
     def _start(self, envs: np.ndarray, layouts: Layouts) -> None:
         """Start episodes in env slots ``envs`` from ``layouts`` and draw them."""
-        n = len(envs)
-        grid = np.full((n, GRID_SIZE, GRID_SIZE), EMPTY, dtype=np.int64)
-        grid[:, [0, -1], :] = WALL
-        grid[:, :, [0, -1]] = WALL
-        rows = np.repeat(np.arange(n), layouts.objects.shape[1])
-        pos = layouts.object_pos.reshape(-1, 2)
-        # Later objects overwrite earlier ones, as Minigrid's put_obj does (cells are distinct anyway).
-        grid[rows, pos[:, 1], pos[:, 0]] = OBJECT_CODE + layouts.objects.reshape(-1)
-        self.grid[envs] = grid
         for name in ("objects", "object_pos", "agent_pos", "agent_dir"):
             getattr(self.layouts, name)[envs] = getattr(layouts, name)
+        start_rooms(envs, layouts.objects, layouts.object_pos, layouts.agent_pos, layouts.agent_dir,
+                    self.grid, self.codes, self._rows, self._tiles)
         self.agent_pos[envs] = layouts.agent_pos
         self.agent_dir[envs] = layouts.agent_dir
         self.task[envs] = layouts.task
         self.step_count[envs] = 0
-        codes = grid.copy()
-        codes[np.arange(n), layouts.agent_pos[:, 1], layouts.agent_pos[:, 0]] = AGENT_CODE + layouts.agent_dir
-        self.image[envs] = render_codes(codes, TILE_SIZE)
+        self._missions = tuple(self.instructions[self.task])
+
+    @property
+    def _pixels(self) -> tuple[str, np.ndarray]:
+        """The observation's key and buffer: ``"image"`` or ``"codes"``."""
+        return ("image", self.image) if self.obs_mode == "rgb" else ("codes", self.codes)
 
     def _observe(self) -> dict[str, Any]:
-        return {"image": self.image.copy(), "direction": self.agent_dir.copy(),
-                "mission": tuple(self.instructions[self.task])}
+        key, pixels = self._pixels
+        if not self.copy:
+            return {key: pixels, "direction": self.agent_dir, "mission": self._missions}
+        return {key: pixels.copy(), "direction": self.agent_dir.copy(), "mission": self._missions}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -183,16 +300,6 @@ class PickUpVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------ dynamics
 
-    def _redraw(self, envs: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
-        """Re-render cell ``(x, y)`` of each env in ``envs``."""
-        codes = self.grid[envs, y, x]
-        here = (self.agent_pos[envs, 0] == x) & (self.agent_pos[envs, 1] == y)
-        codes = np.where(here, AGENT_CODE + self.agent_dir[envs], codes)
-        tiles = self._tiles[codes]  # (n, t, t, 3)
-        t = TILE_SIZE
-        view = self.image.reshape(self.num_envs, GRID_SIZE, t, GRID_SIZE, t, 3)
-        view[envs, y, :, x, :, :] = tiles
-
     def actions_of(self, actions) -> np.ndarray:
         """``(B,) int64`` actions, or the ValueError Minigrid gives for an action it does not know
         (out of range, not a whole number, NaN), or one naming a batch of the wrong shape."""
@@ -214,44 +321,32 @@ class PickUpVectorEnv(VectorEnv):
         if not self._started:
             raise ResetNeeded("step() called before reset(); call reset()")
         actions = self.actions_of(actions)
-        envs = self._arange
-        old = self.agent_pos.copy()
-        front = old + DIR_TO_VEC[self.agent_dir]
-        ahead = self.grid[envs, front[:, 1], front[:, 0]]
+        out = {name: np.empty(self.num_envs, dtype) for name, dtype in self._outputs.items()}
+        step_rooms(actions, self.grid, self.codes, self._rows, self._tiles, self.agent_pos, self.agent_dir,
+                   self.task, self.step_count, self.goal_table, self.max_steps, out["picked"], out["success"],
+                   out["terminated"], out["truncated"], out["rewards"])
+        terminated, truncated = out["terminated"], out["truncated"]
+        info: dict[str, Any] = {"task": self.task.copy(), "picked": out["picked"], "success": out["success"]}
 
-        self.agent_dir = np.where(actions == LEFT, (self.agent_dir - 1) % 4, self.agent_dir)
-        self.agent_dir = np.where(actions == RIGHT, (self.agent_dir + 1) % 4, self.agent_dir)
-        moves = (actions == FORWARD) & (ahead == EMPTY)
-        self.agent_pos[moves] = front[moves]
-        picks = (actions == PICKUP) & (ahead >= OBJECT_CODE) & (ahead < AGENT_CODE)
-        empties_box = (actions == TOGGLE) & np.isin(ahead, _BOX_CODES)  # Minigrid's Box.toggle
-        cleared = picks | empties_box
-        self.grid[envs[cleared], front[cleared, 1], front[cleared, 0]] = EMPTY
-        self._redraw(envs, old[:, 0], old[:, 1])
-        self._redraw(envs, front[:, 0], front[:, 1])
-
-        picked = np.where(picks, ahead - OBJECT_CODE, -1)
-        success = picks & self.goal_table[self.task, picked.clip(min=0)]
-        self.step_count += 1
-        terminated = picks
-        truncated = self.step_count >= self.max_steps
-        rewards = STEP_REWARD + GOAL_REWARD * success
-        info: dict[str, Any] = {"task": self.task.copy(), "picked": picked, "success": success}
-
-        done = np.flatnonzero(terminated | truncated)
+        ended = terminated | truncated
+        done = np.flatnonzero(ended)
         if len(done):
-            final = self._observe()
-            info["final_obs"], info["_final_obs"] = final, terminated | truncated
+            key, pixels = self._pixels
+            last = np.zeros(pixels.shape, pixels.dtype) if self._final is None else self._final
+            last[done] = pixels[done]
+            info["final_obs"] = {key: last, "direction": self.agent_dir.copy(), "mission": self._missions}
+            info["_final_obs"] = ended
             layouts = sample_layouts(self.np_random, self._draw_tasks(done), self.goal_table)
             self._start(done, layouts)
-        return self._observe(), rewards, terminated, truncated, info
+        return self._observe(), out["rewards"], terminated, truncated, info
 
     def render(self):
-        return self.image.copy()
+        """``(B, 56, 56, 3) uint8``: the frames (drawn from the codes in symbolic mode)."""
+        return self.image.copy() if self.obs_mode == "rgb" else render_codes(self.codes.astype(np.int64), TILE_SIZE)
 
     # ------------------------------------------------------------ checkpointing
 
-    _STATE = ("grid", "agent_pos", "agent_dir", "task", "step_count", "image")
+    _STATE = ("grid", "agent_pos", "agent_dir", "task", "step_count")
     _LAYOUT = ("objects", "object_pos", "agent_pos", "agent_dir")
 
     def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
@@ -269,4 +364,9 @@ class PickUpVectorEnv(VectorEnv):
             getattr(self.layouts, name)[...] = arrays[f"layout_{name}"]
         self.pinned_task = arrays["pinned_task"].copy() if "pinned_task" in arrays else None
         self.np_random.bit_generator.state = extra["np_random"]
+        self.codes[...] = self.grid
+        self.codes[self._arange, self.agent_pos[:, 1], self.agent_pos[:, 0]] = AGENT_CODE + self.agent_dir
+        if self.obs_mode == "rgb":
+            self.image[...] = render_codes(self.codes.astype(np.int64), TILE_SIZE)
+        self._missions = tuple(self.instructions[self.task])
         self._started = True

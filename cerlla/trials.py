@@ -1,0 +1,196 @@
+"""Running trials: each one ``cerlla`` command writing its own run directory, as local processes
+or as tasks on a Ray cluster.
+
+A trial is ``(name, run_dir, cerlla arguments)``.  Its process writes
+``run_dir/stdout.log``; the last JSON line it prints becomes ``run_dir/summary.json``,
+which marks it finished (finished trials are skipped).  A run directory with something in it
+but no summary is an unfinished trial, which only ``resume`` continues.
+
+Backends:
+
+- ``local`` (default): ``jobs`` processes at a time on this machine, each with ``cores / jobs``
+  threads (the cores this process may run on).
+- ``ray``: each trial is a Ray task asking for its CPU share (the cluster's CPUs / ``jobs``,
+  at least one) and running the same command as a child process that dies with its worker.
+  A task whose worker or node is lost is retried (up to :data:`RAY_RETRIES` times) and
+  continues from its run directory's last save (``--resume``), so a lost worker costs the
+  steps since that trial's last checkpoint.  Run directories must be on a filesystem every
+  node sees (a single machine, NFS), and every node must run the same cerlla install.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from cerlla.config import arg
+from cerlla.io import atomic_write_text
+
+SUMMARY_FILE = "summary.json"
+BACKENDS = ("local", "ray")
+RAY_RETRIES = 3
+"""Times a Ray trial is started again after its worker or node is lost."""
+
+Trial = tuple[str, Path, list[str]]
+
+
+def backend_arg():
+    return arg("local", "where trials run: 'local' (processes on this machine) or 'ray' (tasks on a Ray cluster; "
+                        "pip install -e '.[ray]')", choices=BACKENDS)
+
+
+def address_arg():
+    return arg(None, "with --backend ray: the cluster to join, e.g. 10.0.0.1:6379 or 'auto' (default: start a Ray "
+                     "instance on this machine)")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def unfinished(trials: list[Trial], resume: bool) -> list[Trial]:
+    """The trials without a ``summary.json``; a FileExistsError if one of them has started and
+    ``resume`` is off (an unfinished trial is only ever continued)."""
+    queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
+    for _, run_dir, _ in queue:
+        if not resume and run_dir.exists() and any(run_dir.iterdir()):
+            raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
+    return queue
+
+
+def thread_env(threads: int) -> dict[str, str]:
+    """This process's environment with ``threads`` threads for torch and BLAS."""
+    return {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+
+
+def finish_trial(name: str, run_dir: Path, code: int) -> str:
+    """Record a trial's result: its last JSON line, written to ``run_dir/summary.json`` and
+    returned; a RuntimeError naming the log if it failed or printed none."""
+    lines = (run_dir / "stdout.log").read_text().splitlines()
+    result = next((line for line in reversed(lines) if line.startswith("{")), None)
+    if code != 0 or result is None:
+        raise RuntimeError(f"{name} failed (exit {code}); see {run_dir / 'stdout.log'}")
+    atomic_write_text(run_dir / SUMMARY_FILE, result)
+    return result
+
+
+def run_trials(trials: list[Trial], jobs: int, resume: bool, progress=print, backend: str = "local",
+               address: str | None = None) -> None:
+    """Run the unfinished ``trials``, ``jobs`` at a time, on ``backend`` (see the module).
+
+    Every check comes first: an unfinished trial without ``resume`` is an error before any
+    trial starts.  A trial that fails (or Ctrl-C) stops the others, which ``resume`` then
+    continues from their last saves.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if address and backend != "ray":
+        raise ValueError("--address is for --backend ray")
+    queue = unfinished(trials, resume)
+    if backend == "ray":
+        _run_on_ray(queue, jobs, address, progress)
+    else:
+        _run_locally(queue, jobs, progress)
+
+
+def _run_locally(queue: list[Trial], jobs: int, progress) -> None:
+    import threading
+    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+
+    env = thread_env(max(1, usable_cores() // max(1, jobs)))
+    running: dict[str, subprocess.Popen[bytes]] = {}
+    finished: list[str] = []
+    stopping, starting = threading.Event(), threading.Lock()
+
+    def trial(name: str, run_dir: Path, args: list[str]) -> None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        with starting:                                          # none starts once the others are being stopped
+            if stopping.is_set():
+                return
+            with (run_dir / "stdout.log").open("a") as log:   # the child keeps its own handle
+                running[name] = subprocess.Popen([sys.executable, "-m", "cerlla", *args], stdout=log,
+                                                 stderr=subprocess.STDOUT, env=env)
+        progress(f"started {name}: cerlla {' '.join(args)}")
+        result = finish_trial(name, run_dir, running[name].wait())
+        finished.append(name)
+        progress(f"finished {name} in {time.perf_counter() - start:,.0f} s ({len(finished)}/{len(queue)}): {result}")
+
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+    futures = [pool.submit(trial, *t) for t in queue]
+    try:
+        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+        for future in done:
+            future.result()                                     # the first failure, raised here
+    finally:                                                    # done, failed or interrupted: stop the rest
+        with starting:
+            stopping.set()
+            for future in futures:
+                future.cancel()
+            for proc in running.values():
+                if proc.poll() is None:
+                    proc.terminate()
+        pool.shutdown(wait=True)
+
+
+def _die_with_parent() -> None:
+    """In a child, before it runs: be killed when the process that started it dies (Linux)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)     # PR_SET_PDEATHSIG
+
+
+def ray_trial(args: list[str], run_dir: str, threads: int) -> tuple[int, float, bool]:
+    """The body of one trial's Ray task, run in a worker: the trial's command as a child process
+    with ``threads`` threads; ``--resume`` added when the run directory already holds a start
+    (a retry after a lost worker).  Returns ``(exit code, wall seconds, resumed)``."""
+    out = Path(run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    resumed = "--resume" not in args and any(p.name != "stdout.log" for p in out.iterdir())
+    start = time.perf_counter()
+    with (out / "stdout.log").open("a") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "cerlla", *args, *(["--resume"] if resumed else [])],
+                                stdout=log, stderr=subprocess.STDOUT, env=thread_env(threads),
+                                preexec_fn=_die_with_parent)
+    return proc.wait(), time.perf_counter() - start, resumed
+
+
+def _run_on_ray(queue: list[Trial], jobs: int, address: str | None, progress) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--backend ray needs Ray: pip install -e '.[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, num_cpus=None if address else usable_cores(), include_dashboard=False,
+                 log_to_driver=False)
+    cpus = int(ray.cluster_resources().get("CPU", 1))
+    threads = max(1, cpus // max(1, jobs))
+    task = ray.remote(num_cpus=threads, max_retries=RAY_RETRIES, retry_exceptions=False)(ray_trial)
+    names = {task.remote(args, str(run_dir), threads): (name, run_dir) for name, run_dir, args in queue}
+    progress(f"queued {len(names)} trials on Ray ({cpus} CPUs on {len(ray.nodes())} nodes, {threads} a trial)")
+    pending, finished = list(names), 0
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            name, run_dir = names[done[0]]
+            try:
+                code, wall, resumed = ray.get(done[0])
+            except ray.exceptions.RayError as error:                 # lost more often than it is retried
+                raise RuntimeError(f"{name}: its Ray task failed ({type(error).__name__}); see "
+                                   f"{run_dir / 'stdout.log'}") from None
+            result = finish_trial(name, run_dir, code)
+            finished += 1
+            again = " (resumed after a lost worker)" if resumed else ""
+            progress(f"finished {name} in {wall:,.0f} s{again} ({finished}/{len(names)}): {result}")
+    finally:                                                    # done, failed or interrupted: stop the rest
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        if started:
+            ray.shutdown()

@@ -1,0 +1,122 @@
+"""Trials on a real Ray cluster: a head and a second worker node on 127.0.0.1, one CPU each,
+with Ray's token authentication, as a user would start them with ``ray start``."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from tests.crash import PYTHON, TRAIN_STATE, durable, resumed_at, same_state
+
+RAY = str(Path(sys.executable).parent / "ray")
+TRIALS = 4
+EXPERIMENT = ["experiment", "simultaneous", "--agents", "baseline", "--trials", str(TRIALS), "--baseline-steps", "1024",
+              "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8", "--jobs", "2"]
+"""Four small baseline trials, two at a time, a checkpoint every 256 steps (four each)."""
+
+
+def wait_for_nodes(address: str, nodes: int, env: dict, timeout_s: float = 120) -> None:
+    """Return once ``nodes`` nodes of the cluster at ``address`` are alive."""
+    code = ("import ray, sys, time\n"
+            f"ray.init(address={address!r}, log_to_driver=False)\n"
+            f"while sum(n['Alive'] for n in ray.nodes()) < {nodes}:\n    time.sleep(0.5)\n")
+    deadline = time.monotonic() + timeout_s
+    while subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=timeout_s).returncode:
+        assert time.monotonic() < deadline, f"the Ray cluster at {address} did not come up"
+        time.sleep(1)
+
+
+@contextmanager
+def ray_cluster(nodes: int = 2) -> Iterator[tuple[str, dict]]:
+    """A cluster of ``nodes`` one-CPU nodes on this machine: ``(address, environment)``; the
+    environment carries the cluster's token.  Each node is a ``ray start --block`` in its own
+    session, killed with its process group at the end (no other Ray on the machine is touched)."""
+    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"127.0.0.1:{port}"
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")               # short: Ray's sockets live in it
+    node = ["--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats", "--block"]
+    starts = [[RAY, "start", "--head", "--port", str(port), "--include-dashboard", "false", "--temp-dir", temp, *node]]
+    starts += [[RAY, "start", "--address", address, *node]] * (nodes - 1)
+    procs = []
+    try:
+        for i, argv in enumerate(starts):
+            procs.append(subprocess.Popen(argv, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.STDOUT))
+            wait_for_nodes(address, i + 1, env)
+        yield address, env
+    finally:
+        for proc in reversed(procs):
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def trial_dirs(out: Path) -> list[Path]:
+    return [out / "baseline" / f"trial-{seed}" for seed in range(TRIALS)]
+
+
+def parent_of(pid: int) -> int:
+    """The parent process of the live process ``pid``."""
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+@pytest.mark.slow
+def test_ray_trials_match_local_ones_and_a_killed_worker_costs_only_steps_since_the_last_save(tmp_path):
+    local = subprocess.run(PYTHON + EXPERIMENT + ["--out", str(tmp_path / "local")], capture_output=True, text=True,
+                           timeout=900)
+    assert local.returncode == 0, local.stdout + local.stderr
+    killed = trial_dirs(tmp_path / "ray")[1]
+    with ray_cluster(nodes=2) as (address, env):
+        proc = subprocess.Popen(PYTHON + EXPERIMENT + ["--out", str(tmp_path / "ray"), "--backend", "ray",
+                                                       "--address", address],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            deadline = time.monotonic() + 600
+            while not (killed / TRAIN_STATE).exists():                # its first checkpoint
+                assert proc.poll() is None and time.monotonic() < deadline, "the trial wrote no checkpoint"
+                time.sleep(0.05)
+            saved = durable("train-baseline", killed)["steps"]
+            trial_pid = int((killed / ".lock").read_text().split()[1])
+            listing = subprocess.run(["ps", "-ef"], capture_output=True, text=True).stdout
+            assert Path(f"/proc/{trial_pid}").exists(), (trial_pid, listing, (killed / "stdout.log").read_text())
+            worker = parent_of(trial_pid)
+            os.kill(worker, signal.SIGKILL)                           # the Ray worker running the trial
+            output, _ = proc.communicate(timeout=900)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 0, output
+    assert "Traceback" not in output and "on Ray (2 CPUs on 2 nodes, 1 a trial)" in output
+    assert "finished baseline trial 1 in" in output and "(resumed after a lost worker)" in output
+    assert not Path(f"/proc/{trial_pid}").exists()                    # the trial died with its worker
+    retry = (killed / "stdout.log").read_text()
+    assert resumed_at("train-baseline", retry) is not None and resumed_at("train-baseline", retry) >= saved > 0
+    for ray_dir, local_dir in zip(trial_dirs(tmp_path / "ray"), trial_dirs(tmp_path / "local")):
+        a, b = (json.loads((d / "summary.json").read_text()) for d in (ray_dir, local_dir))
+        assert {k: v for k, v in a.items() if k != "wall_s"} == {k: v for k, v in b.items() if k != "wall_s"}
+        assert same_state(ray_dir / TRAIN_STATE, local_dir / TRAIN_STATE) == []
+        assert durable("train-baseline", ray_dir)["log"] == durable("train-baseline", local_dir)["log"]
+    assert (tmp_path / "ray" / "simultaneous.png").exists() or list((tmp_path / "ray").glob("*.png"))
+
+
+def test_ray_backend_flags_are_checked_before_anything_runs(tmp_path):
+    from cerlla.trials import run_trials
+
+    with pytest.raises(ValueError, match="--address is for --backend ray"):
+        run_trials([], jobs=1, resume=False, backend="local", address="127.0.0.1:1")
+    with pytest.raises(ValueError, match="--backend must be one of local, ray"):
+        run_trials([], jobs=1, resume=False, backend="slurm")
