@@ -100,7 +100,8 @@ class BaselineTrainer(OffPolicyTrainer):
 
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
     resume_keys = ("encoder", "family", "tasks", "task_ids", "view", "channels", "num_envs", "buffer_size", "seed")
-    loop_arrays = ("frames", "task")
+    loop_arrays = ("task",)
+    """(The current observation is the environment's own, ``env.codes``: restored with it.)"""
     cfg: BaselineConfig
     online: BabyAIQNetwork
     target: BabyAIQNetwork
@@ -129,11 +130,11 @@ class BaselineTrainer(OffPolicyTrainer):
         self.view = VIEW_CODES[cfg.view]
         self.replay = TransitionReplay(cfg.buffer_size)
         self.codec = FrameCodec()
-        self.env = PickUpVectorEnv(cfg.num_envs, tasks=self.train_tasks)
+        self.env = PickUpVectorEnv(cfg.num_envs, tasks=self.train_tasks, obs_mode="symbolic")   # no pixels
         self.task_index = np.array([self.family.index(t) for t in self.train_tasks])
         """Env task index -> index into the family (the network's)."""
         obs, info = self.env.reset(seed=cfg.seed)
-        self.frames, self.task = obs["image"], self.task_index[info["task"]]
+        self.task = self.task_index[info["task"]]
         self.counter = StepCounter()
         self.updates, self.wall_s = 0, 0.0
         self.last_eval: dict = {}
@@ -157,18 +158,18 @@ class BaselineTrainer(OffPolicyTrainer):
         return values
 
     def collect(self) -> None:
-        codes = self.codec.encode(self.frames)                   # acted on, then replayed
+        codes = self.env.codes.copy()                            # (B, 7, 7): acted on, then replayed
         greedy = self.code_action_values(codes, self.task).argmax(-1).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon()
         actions = np.where(explore, self.rng.integers(0, NUM_ACTIONS, len(greedy)), greedy)
         obs, reward, terminated, truncated, info = self.env.step(actions)
-        next_frames = obs["image"].copy()
+        next_codes = obs["codes"].copy()
         ended = terminated | truncated
         if ended.any():
-            next_frames[ended] = info["final_obs"]["image"][ended]
-        self.replay.add(obs=codes, next_obs=self.codec.encode(next_frames),
+            next_codes[ended] = info["final_obs"]["codes"][ended]
+        self.replay.add(obs=codes, next_obs=next_codes,
                         task=self.task, action=actions, reward=reward.astype(np.float32), terminated=terminated)
-        self.frames, self.task = obs["image"], self.task_index[self.env.task]
+        self.task = self.task_index[self.env.task]
         self.counter.add("train", len(actions))
 
     def update(self) -> float:

@@ -250,7 +250,8 @@ class Pretrainer(OffPolicyTrainer):
     state_file, log_file, log_fields = STATE_FILE, LOG_FILE, LOG_FIELDS
     extra_files = (WVF_FILE, BEST_DIR)
     resume_keys = ("num_envs", "channels", "hidden", "buffer_size", "seed")
-    loop_arrays = ("behaviour_task", "episode_start", "frames", "direction")
+    loop_arrays = ("behaviour_task", "episode_start", "direction")
+    """(The current observation is the environment's own, ``env.codes``: restored with it.)"""
     cfg: PretrainConfig
     online: WVFNetwork
     target: WVFNetwork
@@ -270,9 +271,9 @@ class Pretrainer(OffPolicyTrainer):
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
         self.replay = Replay(cfg.buffer_size, cfg.num_envs)
         self.codec = FrameCodec()
-        self.env = PickUpVectorEnv(cfg.num_envs)
+        self.env = PickUpVectorEnv(cfg.num_envs, obs_mode="symbolic")   # frames drawn only to act on
         obs, _ = self.env.reset(seed=cfg.seed)
-        self.frames, self.direction = obs["image"], obs["direction"]
+        self.direction = obs["direction"]
         self.behaviour_task = self.rng.integers(0, len(ATTRIBUTES), cfg.num_envs)
         self.episode_start = np.zeros(cfg.num_envs, dtype=np.int64)
         """Replay count ``added`` when each slot's episode began."""
@@ -287,7 +288,7 @@ class Pretrainer(OffPolicyTrainer):
 
     def act(self) -> np.ndarray:
         with torch.no_grad():
-            q = self.online(torch.from_numpy(self.frames))                         # (B, 2, 18, 7)
+            q = self.online(torch.from_numpy(self.codec.decode(self.env.codes)))    # (B, 2, 18, 7)
         goals = BASIS_GOALS[torch.from_numpy(self.behaviour_task)]                # (B, 18)
         greedy = greedy_actions(select(q[:, MIN_TASK], q[:, MAX_TASK], goals)).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon()
@@ -296,20 +297,21 @@ class Pretrainer(OffPolicyTrainer):
     def collect(self) -> None:
         """One vector step: act, store the transitions, redraw goals of ended episodes."""
         actions = self.act()
+        codes = self.env.codes.copy()                                # (B, 7, 7): what was acted on
         obs, _, terminated, truncated, info = self.env.step(actions)
         ended = terminated | truncated
-        next_frames, next_direction = obs["image"].copy(), obs["direction"].copy()
+        next_codes, next_direction = obs["codes"].copy(), obs["direction"].copy()
         if ended.any():
-            next_frames[ended] = info["final_obs"]["image"][ended]
+            next_codes[ended] = info["final_obs"]["codes"][ended]
             next_direction[ended] = info["final_obs"]["direction"][ended]
             self.behaviour_task[ended] = self.rng.integers(0, len(ATTRIBUTES), int(ended.sum()))
-        self.replay.add(self.codec.encode(self.frames), self.codec.encode(next_frames), actions, info["picked"],
+        self.replay.add(codes, next_codes, actions, info["picked"],
                         self.episode_start, self.direction, next_direction)
         for env in np.flatnonzero(ended):
             if terminated[env]:
                 self.replay.mark_episode(int(self.episode_start[env]), int(env), len(actions), int(info["picked"][env]))
             self.episode_start[env] = self.replay.added
-        self.frames, self.direction = obs["image"], obs["direction"]
+        self.direction = obs["direction"]
         self.counter.add("train", len(actions))
 
     def update(self) -> float:
