@@ -444,9 +444,7 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> d
     (:func:`trial_sources`; saved in ``plot.json``, so a later plot of ``out`` draws the same).
     Returns the summary's last points.
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from cerlla.plots import plot_bands
 
     out = Path(out)
     sources = trial_sources(out, trials_from)
@@ -496,36 +494,16 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> d
         shown = [n for n in summary if n.endswith(f"/{split}")]
         if not shown:
             continue
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for name in shown:
-            s = summary[name]
-            agent = name.split("/")[0]
-            line, = ax.plot(s["steps"], s["mean"], marker="o", ms=3,          # a point where a trial evaluated
-                            label=f"{LABELS.get(agent, agent)} ({trial_count(s['trials'])})")
-            ax.fill_between(s["steps"], s["low"], s["high"], color=line.get_color(), alpha=0.2)
-        if oracle in summary:
-            ax.axhline(float(np.mean(summary[oracle]["mean"])), ls="--", c="k", label="oracle")
-        ax.set_xlabel("environment steps (CERLLA: WVF pretraining + learning)")
-        ax.set_ylabel("success rate")
-        ax.set_ylim(0, 1.02)
-        ax.set_title(f"success on the {title}, mean and 95% interval")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
-        fig.tight_layout()
-        fig.savefig(out / png, dpi=100)
-        plt.close(fig)
+        bands = [(f"{LABELS.get(n.split('/')[0], n.split('/')[0])} ({trial_count(summary[n]['trials'])})", summary[n])
+                 for n in shown]
+        plot_bands(out / png, bands, "environment steps (CERLLA: WVF pretraining + learning)",
+                   title=f"success on the {title}, mean and 95% interval",
+                   reference=(float(np.mean(summary[oracle]["mean"])), "oracle") if oracle in summary else None)
     if "cerlla/solved" in summary:
         s = summary["cerlla/solved"]
-        fig, ax = plt.subplots(figsize=(6, 4))
-        ax.plot(s["steps"], s["mean"], label=f"CERLLA ({trial_count(s['trials'])})")
-        ax.fill_between(s["steps"], s["low"], s["high"], alpha=0.2)
-        ax.set_xlabel("environment steps (WVF pretraining + learning)")
-        ax.set_ylabel("tasks with a verified example")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
-        fig.tight_layout()
-        fig.savefig(out / "solved.png", dpi=100)
-        plt.close(fig)
+        plot_bands(out / "solved.png", [(f"CERLLA ({trial_count(s['trials'])})", s)],
+                   "environment steps (WVF pretraining + learning)", "tasks with a verified example",
+                   size=(6, 4), rate=False)
     return {name: {"steps": s["steps"][-1], "mean": round(s["mean"][-1], 4),
                    "low": round(s["low"][-1], 4), "high": round(s["high"][-1], 4), "trials": s["trials"]}
             for name, s in summary.items()}

@@ -7,7 +7,7 @@ from pathlib import Path
 import cerlla
 
 LAYERS = [
-    ("base", ("cerlla", "cerlla.config", "cerlla.io", "cerlla.progress", "cerlla.steps", "cerlla.training")),
+    ("base", ("cerlla", "cerlla.config", "cerlla.io", "cerlla.plots", "cerlla.progress", "cerlla.steps", "cerlla.training")),
     ("domain", ("cerlla.domain",)),
     ("env", ("cerlla.env",)),
     ("wvf", ("cerlla.wvf",)),

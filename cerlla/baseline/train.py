@@ -14,7 +14,6 @@ evaluation apart.
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
@@ -32,6 +31,7 @@ from cerlla.domain.tasks import Task
 from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.io import check_run_dir, read_safetensors
+from cerlla.plots import Line, plot_log
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
 from cerlla.wvf.evaluate import run_pairs
@@ -216,7 +216,9 @@ class BaselineTrainer(OffPolicyTrainer):
     # ------------------------------------------------------------ the run
 
     def plot(self) -> None:
-        plot_baseline(self.out / LOG_FILE, self.out / "curve.png", self.cfg.encoder)
+        lines = [Line("train_mean", f"{self.cfg.encoder} baseline, training tasks", {"marker": "o"}),
+                 Line("held_out_mean", f"{self.cfg.encoder} baseline, held-out", {"marker": "s"})]
+        plot_log(self.out / LOG_FILE, self.out / "curve.png", lines, "environment steps")
 
     def summary(self) -> dict:
         out = {"env_steps": self.counter["train"], "updates": self.updates, "wall_s": round(self.wall_s, 1),
@@ -224,27 +226,3 @@ class BaselineTrainer(OffPolicyTrainer):
         if "held_out" in self.last_eval:
             out["held_out_mean"] = round(self.last_eval["held_out"]["mean"], 4)
         return out
-
-
-def plot_baseline(log_path: Path, png_path: Path, encoder: str) -> None:
-    """Success (training tasks, and held-out ones if any) against training steps, as PNG."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = list(csv.DictReader(log_path.open())) if log_path.exists() else []
-    if not rows:
-        return
-    x = [int(r["env_steps"]) for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(x, [float(r["train_mean"]) for r in rows], marker="o", label=f"{encoder} baseline, training tasks")
-    if rows[0]["held_out_mean"]:
-        ax.plot(x, [float(r["held_out_mean"]) for r in rows], marker="s", label=f"{encoder} baseline, held-out")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)

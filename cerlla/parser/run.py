@@ -16,6 +16,7 @@ from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.protocol import LearnConfig
 from cerlla.parser.search import parse_or_none
 from cerlla.parser.store import ExampleStore
+from cerlla.plots import Line, plot_log
 
 STORE_FILE = "examples.jsonl"
 STATE_FILE = "state.json"
@@ -185,28 +186,13 @@ def load_run_parser(run_dir: str | Path):
     return RunParser(parser, store), load_wvf(cfg.wvf)
 
 
+LEARNING_LINES = (Line("eval_mean", "CERLLA (T=0 parse)", {"marker": "o"}),
+                  Line("oracle_mean", "oracle", {"linestyle": "--"}),
+                  Line("solved", "tasks solved", {"color": "grey", "alpha": 0.5}, right=True))
+"""A learning run's curve (``curve.png``): T=0 success and the oracle's, with tasks solved."""
+
+
 def plot_learning(log_path: Path, png_path: Path) -> None:
-    """T=0 success and the oracle's against validation steps, with tasks solved, as PNG."""
-    import csv
-
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = list(csv.DictReader(log_path.open()))
-    if not rows:
-        return
-    x = [int(r["env_steps"]) for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(x, [float(r["eval_mean"]) for r in rows], marker="o", label="CERLLA (T=0 parse)")
-    ax.plot(x, [float(r["oracle_mean"]) for r in rows], linestyle="--", label="oracle")
-    ax.set_xlabel("environment steps (validation rollouts)")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1.02)
-    twin = ax.twinx()
-    twin.plot(x, [int(r["solved"]) for r in rows], color="grey", alpha=0.5, label="tasks solved")
-    twin.set_ylabel("tasks with a verified example")
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
+    """:data:`LEARNING_LINES` of a learning run's log against validation steps, as PNG."""
+    plot_log(log_path, png_path, LEARNING_LINES, "environment steps (validation rollouts)",
+             right_label="tasks with a verified example")

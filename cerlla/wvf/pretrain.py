@@ -29,7 +29,6 @@ whose hit targets are the sparse signal.
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -46,6 +45,7 @@ from cerlla.env.render import FrameCodec
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
 from cerlla.env.vector import LEFT, RIGHT, PickUpVectorEnv
 from cerlla.io import check_run_dir, read_safetensors
+from cerlla.plots import Line, plot_log
 from cerlla.steps import StepCounter
 from cerlla.training import LoopConfig, OffPolicyTrainer
 from cerlla.wvf.checkpoint import WVF_FILE, random_symbol_map, save_wvf
@@ -377,7 +377,8 @@ class Pretrainer(OffPolicyTrainer):
         return row, f"basis mean {row['basis_mean']:.1%} min {row['basis_min']:.1%}"
 
     def plot(self) -> None:
-        plot_log(self.out / LOG_FILE, self.out / "curve.png")
+        plot_log(self.out / LOG_FILE, self.out / "curve.png", PRETRAIN_LINES, "pretraining environment steps",
+                 reference=(0.98, "98% (paper, after 19M steps)"))
 
     def summary(self) -> dict:
         best = self.out / BEST_DIR / WVF_FILE
@@ -388,34 +389,11 @@ class Pretrainer(OffPolicyTrainer):
                          "wvf": str(best.parent)} if kept else None}
 
 
+PRETRAIN_LINES = (Line("basis_mean", "basis WVFs, mean"), Line("basis_min", "basis WVFs, worst"))
+"""A pretraining run's curve: basis success, mean and worst of the nine."""
+
+
 def basis_score(rates: dict[str, float]) -> tuple[float, float]:
     """How good an evaluation of the nine basis WVFs is: the worst basis first (the target is
     every basis at 98%), then the mean."""
     return min(rates.values()), float(np.mean(list(rates.values())))
-
-
-def plot_log(log_path: Path, png_path: Path) -> None:
-    """Basis success (mean and worst of the nine) against pretraining steps, as PNG."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if not log_path.exists():
-        return
-    with log_path.open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return
-    steps = [int(r["env_steps"]) for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(steps, [float(r["basis_mean"]) for r in rows], label="basis WVFs, mean")
-    ax.plot(steps, [float(r["basis_min"]) for r in rows], label="basis WVFs, worst")
-    ax.axhline(0.98, ls="--", c="grey", label="98% (paper, after 19M steps)")
-    ax.set_xlabel("pretraining environment steps")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1.02)
-    ax.legend(loc="lower right")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
