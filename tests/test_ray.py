@@ -69,9 +69,30 @@ def trial_dirs(out: Path) -> list[Path]:
     return [out / "baseline" / f"trial-{seed}" for seed in range(TRIALS)]
 
 
-def parent_of(pid: int) -> int:
-    """The parent process of the live process ``pid``."""
-    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+def parent_of(pid: int) -> int | None:
+    """The parent of process ``pid``, or None once it has ended."""
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except FileNotFoundError:
+        return None
+
+
+def kill_a_worker_mid_trial(out: Path, proc: subprocess.Popen, timeout_s: float = 600) -> tuple[Path, int, int]:
+    """SIGKILL the Ray worker of the first trial seen running with a checkpoint behind it:
+    ``(its run directory, the steps of that checkpoint, the trial's pid)``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        for run_dir in trial_dirs(out):
+            if not (run_dir / TRAIN_STATE).exists() or (run_dir / "summary.json").exists():
+                continue
+            saved = durable("train-baseline", run_dir)["steps"]
+            pid = int((run_dir / ".lock").read_text().split()[1])
+            worker = parent_of(pid)
+            if worker is not None:                                    # (None: it ended meanwhile)
+                os.kill(worker, signal.SIGKILL)
+                return run_dir, saved, pid
+        time.sleep(0.05)
+    raise AssertionError("no trial was seen running after a checkpoint")
 
 
 @pytest.mark.slow
@@ -79,29 +100,20 @@ def test_ray_trials_match_local_ones_and_a_killed_worker_costs_only_steps_since_
     local = subprocess.run(PYTHON + EXPERIMENT + ["--out", str(tmp_path / "local")], capture_output=True, text=True,
                            timeout=900)
     assert local.returncode == 0, local.stdout + local.stderr
-    killed = trial_dirs(tmp_path / "ray")[1]
     with ray_cluster(nodes=2) as (address, env):
         proc = subprocess.Popen(PYTHON + EXPERIMENT + ["--out", str(tmp_path / "ray"), "--backend", "ray",
                                                        "--address", address],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
-            deadline = time.monotonic() + 600
-            while not (killed / TRAIN_STATE).exists():                # its first checkpoint
-                assert proc.poll() is None and time.monotonic() < deadline, "the trial wrote no checkpoint"
-                time.sleep(0.05)
-            saved = durable("train-baseline", killed)["steps"]
-            trial_pid = int((killed / ".lock").read_text().split()[1])
-            listing = subprocess.run(["ps", "-ef"], capture_output=True, text=True).stdout
-            assert Path(f"/proc/{trial_pid}").exists(), (trial_pid, listing, (killed / "stdout.log").read_text())
-            worker = parent_of(trial_pid)
-            os.kill(worker, signal.SIGKILL)                           # the Ray worker running the trial
+            killed, saved, trial_pid = kill_a_worker_mid_trial(tmp_path / "ray", proc)
             output, _ = proc.communicate(timeout=900)
         finally:
             if proc.poll() is None:
                 proc.kill()
     assert proc.returncode == 0, output
     assert "Traceback" not in output and "on Ray (2 CPUs on 2 nodes, 1 a trial)" in output
-    assert "finished baseline trial 1 in" in output and "(resumed after a lost worker)" in output
+    resumed = [line for line in output.splitlines() if "(resumed after a lost worker)" in line]
+    assert len(resumed) == 1 and resumed[0].startswith(f"finished baseline trial {killed.name.split('-')[1]} in")
     assert not Path(f"/proc/{trial_pid}").exists()                    # the trial died with its worker
     retry = (killed / "stdout.log").read_text()
     assert resumed_at("train-baseline", retry) is not None and resumed_at("train-baseline", retry) >= saved > 0
@@ -110,7 +122,7 @@ def test_ray_trials_match_local_ones_and_a_killed_worker_costs_only_steps_since_
         assert {k: v for k, v in a.items() if k != "wall_s"} == {k: v for k, v in b.items() if k != "wall_s"}
         assert same_state(ray_dir / TRAIN_STATE, local_dir / TRAIN_STATE) == []
         assert durable("train-baseline", ray_dir)["log"] == durable("train-baseline", local_dir)["log"]
-    assert (tmp_path / "ray" / "simultaneous.png").exists() or list((tmp_path / "ray").glob("*.png"))
+    assert (tmp_path / "ray" / "success.png").exists()                # the figure, as after local trials
 
 
 def test_ray_backend_flags_are_checked_before_anything_runs(tmp_path):
