@@ -29,7 +29,7 @@ from numba import njit
 
 from cerlla.domain.attributes import TYPES
 from cerlla.domain.tasks import TASKS, Task
-from cerlla.env.layout import GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts, sample_layouts
+from cerlla.env.layout import GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts, goal_cumulative, sample_layouts
 from cerlla.env.pickup import PickUpObjectEnv, goal_table, task_of
 from cerlla.env.render import AGENT_CODE, EMPTY, NUM_CODES, OBJECT_CODE, TILE_SIZE, WALL, render_codes, tile_table
 
@@ -64,7 +64,7 @@ def step_rooms(actions, grid, codes, image, tiles, agent_pos, agent_dir, task, s
 
     Args:
         actions: ``(B,) int64``, checked to lie in ``0..6``.
-        grid: ``(B, 7, 7) int64`` cell codes without the agent; objects picked or toggled away are cleared.
+        grid: ``(B, 7, 7) uint8`` cell codes without the agent; objects picked or toggled away are cleared.
         codes: ``(B, 7, 7) uint8``, what each cell shows (the agent drawn in); the symbolic observation.
         image: ``(B, 56, 56 * 3) uint8``, the frames' rows of pixels, kept equal to ``codes``
             (``(0, 56, 168)`` in symbolic mode).
@@ -81,27 +81,31 @@ def step_rooms(actions, grid, codes, image, tiles, agent_pos, agent_dir, task, s
         fx, fy = x0 + DIR_TO_VEC[d, 0], y0 + DIR_TO_VEC[d, 1]
         ahead = grid[b, fy, fx]
         a = actions[b]
-        x, y = x0, y0
-        picked[b] = -1
+        moved, p = False, -1
         if a == LEFT:
             d = (d + 3) % 4
         elif a == RIGHT:
             d = (d + 1) % 4
         elif a == FORWARD and ahead == EMPTY:
-            x, y = fx, fy
+            moved = True
         elif a == PICKUP and OBJECT_CODE <= ahead < AGENT_CODE:
-            picked[b] = ahead - OBJECT_CODE
+            p = ahead - OBJECT_CODE
             grid[b, fy, fx] = EMPTY
         elif a == TOGGLE and IS_BOX[ahead]:
             grid[b, fy, fx] = EMPTY
-        agent_pos[b, 0], agent_pos[b, 1], agent_dir[b] = x, y, d
-        _draw(codes, image, tiles, b, x0, y0, AGENT_CODE + d if (x, y) == (x0, y0) else grid[b, y0, x0])
-        _draw(codes, image, tiles, b, fx, fy, AGENT_CODE + d if (x, y) == (fx, fy) else grid[b, fy, fx])
-        success[b] = picked[b] >= 0 and goal_table[task[b], picked[b]]
+        agent_dir[b] = d
+        if moved:
+            agent_pos[b, 0], agent_pos[b, 1] = fx, fy
+            _draw(codes, image, tiles, b, x0, y0, grid[b, y0, x0])
+            _draw(codes, image, tiles, b, fx, fy, AGENT_CODE + d)
+        else:
+            _draw(codes, image, tiles, b, x0, y0, AGENT_CODE + d)
+            _draw(codes, image, tiles, b, fx, fy, grid[b, fy, fx])
+        right = p >= 0 and goal_table[task[b], p]
+        picked[b], success[b], terminated[b] = p, right, p >= 0
         step_count[b] += 1
-        terminated[b] = picked[b] >= 0
         truncated[b] = step_count[b] >= max_steps
-        rewards[b] = STEP_REWARD + GOAL_REWARD * success[b]
+        rewards[b] = STEP_REWARD + GOAL_REWARD if right else STEP_REWARD
 
 
 @njit(cache=True, nogil=True)
@@ -167,11 +171,10 @@ class PickUpVectorEnv(VectorEnv):
         self.render_mode = render_mode
         self.obs_mode = obs_mode
         self.copy = copy
-        self.goal_table = goal_table(self.tasks)
-        self.instructions = np.array([t.instruction for t in self.tasks], dtype=object)
+        self._set_tasks(self.tasks)
         self._tiles = tile_table(TILE_SIZE).reshape(NUM_CODES, TILE_SIZE, TILE_SIZE * 3)
         b = num_envs
-        self.grid = np.full((b, GRID_SIZE, GRID_SIZE), EMPTY, dtype=np.int64)
+        self.grid = np.full((b, GRID_SIZE, GRID_SIZE), EMPTY, dtype=np.uint8)
         self.codes = np.zeros((b, GRID_SIZE, GRID_SIZE), dtype=np.uint8)
         """What each cell shows, the agent drawn in: the symbolic observation."""
         self.agent_pos = np.zeros((b, 2), dtype=np.int64)
@@ -189,6 +192,7 @@ class PickUpVectorEnv(VectorEnv):
         """The frames (RGB mode; no rooms in symbolic mode)."""
         self._rows = self.image.reshape(len(self.image), pixels, pixels * 3)   # a view: the kernels' layout
         self._missions: tuple[str, ...] = ()
+        self._mission_list: list[str] = [""] * b
         self._final = None if copy else np.zeros_like(self.codes if obs_mode == "symbolic" else self.image)
         self._outputs = {"picked": np.int64, "success": np.bool_, "terminated": np.bool_,
                          "truncated": np.bool_, "rewards": np.float64}
@@ -226,6 +230,12 @@ class PickUpVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------ episodes
 
+    def _set_tasks(self, tasks: tuple[Task, ...]) -> None:
+        self.tasks = tasks
+        self.goal_table = goal_table(tasks)
+        self.goal_cumulative = goal_cumulative(self.goal_table)
+        self.instructions = np.array([t.instruction for t in tasks], dtype=object)
+
     def _draw_tasks(self, envs: np.ndarray) -> np.ndarray:
         if self.pinned_task is not None:
             return self.pinned_task[envs]
@@ -241,7 +251,9 @@ class PickUpVectorEnv(VectorEnv):
         self.agent_dir[envs] = layouts.agent_dir
         self.task[envs] = layouts.task
         self.step_count[envs] = 0
-        self._missions = tuple(self.instructions[self.task])
+        for env, instruction in zip(envs.tolist(), self.instructions[layouts.task].tolist()):
+            self._mission_list[env] = instruction
+        self._missions = tuple(self._mission_list)
 
     @property
     def _pixels(self) -> tuple[str, np.ndarray]:
@@ -271,7 +283,7 @@ class PickUpVectorEnv(VectorEnv):
             self.pinned_task = pinned
         layouts = options.get("layouts")
         if layouts is None:
-            layouts = sample_layouts(self.np_random, self._draw_tasks(self._arange), self.goal_table)
+            layouts = sample_layouts(self.np_random, self._draw_tasks(self._arange), cumulative=self.goal_cumulative)
         elif len(layouts) != self.num_envs:
             raise ValueError(f"got {len(layouts)} layouts for {self.num_envs} envs")
         self._start(self._arange, layouts)
@@ -294,8 +306,7 @@ class PickUpVectorEnv(VectorEnv):
                 self.tasks += (task,)
                 same = [len(self.tasks) - 1]
             slots.append(same[0])
-        self.goal_table = goal_table(self.tasks)
-        self.instructions = np.array([t.instruction for t in self.tasks], dtype=object)
+        self._set_tasks(self.tasks)
         return np.array(slots, dtype=np.int64)
 
     # ------------------------------------------------------------ dynamics
@@ -336,7 +347,7 @@ class PickUpVectorEnv(VectorEnv):
             last[done] = pixels[done]
             info["final_obs"] = {key: last, "direction": self.agent_dir.copy(), "mission": self._missions}
             info["_final_obs"] = ended
-            layouts = sample_layouts(self.np_random, self._draw_tasks(done), self.goal_table)
+            layouts = sample_layouts(self.np_random, self._draw_tasks(done), cumulative=self.goal_cumulative)
             self._start(done, layouts)
         return self._observe(), out["rewards"], terminated, truncated, info
 
@@ -368,5 +379,6 @@ class PickUpVectorEnv(VectorEnv):
         self.codes[self._arange, self.agent_pos[:, 1], self.agent_pos[:, 0]] = AGENT_CODE + self.agent_dir
         if self.obs_mode == "rgb":
             self.image[...] = render_codes(self.codes.astype(np.int64), TILE_SIZE)
-        self._missions = tuple(self.instructions[self.task])
+        self._mission_list = self.instructions[self.task].tolist()
+        self._missions = tuple(self._mission_list)
         self._started = True
