@@ -22,7 +22,7 @@ import numpy as np
 from cerlla.config import arg
 from cerlla.parser.protocol import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD
 from cerlla.parser.run import STATE_FILE
-from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, run_trials
+from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend, run_trials
 
 
 def variant_flags() -> dict[str, list[str]]:
@@ -69,6 +69,7 @@ def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
     if unknown:
         raise ValueError(f"unknown variants {', '.join(unknown)}: choose among {', '.join(flags)}")
     seeds = [int(s) for s in cfg.seeds.split(",")] if cfg.seeds else list(range(cfg.trials))
+    check_backend(cfg.backend, cfg.address)
     out = Path(cfg.out)
     trials = []
     for name in names:

@@ -33,7 +33,7 @@ import numpy as np
 
 from cerlla.baseline import VIEWS
 from cerlla.config import arg
-from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, run_trials, unfinished
+from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend, run_trials, unfinished
 
 AGENTS = ("cerlla", "oracle", "baseline", "lm-baseline")
 BASELINE_ENCODERS = {"baseline": "gru", "lm-baseline": "mpnet"}
@@ -132,6 +132,7 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
         extra_args(cfg, agent)
     from cerlla.io import atomic_write_text, claim_run_dir
 
+    check_backend(cfg.backend, cfg.address)
     out = Path(cfg.out or f"runs/experiment-{cfg.kind}")
     trials = experiment_trials(cfg, agents, out)               # every check before anything is written
     out.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -87,15 +88,37 @@ def run_trials(trials: list[Trial], jobs: int, resume: bool, progress=print, bac
     trial starts.  A trial that fails (or Ctrl-C) stops the others, which ``resume`` then
     continues from their last saves.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if address and backend != "ray":
-        raise ValueError("--address is for --backend ray")
+    check_backend(backend, address)
     queue = unfinished(trials, resume)
     if backend == "ray":
         _run_on_ray(queue, jobs, address, progress)
     else:
         _run_locally(queue, jobs, progress)
+
+
+def check_backend(backend: str, address: str | None) -> None:
+    """A ValueError or RuntimeError saying what is wrong with ``backend`` and ``address`` (an
+    unknown backend, Ray not installed, an address nothing answers at), raised before anything
+    is written; nothing when the trials can start."""
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if address and backend != "ray":
+        raise ValueError("--address is for --backend ray")
+    if backend != "ray":
+        return
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise RuntimeError("--backend ray needs Ray: pip install -e '.[ray]'") from None
+    if address and address != "auto":
+        host, _, port = address.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"--address {address!r}: expected HOST:PORT (the head's `ray start --port`) or 'auto'")
+        try:
+            socket.create_connection((host, int(port)), timeout=5).close()
+        except OSError as err:
+            raise RuntimeError(f"--address {address}: no Ray cluster answers there ({err.strerror or err}); "
+                               "start one with `ray start --head --port PORT`, or check the address") from None
 
 
 def _run_locally(queue: list[Trial], jobs: int, progress) -> None:
@@ -162,14 +185,17 @@ def ray_trial(args: list[str], run_dir: str, threads: int) -> tuple[int, float, 
 
 
 def _run_on_ray(queue: list[Trial], jobs: int, address: str | None, progress) -> None:
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError("--backend ray needs Ray: pip install -e '.[ray]'") from None
+    import ray
+
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, num_cpus=None if address else usable_cores(), include_dashboard=False,
-                 log_to_driver=False)
+        try:
+            ray.init(address=address, num_cpus=None if address else usable_cores(), include_dashboard=False,
+                     log_to_driver=False)
+        except (ConnectionError, RuntimeError) as err:              # what ray.init raises when it cannot join
+            raise RuntimeError(f"--backend ray: could not join the cluster at {address or 'this machine'} ({err}); "
+                               "a cluster with token authentication needs its token here too (RAY_AUTH_MODE=token "
+                               "and RAY_AUTH_TOKEN, or Ray's token file)") from None
     cpus = int(ray.cluster_resources().get("CPU", 1))
     threads = max(1, cpus // max(1, jobs))
     task = ray.remote(num_cpus=threads, max_retries=RAY_RETRIES, retry_exceptions=False)(ray_trial)

@@ -101,6 +101,12 @@ def test_ray_trials_match_local_ones_and_a_killed_worker_costs_only_steps_since_
                            timeout=900)
     assert local.returncode == 0, local.stdout + local.stderr
     with ray_cluster(nodes=2) as (address, env):
+        no_token = {k: v for k, v in env.items() if not k.startswith("RAY_AUTH")}
+        refused = subprocess.run(PYTHON + EXPERIMENT + ["--out", str(tmp_path / "refused"), "--backend", "ray",
+                                                        "--address", address], env=no_token, capture_output=True,
+                                 text=True, timeout=300)
+        assert refused.returncode == 2 and "Traceback" not in refused.stderr
+        assert f"could not join the cluster at {address}" in refused.stderr and "RAY_AUTH_TOKEN" in refused.stderr
         proc = subprocess.Popen(PYTHON + EXPERIMENT + ["--out", str(tmp_path / "ray"), "--backend", "ray",
                                                        "--address", address],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -128,6 +134,16 @@ def test_ray_trials_match_local_ones_and_a_killed_worker_costs_only_steps_since_
 def test_ray_backend_flags_are_checked_before_anything_runs(tmp_path):
     from cerlla.trials import run_trials
 
+    with socket.socket() as s:                                         # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "experiment"
+    proc = subprocess.run(PYTHON + EXPERIMENT + ["--out", str(out), "--backend", "ray", "--address", f"127.0.0.1:{port}"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert f"--address 127.0.0.1:{port}: no Ray cluster answers there" in proc.stderr and not out.exists()
+    with pytest.raises(ValueError, match="expected HOST:PORT"):
+        run_trials([], jobs=1, resume=False, backend="ray", address="nowhere")
     with pytest.raises(ValueError, match="--address is for --backend ray"):
         run_trials([], jobs=1, resume=False, backend="local", address="127.0.0.1:1")
     with pytest.raises(ValueError, match="--backend must be one of local, ray"):
