@@ -11,7 +11,7 @@ Backends:
 - ``local`` (default): ``jobs`` processes at a time on this machine, each with ``cores / jobs``
   threads (the cores this process may run on).
 - ``ray``: each trial is a Ray task asking for its CPU share (the cluster's CPUs / ``jobs``,
-  at least one) and running the same command as a child process that dies with its worker.
+  at least one and at most the largest node's) and running the same command as a child process that dies with its worker.
   A task whose worker or node is lost is retried (up to :data:`RAY_RETRIES` times) and
   continues from its run directory's last save (``--resume``), so a lost worker costs the
   steps since that trial's last checkpoint.  Run directories must be on a filesystem every
@@ -196,11 +196,12 @@ def _run_on_ray(queue: list[Trial], jobs: int, address: str | None, progress) ->
             raise RuntimeError(f"--backend ray: could not join the cluster at {address or 'this machine'} ({err}); "
                                "a cluster with token authentication needs its token here too (RAY_AUTH_MODE=token "
                                "and RAY_AUTH_TOKEN, or Ray's token file)") from None
-    cpus = int(ray.cluster_resources().get("CPU", 1))
-    threads = max(1, cpus // max(1, jobs))
+    nodes = [int(n["Resources"].get("CPU", 0)) for n in ray.nodes() if n["Alive"]]
+    cpus = sum(nodes)
+    threads = max(1, min(cpus // max(1, jobs), max(nodes, default=1)))    # a share that fits on one node
     task = ray.remote(num_cpus=threads, max_retries=RAY_RETRIES, retry_exceptions=False)(ray_trial)
     names = {task.remote(args, str(run_dir), threads): (name, run_dir) for name, run_dir, args in queue}
-    progress(f"queued {len(names)} trials on Ray ({cpus} CPUs on {len(ray.nodes())} nodes, {threads} a trial)")
+    progress(f"queued {len(names)} trials on Ray ({cpus} CPUs on {len(nodes)} nodes, {threads} a trial)")
     pending, finished = list(names), 0
     try:
         while pending:

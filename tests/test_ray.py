@@ -108,7 +108,8 @@ def test_ray_trials_match_local_ones_and_a_killed_worker_costs_only_steps_since_
         assert refused.returncode == 2 and "Traceback" not in refused.stderr
         assert f"could not join the cluster at {address}" in refused.stderr and "RAY_AUTH_TOKEN" in refused.stderr
         proc = subprocess.Popen(PYTHON + EXPERIMENT + ["--out", str(tmp_path / "ray"), "--backend", "ray",
-                                                       "--address", address],
+                                                       "--address", address, "--jobs", "1"],   # 2 CPUs a trial,
+                                                                                                # more than a node has
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             killed, saved, trial_pid = kill_a_worker_mid_trial(tmp_path / "ray", proc)
