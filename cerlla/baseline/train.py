@@ -163,7 +163,7 @@ class BaselineTrainer(OffPolicyTrainer):
         explore = self.rng.random(len(greedy)) < self.epsilon()
         actions = np.where(explore, self.rng.integers(0, NUM_ACTIONS, len(greedy)), greedy)
         obs, reward, terminated, truncated, info = self.env.step(actions)
-        next_codes = obs["codes"].copy()
+        next_codes = obs["codes"]                                # a fresh copy (copy=True)
         ended = terminated | truncated
         if ended.any():
             next_codes[ended] = info["final_obs"]["codes"][ended]

@@ -69,23 +69,17 @@ def goal_cumulative(goal_table: np.ndarray) -> np.ndarray:
     return np.cumsum(goals / goals.sum(axis=1, keepdims=True), axis=1)
 
 
-def sample_layouts(rng: np.random.Generator, task: np.ndarray, goal_table: np.ndarray | None = None,
-                   cumulative: np.ndarray | None = None) -> Layouts:
+def sample_layouts(rng: np.random.Generator, task: np.ndarray, cumulative: np.ndarray) -> Layouts:
     """Draw one layout per entry of ``task``.
 
     Args:
         rng: the random source (an environment's ``np_random``).
         task: ``(B,) int``, the task of each layout.
-        goal_table: ``(T, 18) bool``, the goal set of each task; every row non-empty.
-        cumulative: instead of ``goal_table``, its :func:`goal_cumulative` (computed once by a
-            caller that draws often).
+        cumulative: ``(T, 18)``, each task's goal distribution, :func:`goal_cumulative` of the
+            tasks' goal table (computed once by whoever draws).
     """
     task = np.asarray(task, dtype=np.int64)
     n = len(task)
-    if cumulative is None:
-        if goal_table is None:
-            raise TypeError("sample_layouts needs goal_table or cumulative")
-        cumulative = goal_cumulative(goal_table)
     goal = (rng.random((n, 1)) > cumulative[task]).sum(axis=1).clip(max=NUM_OBJECTS - 1)
     distractors = rng.integers(0, NUM_OBJECTS, size=(n, NUM_DISTRACTORS))
     cells = rng.random((n, NUM_FREE_CELLS)).argsort(axis=1)[:, : NUM_PLACED_OBJECTS + 1]

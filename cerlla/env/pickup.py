@@ -15,7 +15,7 @@ from minigrid.minigrid_env import MiniGridEnv
 from cerlla.domain.attributes import OBJECT_INDEX, OBJECTS
 from cerlla.domain.families import goal_mask_of
 from cerlla.domain.tasks import TASKS, Task, task_by_instruction
-from cerlla.env.layout import GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts, sample_layouts
+from cerlla.env.layout import GOAL_REWARD, GRID_SIZE, MAX_STEPS, STEP_REWARD, Layouts, goal_cumulative, sample_layouts
 from cerlla.env.render import TILE_SIZE, make_object
 
 
@@ -158,7 +158,7 @@ class PickUpObjectEnv(MiniGridEnv):
             if task is None:
                 task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
             # One row of goals draws the same layout as the task's row of the whole table.
-            layout = sample_layouts(self.np_random, np.array([0]), goal_table([task]))
+            layout = sample_layouts(self.np_random, np.array([0]), goal_cumulative(goal_table([task])))
             self.task = task
         else:
             self.task = self.tasks[int(layout.task[0])]

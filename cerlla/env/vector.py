@@ -283,7 +283,7 @@ class PickUpVectorEnv(VectorEnv):
             self.pinned_task = pinned
         layouts = options.get("layouts")
         if layouts is None:
-            layouts = sample_layouts(self.np_random, self._draw_tasks(self._arange), cumulative=self.goal_cumulative)
+            layouts = sample_layouts(self.np_random, self._draw_tasks(self._arange), self.goal_cumulative)
         elif len(layouts) != self.num_envs:
             raise ValueError(f"got {len(layouts)} layouts for {self.num_envs} envs")
         self._start(self._arange, layouts)
@@ -347,7 +347,7 @@ class PickUpVectorEnv(VectorEnv):
             last[done] = pixels[done]
             info["final_obs"] = {key: last, "direction": self.agent_dir.copy(), "mission": self._missions}
             info["_final_obs"] = ended
-            layouts = sample_layouts(self.np_random, self._draw_tasks(done), cumulative=self.goal_cumulative)
+            layouts = sample_layouts(self.np_random, self._draw_tasks(done), self.goal_cumulative)
             self._start(done, layouts)
         return self._observe(), out["rewards"], terminated, truncated, info
 

@@ -11,7 +11,7 @@ import torch
 
 from cerlla.domain.expression import Expr
 from cerlla.domain.tasks import TASKS, Task
-from cerlla.env.layout import Layouts, sample_layouts
+from cerlla.env.layout import Layouts, goal_cumulative, sample_layouts
 from cerlla.env.loop_guard import LoopGuard
 from cerlla.env.pickup import goal_table
 from cerlla.env.vector import PickUpVectorEnv
@@ -32,7 +32,7 @@ def episode_layouts(tasks: Sequence[Task], env_tasks: Sequence[Task], episodes: 
     """``episodes`` layouts for each of ``tasks`` in turn, their ``task`` indexing ``env_tasks``.
     A task's episodes depend on ``seed``, its instruction and ``episodes`` alone, not on the other
     tasks of the batch, so a rate measured once holds for any batch it is part of."""
-    table = goal_table(env_tasks)
+    table = goal_cumulative(goal_table(env_tasks))
     return Layouts.join([sample_layouts(np.random.default_rng([seed, zlib.crc32(t.instruction.encode())]),
                                         np.full(episodes, env_tasks.index(t)), table) for t in tasks])
 
@@ -163,7 +163,8 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     if stop_early and need > episodes:
         return Validation(False, 0, 0, outcomes)           # decided before any episode: no step spent
     order = np.arange(episodes) if order is None else np.asarray(order)
-    layouts = sample_layouts(np.random.default_rng(seed), np.zeros(episodes, dtype=np.int64), goal_table([task]))
+    layouts = sample_layouts(np.random.default_rng(seed), np.zeros(episodes, dtype=np.int64),
+                             goal_cumulative(goal_table([task])))
     vec = PickUpVectorEnv(wave if stop_early else episodes, tasks=[task])
     guard, envs = LoopGuard(vec.num_envs, enabled=loop_guard), np.arange(vec.num_envs)
     wins = losses = played = 0

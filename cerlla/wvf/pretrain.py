@@ -300,7 +300,7 @@ class Pretrainer(OffPolicyTrainer):
         codes = self.env.codes.copy()                                # (B, 7, 7): what was acted on
         obs, _, terminated, truncated, info = self.env.step(actions)
         ended = terminated | truncated
-        next_codes, next_direction = obs["codes"].copy(), obs["direction"].copy()
+        next_codes, next_direction = obs["codes"], obs["direction"].copy()   # codes: a fresh copy
         if ended.any():
             next_codes[ended] = info["final_obs"]["codes"][ended]
             next_direction[ended] = info["final_obs"]["direction"][ended]
