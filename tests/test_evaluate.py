@@ -110,3 +110,51 @@ def test_an_evaluation_plays_no_parse_it_has_measured_before():
     only_box = StepCounter()
     evaluate_parser(FixedParser({tasks[1].instruction: to_symbol["box"]}), wvf, {"train": tasks[1:]}, 20, 7, only_box)
     assert fresh["eval"] == only_box["eval"]
+
+
+def room_goals(grid) -> list[int]:
+    """The 18-bit mask of the objects in each room of a twin's ``(B, 7, 7)`` grid."""
+    from cerlla.env.render import AGENT_CODE, OBJECT_CODE
+
+    return [sum({1 << int(c) - OBJECT_CODE for c in room.ravel() if OBJECT_CODE <= c < AGENT_CODE}) for room in grid]
+
+
+def test_the_wvf_values_say_which_goals_a_room_holds():
+    """``reachable_goals`` (the max-task values alone) finds exactly the objects of each room."""
+    import torch
+
+    from cerlla.env.vector import PickUpVectorEnv
+    from cerlla.wvf.checkpoint import load_wvf
+    from cerlla.wvf.evaluate import reachable_goals
+
+    wvf, env = load_wvf(), PickUpVectorEnv(256)
+    frames = env.reset(seed=11)[0]["image"]
+    with torch.no_grad():
+        found = reachable_goals(wvf.q_values(frames)[1]).tolist()
+    assert found == room_goals(env.grid)
+
+
+def test_goal_episodes_go_where_they_are_sent_and_otherwise_play_the_expression():
+    """Episodes sent to one goal their room holds pick that goal up; the others play the
+    expression; each episode's pick and reward are reported, every step counted."""
+    from cerlla.domain.attributes import OBJECTS
+    from cerlla.wvf.checkpoint import load_wvf
+    from cerlla.wvf.evaluate import goal_episodes
+
+    wvf, task = load_wvf(), task_by_instruction("pick up a red key")
+    red_key = OBJECTS.index(("red", "key"))
+    far = [g for g in range(len(OBJECTS)) if g != red_key]
+
+    def send(rooms: list[int]) -> list[int]:     # every other room: to the lowest goal it holds but the red key
+        others = [room & ~(1 << red_key) for room in rooms]
+        return [other & -other if i % 2 else 0 for i, other in enumerate(others)]
+
+    counter = StepCounter()
+    seen = goal_episodes(wvf.q_values, task, task.tree, send, 40, seed=5, counter=counter, symbols=wvf.basis)
+    probes = seen.sent != 0
+    assert 10 <= probes.sum() <= 20
+    sent_to = [int(s).bit_length() - 1 for s in seen.sent[probes]]
+    assert sum(p == g for p, g in zip(seen.picked[probes].tolist(), sent_to)) >= 0.9 * probes.sum()
+    assert not seen.success[probes & (seen.picked != red_key)].any()     # the task rewards the red key alone
+    assert seen.success[~probes].mean() >= 0.9 and set(seen.picked[~probes & seen.success].tolist()) == {red_key}
+    assert set(sent_to) <= set(far) and 0 < counter["validate"] < 40 * 30

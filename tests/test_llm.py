@@ -163,6 +163,32 @@ def test_learning_never_reads_the_hidden_symbol_map(tmp_path, local):
     assert unknown["expression"] is None and unknown["goals"] == [] and "no word" in unknown["note"]
 
 
+@pytest.mark.slow
+def test_goal_verification_settles_exact_goal_sets_without_the_hidden_symbol_map(tmp_path, local):
+    """``--verify goals`` with the symbol map hidden: every task solved, each by an expression
+    whose goal set is exactly the task's, every goal it settled settled truly, and its labels
+    saved with the run for ``--resume``."""
+    from cerlla.domain.expression import parse as parse_expression
+    from cerlla.domain.tasks import task_by_instruction
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.run import STATE_FILE, read_state
+
+    cfg = LearnConfig(task_ids="150,144,0,77", steps=30_000, seed=0, out=str(tmp_path), eval_every=10**9,
+                      eval_episodes=10, verify="goals")
+    learner = Learner(cfg, progress=lambda m: None, llm=local)
+    smap, learner.wvf.symbol_map = learner.wvf.symbol_map, HiddenMap()
+    summary = learner.run()
+    learner.wvf.symbol_map = smap
+    assert summary["solved"] == 4, summary
+    saved = read_state(tmp_path / STATE_FILE)["labels"]
+    for instruction, example in learner.store.examples.items():
+        truth = task_by_instruction(instruction).goal_mask
+        assert learner.wvf.goal_signature(parse_expression(example.expression)) == truth, example
+        right, wrong = saved[instruction]
+        assert right & ~truth == 0 and wrong & truth == 0 and right, (instruction, right, wrong)
+
+
 def test_the_parser_package_never_names_the_symbol_map():
     """Nothing under cerlla/parser/ reads the WVF's hidden map (evaluation reads goals off values)."""
     from pathlib import Path

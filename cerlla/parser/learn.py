@@ -45,6 +45,7 @@ import time
 from collections.abc import Iterable
 from contextlib import contextmanager
 from dataclasses import asdict
+from functools import partial
 from itertools import islice
 from pathlib import Path
 
@@ -56,8 +57,9 @@ from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
 from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
+from cerlla.parser.goals import GoalLabels, destinations, disputed
 from cerlla.parser.parsers import FinetunedParser, InContextParser
-from cerlla.parser.protocol import CHALLENGERS, RESUME_KEYS, STUCK_ATTEMPTS, LearnConfig
+from cerlla.parser.protocol import CHALLENGERS, GOAL_CONFIRM, GOAL_WAVE, RESUME_KEYS, STUCK_ATTEMPTS, LearnConfig
 from cerlla.parser.run import (
     LOG_FIELDS,
     LOG_FILE,
@@ -138,6 +140,8 @@ class Learner:
         """Goal signature of each expression text met (:meth:`signature`)."""
         self.attempts: dict[str, int] = {}
         """Learning episodes spent on each instruction (curriculum)."""
+        self.labels: dict[str, GoalLabels] = {}
+        """What goal verification's episodes settled of each instruction's goal set (``verify="goals"``)."""
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
         """Wall time of the loop's three parts (evaluation apart)."""
         self.challenges = {"steps": 0, "replaced": 0}
@@ -163,6 +167,7 @@ class Learner:
             self.last_eval, self.evaluated_at = state["last_eval"], state["evaluated_at"]
             self.eval_row, self.eval_rates = state["eval_row"], state["eval_rates"]
             self.unfitted = [tuple(p) for p in state["unfitted"]]
+            self.labels = {k: GoalLabels(*v) for k, v in state["labels"].items()}
             verified_at = max((e.env_steps for e in self.store.examples.values()), default=0)
             if verified_at > self.counter["validate"]:      # killed between an example's append and the save after it
                 self.counter.add("validate", verified_at - self.counter["validate"])
@@ -336,6 +341,12 @@ class Learner:
         c = self.cfg
         task = self.draw_task()
         self.attempts[task.instruction] = self.attempts.get(task.instruction, 0) + 1
+        if c.verify == "goals":
+            with self.timed("sampling"):
+                pool = self.goal_pool(task)
+            verified = self.verified_by_goals(task, pool)
+            self.episodes += 1
+            return verified if verified is not None and self.store.add(verified) else None
         verified = None
         with self.timed("sampling"):
             candidates = [(text, tree) for text in self.candidates(task)
@@ -353,6 +364,62 @@ class Learner:
                     break
         self.episodes += 1
         return verified
+
+    def goal_pool(self, task: Task) -> list[tuple[str, object, int]]:
+        """Goal verification's candidates: ``(text, tree, goal signature)``, one per signature (its
+        shortest text, the model's before the search's), shortest first.  They are the beam, the
+        atoms and the grammar search over the symbols the task's words tie to (as for
+        :meth:`candidates`), and every expression of at most two literals over all nine symbols:
+        the rivals a right candidate must be told apart from.  With a stored example, only shorter ones."""
+        atoms, search = self.loop_candidates(task)
+        beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
+                                   greedy_first=self.cfg.greedy_first)
+        stored = self.store.examples.get(task.instruction)
+        pool: dict[int, tuple[str, object, int]] = {}
+        for text in [*beam, *atoms, *search, *grammar_search(list(SYMBOLS), max_leaves=2)]:
+            tree = parse_or_none(text)
+            if tree is None or stored is not None and length(tree) >= stored.length:
+                continue
+            goals = self.signature(text, tree)
+            if goals not in pool or length(tree) < length(pool[goals][1]):
+                pool[goals] = (text, tree, goals)
+        return sorted(pool.values(), key=lambda candidate: length(candidate[1]))
+
+    def verified_by_goals(self, task: Task, pool: list[tuple[str, object, int]]) -> Example | None:
+        """Goal verification (``verify="goals"``) of ``pool`` (:meth:`goal_pool`), in waves of
+        ``GOAL_WAVE`` episodes, ``rollouts`` at most: the best candidate is the shortest the task's
+        labels (:class:`~cerlla.parser.goals.GoalLabels`) still allow; each wave's episodes go to
+        the goals on which it and the other allowed candidates disagree (where their rooms hold
+        one), or else play it.  Once no rival is left and it has won at least ``threshold`` of its
+        own episodes, ``GOAL_CONFIRM`` or more, it is the example returned.  The labels persist:
+        a later learning episode of the task goes on from them."""
+        from cerlla.wvf.evaluate import goal_episodes
+
+        labels = self.labels.setdefault(task.instruction, GoalLabels())
+        best_goals, own_wins, own_played, played = -1, 0, 0, 0
+        while played < self.rollouts:
+            live = [candidate for candidate in pool if labels.allows(candidate[2])]
+            if not live:
+                return None
+            text, tree, goals = live[0]
+            if goals != best_goals:                         # a new best candidate: its own check starts
+                best_goals, own_wins, own_played = goals, 0, 0
+            rivals = [candidate[2] for candidate in live[1:]]
+            if not rivals and own_played >= GOAL_CONFIRM and own_wins >= self.threshold * own_played:
+                return Example(task.instruction, text, own_wins / own_played, self.counter["validate"])
+            dispute = disputed(goals, rivals, labels)
+            with self.timed("rollouts"):
+                seen = goal_episodes(self.wvf.q_values, task, tree,
+                                     partial(destinations, best=goals, disputed_goals=dispute, labels=labels),
+                                     GOAL_WAVE, int(self.rng.integers(2**31)), self.counter, symbols=self.wvf.basis,
+                                     loop_guard=self.cfg.loop_guard)
+            failpoint("rollouts")
+            played += GOAL_WAVE
+            for goal, rewarded in zip(seen.picked.tolist(), seen.success.tolist()):
+                labels.add(goal, rewarded)
+            own = seen.sent == 0
+            own_played, own_wins = own_played + int(own.sum()), own_wins + int(seen.success[own].sum())
+        return None
 
     def validate(self, task: Task, tree, threshold: float, seed: int, stop_on_pass: bool = True, order=None):
         """``cerlla.wvf.evaluate.validate`` with this run's WVF, budget and switches."""
@@ -448,7 +515,8 @@ class Learner:
                  "tried": {k: sorted(v) for k, v in self.tried.items()}, "attempts": self.attempts,
                  "seconds": self.seconds, "challenges": self.challenges,
                  "last_eval": self.last_eval, "evaluated_at": self.evaluated_at, "eval_row": self.eval_row,
-                 "eval_rates": self.eval_rates, "unfitted": self.unfitted}
+                 "eval_rates": self.eval_rates, "unfitted": self.unfitted,
+                 "labels": {k: [v.right, v.wrong] for k, v in self.labels.items()}}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:

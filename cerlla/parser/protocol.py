@@ -16,7 +16,12 @@ CHALLENGERS = 16
 STUCK_ATTEMPTS = 2
 """Learning episodes an unsolved task may take before its beam also pairs the unused symbols
 with those its words tie to (``atom_pairs``)."""
-RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search")
+GOAL_WAVE = 8
+"""Episodes played at once by goal verification (``verify="goals"``)."""
+GOAL_CONFIRM = 8
+"""Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
+RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
+               "verify")
 """Settings a resumed run must share with the run it continues."""
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard")
@@ -58,6 +63,12 @@ class LearnConfig:
     wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
     base_url: str | None = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
     timeout: float = arg(60.0, "seconds to wait for an openai:MODEL server's reply (its connection: 10 s)")
+    verify: str = arg("rollouts", "cerlla: how a candidate becomes a verified example: 'rollouts' (it wins at least "
+                                  "--threshold of --rollouts episodes) or 'goals' (episodes are sent to the goals on "
+                                  "which the candidates still possible disagree, each settling whether its goal is "
+                                  "rewarded, until one goal set is left; its expression then wins at least "
+                                  f"--threshold of at least {GOAL_CONFIRM} episodes of its own; --rollouts episodes "
+                                  "at most per learning episode)", choices=("rollouts", "goals"))
     beam: int = arg(10, "candidates sampled per learning episode")
     temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
     rollouts: int | None = arg(None, "validation episodes per candidate "
@@ -104,7 +115,8 @@ class LearnConfig:
         """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
         their protocol's defaults."""
         paper = self.protocol == "paper"
-        changes: dict[str, Any] = dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off") if paper else {}
+        changes: dict[str, Any] = (dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off", verify="rollouts")
+                                   if paper else {})
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
         if self.rollouts is None:

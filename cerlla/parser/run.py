@@ -89,9 +89,9 @@ def judged(goals: list[list[str]], task: Task | None) -> dict:
 STATE_TYPES: dict[str, type | tuple[type, ...]] = {
     "config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict, "tried": dict,
     "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
-    "eval_row": dict, "eval_rates": dict, "unfitted": list}
+    "eval_row": dict, "eval_rates": dict, "unfitted": list, "labels": dict}
 """The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
-STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": []}
+STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": [], "labels": {}}
 """Keys a run saved before they existed lacks (2026-12-17), and what such a run resumes with."""
 
 

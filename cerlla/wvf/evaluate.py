@@ -16,7 +16,7 @@ from cerlla.env.loop_guard import LoopGuard
 from cerlla.env.pickup import goal_table
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.steps import StepCounter
-from cerlla.wvf.compose import Basis, action_values, compose
+from cerlla.wvf.compose import Basis, action_values, compose, select
 
 QFunction = Callable[[np.ndarray], tuple[torch.Tensor, torch.Tensor]]
 """``(B, 56, 56, 3) uint8`` frames -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``."""
@@ -188,3 +188,59 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
             if stop_early and (losses > episodes - need or (stop_on_pass and wins >= need)):
                 return Validation(wins >= need, wins, wins + losses, outcomes)
     return Validation(wins >= need, wins, wins + losses, outcomes)
+
+
+REACHABLE_VALUE = -0.7
+"""A goal is reachable from a frame when its max-task value ``max_a Q_max(s, g, a)`` is above
+this.  On the shipped WVFs (256 seeded rooms) every object in the room scores at least -0.41 and
+every object absent at most -0.93: the room's contents read off the values, no name attached."""
+
+
+def reachable_goals(q_max: torch.Tensor) -> np.ndarray:
+    """``(B, 18, 7)`` max-task values -> ``(B,) int64``: the 18-bit mask of the goals each frame can reach."""
+    reachable = (q_max.amax(dim=-1) > REACHABLE_VALUE).numpy()
+    return (reachable * (1 << np.arange(reachable.shape[1]))).sum(axis=1)
+
+
+class GoalEpisodes(NamedTuple):
+    """What :func:`goal_episodes` saw, each ``(episodes,)``: ``sent`` the goals (an 18-bit mask)
+    each episode was sent to (0: it played the expression), ``picked`` the goal picked up (-1:
+    none before the step limit), ``success`` whether the task rewarded it."""
+
+    sent: np.ndarray
+    picked: np.ndarray
+    success: np.ndarray
+
+
+def goal_episodes(q_values: QFunction, task: Task, tree: Expr, send: Callable[[list[int]], list[int]],
+                  episodes: int, seed: int, counter: StepCounter, symbols: Basis | None = None,
+                  purpose: str = "validate", loop_guard: bool = True) -> GoalEpisodes:
+    """``episodes`` episodes of ``task`` at once, from layouts drawn from ``seed``: each is sent to
+    the goals ``send`` chooses for it and picks the nearest of them (the composed WVF of a task with
+    those goals), or, where ``send`` gives 0, acts greedily on the composed WVF of ``tree``.
+
+    ``send``: the 18-bit masks of the goals reachable in each first frame (:func:`reachable_goals`,
+    ``episodes`` of them) -> the masks of the goals to go to (0: play ``tree``).
+    Every step is added to ``counter`` under ``purpose``."""
+    from cerlla.domain.attributes import NUM_OBJECTS
+
+    layouts = sample_layouts(np.random.default_rng(seed), np.zeros(episodes, dtype=np.int64),
+                             goal_cumulative(goal_table([task])))
+    vec = PickUpVectorEnv(episodes, tasks=[task])
+    obs, _ = vec.reset(options={"layouts": layouts})
+    sent = np.asarray(send(reachable_goals(q_values(obs["image"])[1]).tolist()), dtype=np.int64)
+    goals = torch.from_numpy((sent[:, None] >> np.arange(NUM_OBJECTS)) & 1 == 1)
+    probe = torch.from_numpy(sent != 0)[:, None]
+    guard, envs = LoopGuard(episodes, enabled=loop_guard), np.arange(episodes)
+    picked, success = np.full(episodes, -1, dtype=np.int64), np.zeros(episodes, dtype=bool)
+    running = np.ones(episodes, dtype=bool)
+    while running.any():
+        q_min, q_max = q_values(obs["image"])
+        values = torch.where(probe, action_values(select(q_min, q_max, goals)),
+                             action_values(compose(tree, q_min, q_max, symbols)))
+        obs, _, terminated, truncated, info = vec.step(guard.act(envs, obs["image"], values))
+        counter.add(purpose, int(running.sum()))
+        ended = running & (terminated | truncated)
+        picked[ended], success[ended] = info["picked"][ended], info["success"][ended]
+        running &= ~ended
+    return GoalEpisodes(sent, picked, success)
