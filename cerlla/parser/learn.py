@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cerlla.domain.expression import SYMBOLS, length, parse
+from cerlla.domain.expression import SYMBOLS, Expr, length, parse
 from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
@@ -365,7 +365,7 @@ class Learner:
         self.episodes += 1
         return verified
 
-    def goal_pool(self, task: Task) -> list[tuple[str, object, int]]:
+    def goal_pool(self, task: Task) -> list[tuple[str, Expr, int]]:
         """Goal verification's candidates: ``(text, tree, goal signature)``, one per signature (its
         shortest text, the model's before the search's), shortest first.  They are the beam, the
         atoms and the grammar search over the symbols the task's words tie to (as for
@@ -375,7 +375,7 @@ class Learner:
         beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
                                    greedy_first=self.cfg.greedy_first)
         stored = self.store.examples.get(task.instruction)
-        pool: dict[int, tuple[str, object, int]] = {}
+        pool: dict[int, tuple[str, Expr, int]] = {}
         for text in [*beam, *atoms, *search, *grammar_search(list(SYMBOLS), max_leaves=2)]:
             tree = parse_or_none(text)
             if tree is None or stored is not None and length(tree) >= stored.length:
@@ -385,7 +385,7 @@ class Learner:
                 pool[goals] = (text, tree, goals)
         return sorted(pool.values(), key=lambda candidate: length(candidate[1]))
 
-    def verified_by_goals(self, task: Task, pool: list[tuple[str, object, int]]) -> Example | None:
+    def verified_by_goals(self, task: Task, pool: list[tuple[str, Expr, int]]) -> Example | None:
         """Goal verification (``verify="goals"``) of ``pool`` (:meth:`goal_pool`), in waves of
         ``GOAL_WAVE`` episodes, ``rollouts`` at most: the best candidate is the shortest the task's
         labels (:class:`~cerlla.parser.goals.GoalLabels`) still allow; each wave's episodes go to
