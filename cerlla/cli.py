@@ -13,6 +13,7 @@ from typing import cast
 
 from cerlla.baseline import ENCODERS, VIEWS
 from cerlla.config import add_config, arg, config_from_args
+from cerlla.domain.families import SPLITS
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 
 # ---------------------------------------------------------------- tasks
@@ -26,13 +27,20 @@ class TasksConfig:
     """List a task family: instructions, ground-truth expressions and goal sets."""
 
     family: str = arg("paper", FAMILY_HELP)
-    json: bool = arg(False, "print a JSON list of {instruction, expression, goals}")
+    tasks: str = arg("all", "the family's tasks, or the training part of a split (as `cerlla learn --tasks`)",
+                     choices=SPLITS)
+    held_out: bool = arg(False, "the split's held-out part instead of its training part")
+    seed: int = arg(0, "the seed of the 'half' split")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals} (a task file `--family` reads)")
 
 
 def run_tasks(cfg: TasksConfig) -> None:
-    from cerlla.domain.families import family_tasks
+    from cerlla.domain.families import split_tasks
 
-    tasks = family_tasks(cfg.family)
+    train, held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed)
+    tasks = held_out if cfg.held_out else train
+    if not tasks:
+        raise ValueError(f"--tasks {cfg.tasks} holds no held-out tasks; choose a split (half, forms, words, random)")
     if cfg.json:
         print(json.dumps([t.to_json() for t in tasks]))
         return

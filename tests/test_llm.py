@@ -189,6 +189,34 @@ def test_goal_verification_settles_exact_goal_sets_without_the_hidden_symbol_map
         assert right & ~truth == 0 and wrong & truth == 0 and right, (instruction, right, wrong)
 
 
+@pytest.mark.slow
+def test_a_run_can_begin_from_another_and_learn_new_instructions_online(tmp_path, local):
+    """``--start-from``: a run on new instructions begins with the first run's examples (counted
+    as solved only where they are its own tasks, verified at step 0 of it) and its parser, then
+    learns the new ones; resumed, it keeps its own step count."""
+    import json
+
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+
+    first = LearnConfig(task_ids="150,144", steps=30_000, seed=0, out=str(tmp_path / "first"),
+                        eval_every=10**9, eval_episodes=10, verify="goals")
+    Learner(first, progress=lambda m: None, llm=local).run()
+    family = tmp_path / "new.jsonl"
+    family.write_text("".join(json.dumps(entry) + "\n" for entry in (
+        {"instruction": "pick up a red object", "expression": "red"},
+        {"instruction": "grab a red key", "goals": [["red", "key"]]})))
+    cfg = LearnConfig(family=str(family), steps=30_000, seed=0, out=str(tmp_path / "online"), eval_every=10**9,
+                      eval_episodes=10, verify="goals", start_from=str(tmp_path / "first"))
+    online = Learner(cfg, progress=lambda m: None, llm=local)
+    assert len(online.store) == 2 and online.solved == 1
+    assert {e.env_steps for e in online.store.examples.values()} == {0}
+    summary = online.run()
+    assert summary["solved"] == 2 and "grab a red key" in online.store
+    cfg.resume = True
+    assert Learner(cfg, progress=lambda m: None, llm=local).counter["validate"] == summary["env_steps"]
+
+
 def test_the_parser_package_never_names_the_symbol_map():
     """Nothing under cerlla/parser/ reads the WVF's hidden map (evaluation reads goals off values)."""
     from pathlib import Path

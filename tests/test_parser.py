@@ -339,3 +339,12 @@ def test_a_fine_tuned_parser_is_checked_against_its_checksum_and_a_half_done_swa
     weights.unlink()
     with pytest.raises(CheckpointError, match="model.safetensors is missing"):
         parser_dir(tmp_path)
+
+
+def test_start_from_a_folder_that_holds_no_run_is_refused_before_anything_is_written(tmp_path):
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+
+    with pytest.raises(ValueError, match="--start-from .*no examples.jsonl"):
+        Learner(LearnConfig(out=str(tmp_path / "out"), start_from=str(tmp_path)), progress=lambda m: None)
+    assert not (tmp_path / "out").exists()

@@ -44,7 +44,7 @@ import shutil
 import time
 from collections.abc import Iterable
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from functools import partial
 from itertools import islice
 from pathlib import Path
@@ -112,6 +112,9 @@ class Learner:
             if differ:
                 raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(
                     f"--{k.replace('_', '-')} {saved.get(k)} (now {getattr(self.cfg, k)})" for k in differ))
+        if cfg.start_from and state is None and not (Path(cfg.start_from) / STORE_FILE).is_file():
+            raise ValueError(f"--start-from {cfg.start_from}: not a learning run with verified examples (no "
+                             f"{STORE_FILE}); give a learning run's --out")
         self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
         self.progress(f"cerlla learn: {len(self.train_tasks)} training tasks ({cfg.family}, --tasks {cfg.tasks}), "
                       f"{len(self.held_out)} held out, {cfg.steps:,} steps at most, seed {cfg.seed}; "
@@ -174,6 +177,24 @@ class Learner:
             if self.cfg.finetune:
                 self.restore_parser()
             progress(f"resumed {self.out}: {self.counter['validate']:,} steps, {len(self.store)} examples")
+        elif cfg.start_from:
+            self.begin_from(Path(cfg.start_from))
+
+    def begin_from(self, run: Path) -> None:
+        """A fresh run's start from the learning run in ``run`` (``start_from``): its verified
+        examples join this run's store (they count as solved tasks only where they are this run's
+        tasks) and, fine-tuning, its parser's weights are loaded."""
+        source = ExampleStore(run / STORE_FILE)
+        for example in source.examples.values():
+            self.store.add(replace(example, env_steps=0))     # verified before this run's first step
+        if self.cfg.finetune:
+            self.restore_parser(run)
+        self.progress(f"began from {run}: {len(source)} examples, {self.solved} of them this run's tasks")
+
+    @property
+    def solved(self) -> int:
+        """Training tasks with a verified example."""
+        return sum(task.instruction in self.store for task in self.train_tasks)
 
     @property
     def finetuned(self) -> FinetunedParser:
@@ -197,12 +218,13 @@ class Learner:
         tmp.rename(final)
         shutil.rmtree(old, ignore_errors=True)
 
-    def restore_parser(self) -> None:
-        """On resume: the last saved fine-tuned weights (the optimizer's moments restart), then
-        fine-tuning until the greedy parse reproduces the store, which may have grown since."""
+    def restore_parser(self, run: Path | None = None) -> None:
+        """On resume: the last saved fine-tuned weights of this run (or of ``run``; the optimizer's
+        moments restart), then fine-tuning until the greedy parse reproduces the store, which may
+        have grown since."""
         from transformers import AutoModelForCausalLM
 
-        saved = parser_dir(self.out)
+        saved = parser_dir(run or self.out)
         if saved is not None:
             weights = AutoModelForCausalLM.from_pretrained(saved, dtype=torch.float32).state_dict()
             self.finetuned.llm.model.load_state_dict(weights)
@@ -237,7 +259,7 @@ class Learner:
         sps = (steps - self.started[1]) / max(elapsed, 1e-9)
         eta = f"{(c.steps - steps) / sps / 60:.1f} min" if sps > 0 else "unknown (no step yet)"
         parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
-        return (f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved {len(self.store)}/"
+        return (f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved {self.solved}/"
                 f"{len(self.train_tasks)}  {sps:,.0f} steps/s  ETA {eta}  ({parts})  [{self.activity}]  {last}").rstrip()
 
     # ------------------------------------------------------------ one learning episode
@@ -534,7 +556,7 @@ class Learner:
             result = self.evaluate()
         train = result["train"]
         row = {"env_steps": self.counter["validate"], "learning_episodes": self.episodes,
-               "solved": len(self.store), "eval_mean": round(train["eval_mean"], 4),
+               "solved": self.solved, "eval_mean": round(train["eval_mean"], 4),
                "oracle_mean": round(train["oracle_mean"], 4), "wall_s": round(self.wall_s, 1)}
         held = result.get("held_out")
         if held:
@@ -591,7 +613,7 @@ class Learner:
             next_eval = mark_after(self.counter["validate"])
             self.eval_and_log()
         idle = 0
-        while self.counter["validate"] < c.steps and len(self.store) < len(self.train_tasks):
+        while self.counter["validate"] < c.steps and self.solved < len(self.train_tasks):
             before = self.counter["validate"]
             example = self.learning_episode()
             idle = 0 if self.counter["validate"] > before else idle + 1
@@ -620,7 +642,7 @@ class Learner:
         tick()
         self.save()
         train = self.last_eval["train"]
-        summary = {"env_steps": self.counter["validate"], "solved": len(self.store),
+        summary = {"env_steps": self.counter["validate"], "solved": self.solved,
                    "eval_mean": round(train["eval_mean"], 4), "oracle_mean": round(train["oracle_mean"], 4)}
         if "held_out" in self.last_eval:
             summary["held_out_eval_mean"] = round(self.last_eval["held_out"]["eval_mean"], 4)

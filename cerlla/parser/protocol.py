@@ -21,7 +21,7 @@ GOAL_WAVE = 8
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
-               "verify")
+               "verify", "start_from")
 """Settings a resumed run must share with the run it continues."""
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard")
@@ -57,6 +57,9 @@ class LearnConfig:
                             "on the train half of the extended family's 'forms', 'words' or 'random' split",
                      choices=SPLITS)
     task_ids: str | None = arg(None, "comma-separated task numbers (`cerlla tasks`) to train on instead (quick checks)")
+    start_from: str | None = arg(None, "a learning run directory to begin from: its verified examples and its "
+                                       "fine-tuned parser (learn new instructions online, e.g. a split's held-out "
+                                       "tasks from `cerlla tasks --held-out --json`)")
     steps: int = arg(150_000, "budget of environment steps for validation rollouts")
     seed: int = arg(0, "random seed (task draws, sampling, layouts, the half split)")
     out: str = arg("runs/learn", "run directory: examples.jsonl, log.csv, curve.png, the parser's weights")
