@@ -28,12 +28,12 @@ from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend,
 def variant_flags() -> dict[str, list[str]]:
     """``{variant: extra cerlla learn flags}``: the full cerlla protocol, the paper protocol,
     cerlla with the paper's 92% threshold, cerlla with the paper's 100 validation episodes a
-    candidate, and cerlla with each addition off.  The
+    candidate, cerlla with goal verification, and cerlla with each addition off.  The
     curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns both off (uniform
     draws over the training set, as the paper)."""
     variants = {"cerlla": [], "paper": ["--protocol", "paper"],
                 "paper-threshold": ["--threshold", str(PAPER_THRESHOLD)],
-                "paper-rollouts": ["--rollouts", str(PAPER_ROLLOUTS)]}
+                "paper-rollouts": ["--rollouts", str(PAPER_ROLLOUTS)], "verify-goals": ["--verify", "goals"]}
     for name in CERLLA_ADDITIONS:
         variants[f"no-{name.replace('_', '-')}"] = [f"--no-{name.replace('_', '-')}"]
     variants["no-focus-unsolved"].append("--no-curriculum")

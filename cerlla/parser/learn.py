@@ -102,8 +102,8 @@ class Learner:
         self.progress = self.beat.line
         self.activity = "starting"
         """What the loop is doing now (the heartbeat's status says it)."""
-        self.started = (time.perf_counter(), 0)
-        """``(perf_counter, validation steps)`` when this process's :meth:`run` began (steps/s, ETA)."""
+        self.started = (time.perf_counter(), 0, 0)
+        """``(perf_counter, validation steps, tasks solved)`` when this process's :meth:`run` began (steps/s, ETA)."""
         check_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # every check before any file is touched
         state = read_state(self.out / STATE_FILE) if cfg.resume and (self.out / STATE_FILE).exists() else None
         if state is not None:                              # and before the model loads
@@ -253,13 +253,17 @@ class Learner:
 
     def status(self, last: str = "") -> str:
         """The progress line: steps, episodes, tasks solved, steps/s and ETA since this process
-        started, where the loop's time went, what it is doing now, and ``last``."""
-        c, steps = self.cfg, self.counter["validate"]
-        elapsed = time.perf_counter() - self.started[0]
-        sps = (steps - self.started[1]) / max(elapsed, 1e-9)
-        eta = f"{(c.steps - steps) / sps / 60:.1f} min" if sps > 0 else "unknown (no step yet)"
+        started (the sooner of the step budget's end and the last task's verification, at this
+        process's rates), where the loop's time went, what it is doing now, and ``last``."""
+        c, steps, solved = self.cfg, self.counter["validate"], self.solved
+        elapsed = max(time.perf_counter() - self.started[0], 1e-9)
+        sps = (steps - self.started[1]) / elapsed
+        ends = [(c.steps - steps) / sps] if sps > 0 else []
+        if solved > self.started[2]:
+            ends.append((len(self.train_tasks) - solved) * elapsed / (solved - self.started[2]))
+        eta = f"{min(ends) / 60:.1f} min" if ends else "unknown (no step yet)"
         parts = ", ".join(f"{k} {v:.0f} s" for k, v in self.seconds.items())
-        return (f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved {self.solved}/"
+        return (f"steps {steps:,}/{c.steps:,}  episode {self.episodes}  solved {solved}/"
                 f"{len(self.train_tasks)}  {sps:,.0f} steps/s  ETA {eta}  ({parts})  [{self.activity}]  {last}").rstrip()
 
     # ------------------------------------------------------------ one learning episode
@@ -591,7 +595,7 @@ class Learner:
     def _run(self) -> dict:
         c = self.cfg
         mark = time.perf_counter()
-        self.started = (mark, self.counter["validate"])
+        self.started = (mark, self.counter["validate"], self.solved)
         self.activity = "learning"
 
         def mark_after(steps: int) -> int:
