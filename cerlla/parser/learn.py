@@ -396,19 +396,29 @@ class Learner:
         shortest text, the model's before the search's), shortest first.  They are the beam, the
         atoms and the grammar search over the symbols the task's words tie to (as for
         :meth:`candidates`), and every expression of at most two literals over all nine symbols:
-        the rivals a right candidate must be told apart from.  With a stored example, only shorter ones."""
+        the rivals a right candidate must be told apart from.  When the task's labels allow none of
+        them, the whole grammar search over all nine symbols joins (up to ``MAX_LEAVES`` literals):
+        a task is never left without a candidate its episodes have not ruled out, if the grammar
+        has one.  With a stored example, only shorter ones."""
         atoms, search = self.loop_candidates(task)
         beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
                                    greedy_first=self.cfg.greedy_first)
         stored = self.store.examples.get(task.instruction)
+        labels = self.labels.get(task.instruction, GoalLabels())
         pool: dict[int, tuple[str, Expr, int]] = {}
-        for text in [*beam, *atoms, *search, *grammar_search(list(SYMBOLS), max_leaves=2)]:
-            tree = parse_or_none(text)
-            if tree is None or stored is not None and length(tree) >= stored.length:
-                continue
-            goals = self.signature(text, tree)
-            if goals not in pool or length(tree) < length(pool[goals][1]):
-                pool[goals] = (text, tree, goals)
+
+        def join(texts: Iterable[str]) -> None:
+            for text in texts:
+                tree = parse_or_none(text)
+                if tree is None or stored is not None and length(tree) >= stored.length:
+                    continue
+                goals = self.signature(text, tree)
+                if goals not in pool or length(tree) < length(pool[goals][1]):
+                    pool[goals] = (text, tree, goals)
+
+        join([*beam, *atoms, *search, *grammar_search(list(SYMBOLS), max_leaves=2)])
+        if not any(labels.allows(goals) for goals in pool):
+            join(grammar_search(list(SYMBOLS), wide=len(SYMBOLS)))
         return sorted(pool.values(), key=lambda candidate: length(candidate[1]))
 
     def verified_by_goals(self, task: Task, pool: list[tuple[str, Expr, int]]) -> Example | None:
