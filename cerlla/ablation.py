@@ -20,22 +20,24 @@ from typing import Any
 import numpy as np
 
 from cerlla.config import arg
-from cerlla.parser.protocol import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD
+from cerlla.parser.protocol import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD, RATE_ONLY
 from cerlla.parser.run import STATE_FILE
 from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend, run_trials
 
 
 def variant_flags() -> dict[str, list[str]]:
     """``{variant: extra cerlla learn flags}``: the full cerlla protocol, the paper protocol,
-    cerlla with the paper's 92% threshold, cerlla with the paper's 100 validation episodes a
-    candidate, cerlla with goal verification, and cerlla with each addition off.  The
-    curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns both off (uniform
-    draws over the training set, as the paper)."""
-    variants = {"cerlla": [], "paper": ["--protocol", "paper"],
-                "paper-threshold": ["--threshold", str(PAPER_THRESHOLD)],
-                "paper-rollouts": ["--rollouts", str(PAPER_ROLLOUTS)], "verify-goals": ["--verify", "goals"]}
+    cerlla verifying by success rate (the paper's rule) instead of goal by goal, that with the
+    paper's 92% threshold and with its 100 validation episodes a candidate, and cerlla with each
+    addition off.  The curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns
+    both off (uniform draws over the training set, as the paper)."""
+    by_rate = ["--verify", "rollouts"]
+    variants = {"cerlla": [], "paper": ["--protocol", "paper"], "verify-rollouts": by_rate,
+                "paper-threshold": [*by_rate, "--threshold", str(PAPER_THRESHOLD)],
+                "paper-rollouts": [*by_rate, "--rollouts", str(PAPER_ROLLOUTS)]}
     for name in CERLLA_ADDITIONS:
-        variants[f"no-{name.replace('_', '-')}"] = [f"--no-{name.replace('_', '-')}"]
+        variants[f"no-{name.replace('_', '-')}"] = [*(by_rate if name in RATE_ONLY else []),
+                                                   f"--no-{name.replace('_', '-')}"]
     variants["no-focus-unsolved"].append("--no-curriculum")
     variants["no-search"] = ["--search", "off"]
     variants["template-search"] = ["--search", "templates"]

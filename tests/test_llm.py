@@ -146,7 +146,7 @@ def test_learning_never_reads_the_hidden_symbol_map(tmp_path, local):
     def run(out, hide: bool):
         local.model.load_state_dict(start)
         cfg = LearnConfig(task_ids="150,144,0", steps=30_000, seed=0, out=str(out), eval_every=10**9,
-                          eval_episodes=10)
+                          eval_episodes=10, verify="rollouts")
         learner = Learner(cfg, progress=lambda m: None, llm=local)
         if hide:
             learner.wvf.symbol_map = HiddenMap()

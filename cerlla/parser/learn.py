@@ -30,6 +30,13 @@ Protocols:
   joined with those (``atom_pairs``: "key" in "a red key" is learnt there).
   Each addition has its own ``--no-...`` switch.
 
+Verification (``verify``): by default (``goals``, since 2026-12-18) an instruction's goal set is
+settled goal by goal: rewards are deterministic, so each episode's picked goal (a WVF goal output,
+by index) and reward rule candidates in or out for good, episodes are sent to the goals still
+disputed among the possible candidates, and the one left (shortest) is kept once it also wins its
+own episodes (:meth:`Learner.verified_by_goals`).  ``rollouts`` is the success-rate test above,
+with the additions below that act on it (``dedupe``, ``sequential``, ``challenge``).
+
 Shortest first favours expressions that mostly work ("a key" for "a key or a
 green object" wins 95 of 100, the right one 99).  So the candidate that passes
 is challenged (``--challenge``): the beam's untried candidates play its very
@@ -59,7 +66,15 @@ from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
 from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
 from cerlla.parser.goals import GoalLabels, destinations, disputed
 from cerlla.parser.parsers import FinetunedParser, InContextParser
-from cerlla.parser.protocol import CHALLENGERS, GOAL_CONFIRM, GOAL_WAVE, RESUME_KEYS, STUCK_ATTEMPTS, LearnConfig
+from cerlla.parser.protocol import (
+    CHALLENGERS,
+    GOAL_CONFIRM,
+    GOAL_WAVE,
+    LEGACY_SETTINGS,
+    RESUME_KEYS,
+    STUCK_ATTEMPTS,
+    LearnConfig,
+)
 from cerlla.parser.run import (
     LOG_FIELDS,
     LOG_FILE,
@@ -107,7 +122,7 @@ class Learner:
         check_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # every check before any file is touched
         state = read_state(self.out / STATE_FILE) if cfg.resume and (self.out / STATE_FILE).exists() else None
         if state is not None:                              # and before the model loads
-            saved = {**asdict(LearnConfig().effective()), **state["config"]}
+            saved = {**asdict(LearnConfig().effective()), **LEGACY_SETTINGS, **state["config"]}
             differ = [k for k in RESUME_KEYS if saved.get(k) != getattr(self.cfg, k)]
             if differ:
                 raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(

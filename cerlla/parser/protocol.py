@@ -20,13 +20,17 @@ GOAL_WAVE = 8
 """Episodes played at once by goal verification (``verify="goals"``)."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
+LEGACY_SETTINGS = {"verify": "rollouts"}
+"""What a run saved before a setting existed ran with, where that is not today's default."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
 """Settings a resumed run must share with the run it continues."""
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard")
 """The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
-``paper``); the grammar search (``search``) is the other addition."""
+``paper``); the grammar search (``search``) and goal verification (``verify``) are the others."""
+RATE_ONLY = ("dedupe", "sequential", "challenge")
+"""The additions that act on verification by success rate (``verify="rollouts"``) alone."""
 PAPER_THRESHOLD = 0.92
 CERLLA_THRESHOLD = 0.96
 """Stricter than the paper's 92 of 100: with the loop guard the right expression of every task
@@ -66,12 +70,13 @@ class LearnConfig:
     wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
     base_url: str | None = arg(None, "OpenAI-compatible server for openai:MODEL, e.g. http://127.0.0.1:8000/v1")
     timeout: float = arg(60.0, "seconds to wait for an openai:MODEL server's reply (its connection: 10 s)")
-    verify: str = arg("rollouts", "cerlla: how a candidate becomes a verified example: 'rollouts' (it wins at least "
-                                  "--threshold of --rollouts episodes) or 'goals' (episodes are sent to the goals on "
-                                  "which the candidates still possible disagree, each settling whether its goal is "
-                                  "rewarded, until one goal set is left; its expression then wins at least "
-                                  f"--threshold of at least {GOAL_CONFIRM} episodes of its own; --rollouts episodes "
-                                  "at most per learning episode)", choices=("rollouts", "goals"))
+    verify: str = arg("goals", "cerlla: how a candidate becomes a verified example: 'goals' (episodes are sent to "
+                               "the goals on which the candidates still possible disagree, each settling whether its "
+                               "goal is rewarded, until one goal set is left; its expression then wins at least "
+                               f"--threshold of at least {GOAL_CONFIRM} episodes of its own; --rollouts episodes at "
+                               "most per learning episode) or 'rollouts' (it wins at least --threshold of --rollouts "
+                               "episodes; the default before 2026-12-18, and the paper protocol's)",
+                      choices=("goals", "rollouts"))
     beam: int = arg(10, "candidates sampled per learning episode")
     temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
     rollouts: int | None = arg(None, "validation episodes per candidate "
@@ -91,8 +96,10 @@ class LearnConfig:
     focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")
     constrained: bool = arg(True, "cerlla: grammar-constrained decoding")
     prefixes: bool = arg(True, "cerlla: each sample's top-level prefixes are candidates too")
-    dedupe: bool = arg(True, "cerlla: drop candidates whose goal set was already tried for the task")
-    sequential: bool = arg(True, "cerlla: stop rollouts once the verdict is decided; shortest first, stop at a pass")
+    dedupe: bool = arg(True, "cerlla, --verify rollouts: drop candidates whose goal set was already tried for "
+                             "the task")
+    sequential: bool = arg(True, "cerlla, --verify rollouts: stop rollouts once the verdict is decided; shortest "
+                                 "first, stop at a pass")
     curriculum: bool = arg(True, "cerlla: draw the unsolved tasks with the fewest words plus attempts first")
     greedy_first: bool = arg(True, "cerlla: the model's temperature-0 parse is the beam's first candidate")
     search: str = arg("grammar", "cerlla: an unsolved task's beam also gets expressions from a search over the "
@@ -105,7 +112,8 @@ class LearnConfig:
                                   f"verified instruction holds, or that is still unsolved after {STUCK_ATTEMPTS} "
                                   "learning episodes, also searches over the unused symbols beside the tied ones: "
                                   "a word first met beside known ones ('key' in 'a red key') is learnt there")
-    challenge: bool = arg(True, f"cerlla: after a pass, up to {CHALLENGERS} untried candidates of the beam play "
+    challenge: bool = arg(True, f"cerlla, --verify rollouts: after a pass, up to {CHALLENGERS} untried candidates "
+                                "of the beam play "
                                 "the same episodes; one that loses fewer of them is kept instead")
     loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
                                  "oracle alike")
