@@ -305,14 +305,14 @@ def test_fuzzed_run_states_raise_only_value_errors(tmp_path_factory, state):
         read_state(path)                                   # no fuzzed value is a whole run state
 
 
-def test_a_state_saved_before_the_evaluation_memo_and_the_fine_tune_schedule_reads_with_their_defaults(tmp_path):
+def test_a_state_saved_before_the_evaluation_memo_the_fine_tune_schedule_and_goal_labels_reads_with_defaults(tmp_path):
     from cerlla.parser.run import STATE_DEFAULTS, STATE_TYPES, read_state
 
     old = {key: (0.0 if kind == (int, float) else kind()) for key, kind in STATE_TYPES.items()
            if key not in STATE_DEFAULTS}
     path = tmp_path / "state.json"
     path.write_text(json.dumps(old))
-    assert read_state(path) == {**old, "eval_rates": {}, "unfitted": []}
+    assert read_state(path) == {**old, "eval_rates": {}, "unfitted": [], "labels": {}}
 
 
 def test_a_fine_tuned_parser_is_checked_against_its_checksum_and_a_half_done_swap_is_undone(tmp_path):

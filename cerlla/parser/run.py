@@ -92,7 +92,7 @@ STATE_TYPES: dict[str, type | tuple[type, ...]] = {
     "eval_row": dict, "eval_rates": dict, "unfitted": list, "labels": dict}
 """The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
 STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": [], "labels": {}}
-"""Keys a run saved before they existed lacks (2026-12-17), and what such a run resumes with."""
+"""Keys a run saved before they existed lacks (2026-12-17, labels 2026-12-18), and what such a run resumes with."""
 
 
 def read_state(path: Path) -> dict:
