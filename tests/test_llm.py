@@ -181,6 +181,7 @@ def test_goal_verification_settles_exact_goal_sets_without_the_hidden_symbol_map
     summary = learner.run()
     learner.wvf.symbol_map = smap
     assert summary["solved"] == 4, summary
+    assert learner.consolidated()                          # the run ends with a parser that writes every example
     saved = read_state(tmp_path / STATE_FILE)["labels"]
     for instruction, example in learner.store.examples.items():
         truth = task_by_instruction(instruction).goal_mask

@@ -94,6 +94,8 @@ from cerlla.steps import StepCounter
 
 REFIT_CHECKS = 15
 """Stored pairs, besides the newest, whose greedy parse must come back right after a fine-tune."""
+CONSOLIDATE_ROUNDS = 8
+"""Most fine-tunes on the stored pairs the greedy parse misses before an evaluation (:meth:`Learner.consolidate`)."""
 PROGRESS_EVERY = 15.0
 """Most seconds between two progress lines (the heartbeat fills the gaps)."""
 STALLED_EPISODES = 50
@@ -546,6 +548,28 @@ class Learner:
             loss, rounds = self.refit()
         self.progress(f"  fine-tuned on {len(self.store)} examples, {count} new ({rounds} rounds), loss {loss:.3f}")
 
+    def consolidate(self) -> None:
+        """Fine-tune on the stored pairs whose greedy parse is not their expression (checked over
+        the whole store in teacher-forced passes), until none is left or ``CONSOLIDATE_ROUNDS``
+        rounds: a refit checks only the newest examples and a sample of the rest, and one learnt
+        long ago can drift.  Its progress line says how many were missed before and after."""
+        pairs = self.store.pairs()
+        with self.timed("fine-tuning"):
+            missed = [p for p, ok in zip(pairs, self.finetuned.reproduced(pairs)) if not ok]
+            before, rounds = len(missed), 0
+            while missed and rounds < CONSOLIDATE_ROUNDS:
+                rounds += 1
+                self.finetuned.fit(missed)
+                failpoint("fine-tuning")
+                missed = [p for p, ok in zip(pairs, self.finetuned.reproduced(pairs)) if not ok]
+        if before:
+            self.progress(f"  consolidated: the greedy parse missed {before} of the {len(pairs)} stored examples, "
+                          f"{len(missed)} after {rounds} rounds")
+
+    def consolidated(self) -> bool:
+        """Does the greedy parse reproduce every stored example (always, without fine-tuning)?"""
+        return not self.cfg.finetune or self.finetuned.reproduces(self.store.pairs())
+
     # ------------------------------------------------------------ evaluation
 
     def evaluate(self) -> dict:
@@ -581,6 +605,8 @@ class Learner:
         logs it on resume instead of evaluating again."""
         if self.cfg.finetune and self.unfitted:
             self.refit_now()
+        if self.cfg.finetune and len(self.store):
+            self.consolidate()
         with self.doing("evaluating"):
             result = self.evaluate()
         train = result["train"]
@@ -664,7 +690,7 @@ class Learner:
                 self.eval_and_log()
                 tick()
             self.save()
-        if self.evaluated_at != self.counter["validate"]:
+        if self.evaluated_at != self.counter["validate"] or not self.consolidated():
             self.eval_and_log()
         if c.finetune:
             self.save_parser()
