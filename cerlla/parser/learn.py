@@ -550,16 +550,18 @@ class Learner:
 
     def consolidate(self) -> None:
         """Fine-tune on the stored pairs whose greedy parse is not their expression (checked over
-        the whole store in teacher-forced passes), until none is left or ``CONSOLIDATE_ROUNDS``
-        rounds: a refit checks only the newest examples and a sample of the rest, and one learnt
-        long ago can drift.  Its progress line says how many were missed before and after."""
+        the whole store in teacher-forced passes; each round long enough that every one of them
+        leads a batch), until none is left or ``CONSOLIDATE_ROUNDS`` rounds: a refit checks only
+        the newest examples and a sample of the rest, and one learnt long ago can drift.  Its
+        progress line says how many were missed before and after."""
         pairs = self.store.pairs()
         with self.timed("fine-tuning"):
             missed = [p for p, ok in zip(pairs, self.finetuned.reproduced(pairs)) if not ok]
             before, rounds = len(missed), 0
             while missed and rounds < CONSOLIDATE_ROUNDS:
-                rounds += 1
-                self.finetuned.fit(missed)
+                rounds += 1                                 # enough steps that each missed pair leads a batch
+                self.finetuned.fit(missed, steps=max(self.cfg.finetune_steps,
+                                                     -(-2 * len(missed) // self.finetuned.batch_size)))
                 failpoint("fine-tuning")
                 missed = [p for p, ok in zip(pairs, self.finetuned.reproduced(pairs)) if not ok]
         if before:
