@@ -47,7 +47,7 @@ COMMANDS: dict[str, list[str]] = {
                        "--batch-size", "16", "--buffer-size", "2000", "--learning-starts", "64", "--eval-every",
                        "512", "--checkpoint-every", "256", "--eval-episodes", "1", "--channels", "8",
                        "--task-ids", "0,1,2,150", "--epsilon-decay-steps", "1000"],
-    "learn": ["learn", "--task-ids", "150,144,3", "--steps", "30000", "--seed", "1", "--eval-every", "400",
+    "learn": ["learn", "--task-ids", "150,144,3,77,20", "--steps", "30000", "--seed", "1", "--eval-every", "400",
               "--eval-episodes", "5"],
     "experiment": ["experiment", "simultaneous", "--agents", "baseline", "--trials", "1", "--baseline-steps", "1024",
                    "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8", "--jobs", "1"],
