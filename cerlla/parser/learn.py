@@ -555,15 +555,19 @@ class Learner:
         the newest examples and a sample of the rest, and one learnt long ago can drift.  Its
         progress line says how many were missed before and after."""
         pairs = self.store.pairs()
+
+        def missed_pairs() -> list[tuple[str, str]]:
+            return [p for p, ok in zip(pairs, self.finetuned.reproduced(pairs)) if not ok]
+
         with self.timed("fine-tuning"):
-            missed = [p for p, ok in zip(pairs, self.finetuned.reproduced(pairs)) if not ok]
+            missed = missed_pairs()
             before, rounds = len(missed), 0
             while missed and rounds < CONSOLIDATE_ROUNDS:
                 rounds += 1                                 # enough steps that each missed pair leads a batch
                 self.finetuned.fit(missed, steps=max(self.cfg.finetune_steps,
                                                      -(-2 * len(missed) // self.finetuned.batch_size)))
                 failpoint("fine-tuning")
-                missed = [p for p, ok in zip(pairs, self.finetuned.reproduced(pairs)) if not ok]
+                missed = missed_pairs()
         if before:
             self.progress(f"  consolidated: the greedy parse missed {before} of the {len(pairs)} stored examples, "
                           f"{len(missed)} after {rounds} rounds")

@@ -9,6 +9,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from cerlla.domain.attributes import NUM_OBJECTS
 from cerlla.domain.expression import Expr
 from cerlla.domain.tasks import TASKS, Task
 from cerlla.env.layout import Layouts, goal_cumulative, sample_layouts
@@ -222,8 +223,6 @@ def goal_episodes(q_values: QFunction, task: Task, tree: Expr, send: Callable[[l
     ``send``: the 18-bit masks of the goals reachable in each first frame (:func:`reachable_goals`,
     ``episodes`` of them) -> the masks of the goals to go to (0: play ``tree``).
     Every step is added to ``counter`` under ``purpose``."""
-    from cerlla.domain.attributes import NUM_OBJECTS
-
     layouts = sample_layouts(np.random.default_rng(seed), np.zeros(episodes, dtype=np.int64),
                              goal_cumulative(goal_table([task])))
     vec = PickUpVectorEnv(episodes, tasks=[task])
