@@ -20,9 +20,11 @@ from cerlla.domain.expression import (
     equivalent,
     evaluate,
     extract_candidates,
+    fold,
     length,
     operands_of,
     parse,
+    reorderings,
     to_string,
 )
 
@@ -132,6 +134,26 @@ def test_canonical_form_is_equivalent_and_idempotent(tree):
             return (truth(node.left) and truth(node.right)) if isinstance(node, And) else (truth(node.left) or truth(node.right))
         assert truth(c) == truth(tree)
     assert canonical(c) == c
+
+
+@given(trees())
+@settings(max_examples=60)
+def test_reorderings_are_the_same_formula_with_the_own_order_first(tree):
+    def leaves(node):
+        return fold(node, lambda name: [name], lambda x: x, list.__add__, list.__add__)
+
+    orders = reorderings(tree)
+    assert leaves(orders[0]) == leaves(tree) and len(set(orders)) == len(orders) <= 24
+    assert all(canonical(order) == canonical(tree) for order in orders)
+    assert all(length(order) == length(tree) for order in orders)
+
+
+def test_reorderings_permute_each_run_of_one_operator():
+    a, b, c, d = (Var(s) for s in SYMBOLS[:4])
+    assert len(reorderings(And(And(a, b), c))) == 6                  # a & b & c: one run of three
+    assert len(reorderings(Or(And(a, b), And(c, d)))) == 8           # 2 disjuncts x 2 x 2
+    assert reorderings(Not(Or(a, b))) == [Not(Or(a, b)), Not(Or(b, a))]
+    assert len(reorderings(Or(And(a, b), And(c, d)), limit=3)) == 3
 
 
 def test_equivalent_expressions_share_a_canonical_form():

@@ -456,3 +456,50 @@ def test_a_task_with_one_word_new_to_the_store_gets_the_atom_pairs_at_once(tmp_p
     assert pairs(blue_key)
     learner.cfg.atom_pairs = False
     assert pairs(red_key) == []
+
+
+@pytest.mark.slow
+def test_expression_likelihoods_from_one_prompt_pass_are_the_teacher_forced_ones(tmp_path, local):
+    """``log_likelihoods`` (the prompt once, its cache shared) gives each expression the summed
+    log-probability that a teacher-forced pass over prompt and expression gives it; ``likeliest``
+    is the highest."""
+    import torch
+
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import ExampleStore
+
+    parser = FinetunedParser(local, ExampleStore(), layers=6)
+    sentence = "pick up a blue key or a green box"
+    texts = ["Symbol_2 & Symbol_3 | Symbol_8 & Symbol_5", "(Symbol_2 | Symbol_5) & (Symbol_8 | Symbol_3)", "Symbol_1"]
+    logits, targets, row = parser.target_logits([(sentence, t) for t in texts])
+    picked = torch.log_softmax(logits, -1).gather(-1, targets[:, None])[:, 0]
+    forced = torch.zeros(len(texts)).index_add_(0, row, picked)
+    scores = parser.log_likelihoods(sentence, texts)
+    assert torch.allclose(torch.tensor(scores), forced, atol=1e-3)
+    assert parser.likeliest(sentence, texts) == texts[int(forced.argmax())]
+
+
+@pytest.mark.slow
+def test_a_verified_goal_set_is_stored_in_the_sentences_order(tmp_path, local):
+    """With ``respell``, the learner writes 'a blue key or a green box' with its symbols in the
+    order of the words the store ties them to, whichever of its equally short forms and orders
+    verification found; without it, as found."""
+    from cerlla.domain.expression import evaluate
+    from cerlla.domain.tasks import Task
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.store import Example
+
+    learner = Learner(LearnConfig(out=str(tmp_path)), progress=lambda m: None, llm=local)
+    symbol = {attribute: s for s, attribute in learner.wvf.symbol_map.items()}
+    for attribute in ("blue", "green", "red", "key", "box", "ball"):
+        noun = attribute if attribute in ("ball", "key", "box") else f"{attribute} object"
+        learner.store.add(Example(f"pick up a {noun}", symbol[attribute], 1.0, 0))
+    blue, key, green, box = (symbol[a] for a in ("blue", "key", "green", "box"))
+    found = [f"({green} & {box}) | ({key} & {blue})", f"({blue} | {box}) & ({green} | {key})"]
+    task = Task("could you get a blue key or a green box", "(blue & key) | (green & box)")
+    written = learner.spelled(task, found)
+    assert written == f"{blue} & {key} | {green} & {box}"
+    assert evaluate(parse(written), learner.wvf.symbol_map) == evaluate(parse(found[0]), learner.wvf.symbol_map)
+    learner.cfg.respell = False
+    assert learner.spelled(task, found) == found[0]

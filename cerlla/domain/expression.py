@@ -329,6 +329,41 @@ def equivalent(a: Expr, b: Expr) -> bool:
     return canonical(a) == canonical(b)
 
 
+def _chain(node: Expr, kind: type) -> list[Expr]:
+    """The operands of a run of one binary operator (``a & b & c`` -> ``[a, b, c]``)."""
+    if isinstance(node, kind):
+        return _chain(node.left, kind) + _chain(node.right, kind)   # type: ignore[union-attr]
+    return [node]
+
+
+def reorderings(node: Expr, limit: int = 24) -> list[Expr]:
+    """The trees that differ from ``node`` only in the order of the operands of ``&`` and ``|``
+    (the same formula under any meaning of the symbols), ``node``'s own order first, at most
+    ``limit`` of them.  A run of one operator (``a & b & c``) counts as one list of operands,
+    so regrouping is not a new order: each run comes back grouped to the left."""
+    from itertools import islice, permutations, product
+
+    def orders(tree: Expr) -> list[Expr]:
+        if isinstance(tree, Var):
+            return [tree]
+        if isinstance(tree, Not):
+            return [Not(inner) for inner in orders(tree.operand)]
+        kind = type(tree)
+        operands = [orders(part) for part in _chain(tree, kind)]
+        out: list[Expr] = []
+        for arrangement in islice(permutations(range(len(operands))), limit):
+            for pick in islice(product(*(operands[i] for i in arrangement)), limit):
+                joined = pick[0]
+                for part in pick[1:]:
+                    joined = kind(joined, part)
+                out.append(joined)
+                if len(out) == limit:
+                    return out
+        return out
+
+    return list(dict.fromkeys(orders(node)))
+
+
 # ---------------------------------------------------------------- language-model replies
 
 _LIST_MARKER = re.compile(r"^\s*(?:[-*\u2022]|\d+\s*[.):])\s*")

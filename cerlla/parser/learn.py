@@ -88,6 +88,7 @@ from cerlla.parser.run import (
     read_state,
 )
 from cerlla.parser.search import MAX_LEAVES, SEARCH_POOL, SEARCH_WIDTH, grammar_search, parse_or_none
+from cerlla.parser.spelling import in_sentence_order, spellings
 from cerlla.parser.store import Example, ExampleStore
 from cerlla.progress import Heartbeat
 from cerlla.steps import StepCounter
@@ -400,7 +401,8 @@ class Learner:
             if trial.passed:
                 if c.challenge:
                     text, trial = self.challenged(task, text, trial, seed, candidates[i + 1:])
-                example = Example(task.instruction, text, trial.wins / trial.played, self.counter["validate"])
+                example = Example(task.instruction, self.spelled(task, [text]), trial.wins / trial.played,
+                                  self.counter["validate"])
                 if self.store.add(example):
                     verified = example
                 if c.sequential or c.challenge:
@@ -408,9 +410,21 @@ class Learner:
         self.episodes += 1
         return verified
 
-    def goal_pool(self, task: Task) -> list[tuple[str, Expr, int]]:
-        """Goal verification's candidates: ``(text, tree, goal signature)``, one per signature (its
-        shortest text, the model's before the search's), shortest first.  They are the beam, the
+    def spelled(self, task: Task, texts: list[str]) -> str:
+        """How a verified expression is stored (``cerlla.parser.spelling``): with ``respell``,
+        among ``texts`` (one goal set's equally short candidates) and every order of their
+        operands, those whose symbols follow the order of the words they tie to, and of those the
+        parser's likeliest (:meth:`FinetunedParser.likeliest`); else the first text."""
+        if not self.cfg.respell:
+            return texts[0]
+        with self.timed("sampling"):
+            written = in_sentence_order(task.instruction, spellings(texts), self.store.word_symbols())
+            return self.parser.likeliest(task.instruction, written)
+
+    def goal_pool(self, task: Task) -> list[tuple[str, Expr, int, list[str]]]:
+        """Goal verification's candidates: ``(text, tree, goal signature, spellings)``, one per
+        signature (its shortest text, the model's before the search's, and every text of that
+        signature as short: :meth:`spelled` picks among them), shortest first.  They are the beam, the
         atoms and the grammar search over the symbols the task's words tie to (as for
         :meth:`candidates`), and every expression of at most two literals over all nine symbols:
         the rivals a right candidate must be told apart from.  When the task's labels allow none of
@@ -422,7 +436,7 @@ class Learner:
                                    greedy_first=self.cfg.greedy_first)
         stored = self.store.examples.get(task.instruction)
         labels = self.labels.get(task.instruction, GoalLabels())
-        pool: dict[int, tuple[str, Expr, int]] = {}
+        pool: dict[int, tuple[str, Expr, int, list[str]]] = {}
 
         def join(texts: Iterable[str]) -> None:
             for text in texts:
@@ -431,20 +445,22 @@ class Learner:
                     continue
                 goals = self.signature(text, tree)
                 if goals not in pool or length(tree) < length(pool[goals][1]):
-                    pool[goals] = (text, tree, goals)
+                    pool[goals] = (text, tree, goals, [text])
+                elif length(tree) == length(pool[goals][1]):
+                    pool[goals][3].append(text)
 
         join([*beam, *atoms, *search, *grammar_search(list(SYMBOLS), max_leaves=2)])
         if not any(labels.allows(goals) for goals in pool):
             join(grammar_search(list(SYMBOLS), wide=len(SYMBOLS)))
         return sorted(pool.values(), key=lambda candidate: length(candidate[1]))
 
-    def verified_by_goals(self, task: Task, pool: list[tuple[str, Expr, int]]) -> Example | None:
+    def verified_by_goals(self, task: Task, pool: list[tuple[str, Expr, int, list[str]]]) -> Example | None:
         """Goal verification (``verify="goals"``) of ``pool`` (:meth:`goal_pool`), in waves of
         ``GOAL_WAVE`` episodes, ``rollouts`` at most: the best candidate is the shortest the task's
         labels (:class:`~cerlla.parser.goals.GoalLabels`) still allow; each wave's episodes go to
         the goals on which it and the other allowed candidates disagree (where their rooms hold
         one), or else play it.  Once no rival is left and it has won at least ``threshold`` of its
-        own episodes, ``GOAL_CONFIRM`` or more, it is the example returned.  The labels persist:
+        own episodes, ``GOAL_CONFIRM`` or more, it is the example returned (:meth:`spelled`).  The labels persist:
         a later learning episode of the task goes on from them."""
         from cerlla.wvf.evaluate import goal_episodes
 
@@ -454,12 +470,13 @@ class Learner:
             live = [candidate for candidate in pool if labels.allows(candidate[2])]
             if not live:
                 return None
-            text, tree, goals = live[0]
+            text, tree, goals, spellings = live[0]
             if goals != best_goals:                         # a new best candidate: its own check starts
                 best_goals, own_wins, own_played = goals, 0, 0
             rivals = [candidate[2] for candidate in live[1:]]
             if not rivals and own_played >= GOAL_CONFIRM and own_wins >= self.threshold * own_played:
-                return Example(task.instruction, text, own_wins / own_played, self.counter["validate"])
+                return Example(task.instruction, self.spelled(task, spellings), own_wins / own_played,
+                               self.counter["validate"])
             dispute = disputed(goals, rivals, labels)
             with self.timed("rollouts"):
                 seen = goal_episodes(self.wvf.q_values, task, tree,

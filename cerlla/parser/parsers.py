@@ -53,6 +53,10 @@ class InContextParser:
         """The temperature-0 parse of each instruction (the first candidate of the greedy reply)."""
         return [(self.propose(i, 1, 0.0) or [""])[0] for i in instructions]
 
+    def likeliest(self, instruction: str, expressions: Sequence[str]) -> str:
+        """The first of ``expressions``: a reply's text carries no likelihood to rank them by."""
+        return expressions[0]
+
 
 _TOP_LEVEL_OPERATOR = re.compile(r"[&|]")
 
@@ -237,6 +241,45 @@ class FinetunedParser:
             wrong = torch.zeros(len(chunk), dtype=torch.long).index_add_(0, row, (logits.argmax(-1) != targets).long())
             out += (wrong == 0).tolist()
         return out
+
+    @torch.no_grad()
+    def log_likelihoods(self, instruction: str, expressions: Sequence[str]) -> list[float]:
+        """Each of ``expressions``' log-probability (nats: its tokens and the EOS after it) as the
+        model's answer to ``instruction``, scored over :attr:`vocabulary` (what constrained
+        decoding picks from) when constrained.  The prompt runs once; its key/value cache is
+        shared by every expression (right-padded: attention is causal, so padding is never seen)."""
+        from transformers import DynamicCache
+
+        tok, model = self.llm.tokenizer, self.llm.model.model
+        prompt = tok(sentence_prompt(instruction), return_tensors="pt").input_ids
+        rows = [tok(" " + e).input_ids + [tok.eos_token_id] for e in expressions]
+        width, n = max(map(len, rows)), len(rows)
+        targets = torch.tensor([r + [tok.eos_token_id] * (width - len(r)) for r in rows])      # (n, width)
+        real = torch.tensor([[t < len(r) for t in range(width)] for r in rows])
+        cache = DynamicCache(config=self.llm.model.config)
+        first = model(input_ids=prompt, cache=cache, use_cache=True).last_hidden_state[:, -1:]  # (1, 1, hidden)
+        states = first.expand(n, -1, -1)
+        if width > 1:
+            cache.batch_repeat_interleave(n)
+            positions = torch.arange(prompt.shape[1], prompt.shape[1] + width - 1).expand(n, -1)
+            rest = model(input_ids=targets[:, :-1], cache=cache, use_cache=True, position_ids=positions)
+            states = torch.cat([states, rest.last_hidden_state], dim=1)                     # (n, width, hidden)
+        head = self.llm.model.lm_head
+        weight, bias = head.weight, head.bias
+        if self.vocabulary is not None and bool((self.vocabulary_index[targets] >= 0).all()):
+            weight, bias = weight[self.vocabulary], None if bias is None else bias[self.vocabulary]
+            targets = self.vocabulary_index[targets]
+        scores = torch.log_softmax(torch.nn.functional.linear(states, weight, bias), -1)
+        picked = scores.gather(-1, targets[..., None])[..., 0]
+        return (picked * real).sum(dim=1).tolist()
+
+    def likeliest(self, instruction: str, expressions: Sequence[str]) -> str:
+        """Of ``expressions``, the one the model itself would most likely write for ``instruction``
+        (:meth:`log_likelihoods`)."""
+        if len(expressions) == 1:
+            return expressions[0]
+        scores = self.log_likelihoods(instruction, expressions)
+        return expressions[max(range(len(expressions)), key=scores.__getitem__)]
 
     def reproduces(self, pairs: Sequence[tuple[str, str]]) -> bool:
         """Does the greedy parse of every pair come back exactly (:meth:`reproduced`)?"""
