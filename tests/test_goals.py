@@ -33,3 +33,17 @@ def test_episodes_go_to_disputed_goals_then_play_the_best_then_settle_anything()
     assert destinations(rooms, best, dispute, labels) == [0b0100, 0, 0b11000, 0, 0]
     labels.add(3, False)
     assert destinations([0b11000, 0b1000], best, dispute, labels) == [0b10000, 0b1000]
+
+
+def test_the_best_candidates_own_check_asks_only_for_the_episodes_it_still_needs():
+    from cerlla.parser.goals import own_episodes_needed
+
+    assert own_episodes_needed(5, 5, 0.96, least=8, most=8) == 3         # 3 more, all won: 8 of 8
+    assert own_episodes_needed(8, 8, 0.96, least=8, most=8) == 0
+    assert own_episodes_needed(7, 8, 0.96, least=8, most=100) == 17      # 24 of 25 is 96%
+    assert own_episodes_needed(7, 8, 0.96, least=8, most=8) == 8         # at most a wave
+    assert own_episodes_needed(7, 8, 1.0, least=8, most=8) == 8          # a loss never passes 100%
+    for wins, played in ((0, 0), (3, 4), (10, 12), (47, 50)):
+        k = own_episodes_needed(wins, played, 0.9, least=8, most=1000)
+        assert played + k >= 8 and wins + k >= 0.9 * (played + k)
+        assert k == 0 or played + k - 1 < 8 or wins + k - 1 < 0.9 * (played + k - 1)   # no fewer would do

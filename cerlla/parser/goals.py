@@ -11,6 +11,7 @@ episode (:func:`disputed`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import reduce
 
@@ -65,3 +66,15 @@ def destinations(reachable: list[int], best: int, disputed_goals: int, labels: G
             return 0
         return room & labels.unlabelled or room
     return [where(room) for room in reachable]
+
+
+def own_episodes_needed(wins: int, played: int, threshold: float, least: int, most: int) -> int:
+    """How many more episodes the best candidate must play itself, all of them won, before its own
+    check can pass (``least`` or more played, ``threshold`` of them won), at most ``most``: once no
+    rival is left, a wave plays just these, not a whole one."""
+    short = max(least - played, 0)
+    if wins + short >= threshold * (played + short):
+        return min(short, most)
+    if threshold >= 1:
+        return most
+    return min(max(short, math.ceil((threshold * played - wins) / (1 - threshold) - 1e-9)), most)

@@ -64,7 +64,7 @@ from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
 from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
-from cerlla.parser.goals import GoalLabels, destinations, disputed
+from cerlla.parser.goals import GoalLabels, destinations, disputed, own_episodes_needed
 from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.protocol import (
     CHALLENGERS,
@@ -456,7 +456,8 @@ class Learner:
 
     def verified_by_goals(self, task: Task, pool: list[tuple[str, Expr, int, list[str]]]) -> Example | None:
         """Goal verification (``verify="goals"``) of ``pool`` (:meth:`goal_pool`), in waves of
-        ``GOAL_WAVE`` episodes, ``rollouts`` at most: the best candidate is the shortest the task's
+        ``GOAL_WAVE`` episodes (once no rival is left, just the episodes its own check still needs:
+        :func:`~cerlla.parser.goals.own_episodes_needed`), ``rollouts`` at most: the best candidate is the shortest the task's
         labels (:class:`~cerlla.parser.goals.GoalLabels`) still allow; each wave's episodes go to
         the goals on which it and the other allowed candidates disagree (where their rooms hold
         one), or else play it.  Once no rival is left and it has won at least ``threshold`` of its
@@ -478,13 +479,15 @@ class Learner:
                 return Example(task.instruction, self.spelled(task, spellings), own_wins / own_played,
                                self.counter["validate"])
             dispute = disputed(goals, rivals, labels)
+            wave = GOAL_WAVE if rivals else max(own_episodes_needed(own_wins, own_played, self.threshold,
+                                                                    GOAL_CONFIRM, GOAL_WAVE), 1)
             with self.timed("rollouts"):
                 seen = goal_episodes(self.wvf.q_values, task, tree,
                                      partial(destinations, best=goals, disputed_goals=dispute, labels=labels),
-                                     GOAL_WAVE, int(self.rng.integers(2**31)), self.counter, symbols=self.wvf.basis,
+                                     wave, int(self.rng.integers(2**31)), self.counter, symbols=self.wvf.basis,
                                      loop_guard=self.cfg.loop_guard)
             failpoint("rollouts")
-            played += GOAL_WAVE
+            played += wave
             for goal, rewarded in zip(seen.picked.tolist(), seen.success.tolist()):
                 labels.add(goal, rewarded)
             own = seen.sent == 0
