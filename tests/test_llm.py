@@ -503,3 +503,24 @@ def test_a_verified_goal_set_is_stored_in_the_sentences_order(tmp_path, local):
     assert evaluate(parse(written), learner.wvf.symbol_map) == evaluate(parse(found[0]), learner.wvf.symbol_map)
     learner.cfg.respell = False
     assert learner.spelled(task, found) == found[0]
+
+
+@pytest.mark.slow
+def test_the_fine_tuned_weights_put_back_give_back_the_same_parses(tmp_path, local):
+    """``trained_weights`` / ``load_trained``: consolidation keeps its best round this way."""
+    import torch
+
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import Example, ExampleStore
+
+    store = ExampleStore()
+    for n, text in enumerate(("pick up a red ball", "pick up a key", "pick up a box that is not red")):
+        store.add(Example(text, f"Symbol_{n}", 1.0, 0))
+    parser = FinetunedParser(local, store, layers=2, seed=0)
+    before = parser.trained_weights()
+    scores = parser.log_likelihoods("pick up a key", ["Symbol_1", "Symbol_2"])
+    parser.fit(steps=3)
+    assert parser.log_likelihoods("pick up a key", ["Symbol_1", "Symbol_2"]) != scores
+    parser.load_trained(before)
+    assert all(torch.equal(a, b) for a, b in zip(parser.trained_weights(), before))
+    assert parser.log_likelihoods("pick up a key", ["Symbol_1", "Symbol_2"]) == scores

@@ -572,8 +572,11 @@ class Learner:
         """Fine-tune on the stored pairs whose greedy parse is not their expression (checked over
         the whole store in teacher-forced passes; each round long enough that every one of them
         leads a batch), until none is left or ``CONSOLIDATE_ROUNDS`` rounds: a refit checks only
-        the newest examples and a sample of the rest, and one learnt long ago can drift.  Its
-        progress line says how many were missed before and after."""
+        the newest examples and a sample of the rest, and one learnt long ago can drift.  A round
+        can also make others drift (on the extended family's words split one took 15 missed to
+        143), so the weights of the round that missed fewest are the ones kept, those before the
+        first round included: consolidation never leaves more missed than it found.  Its progress
+        line says how many were missed before and after."""
         pairs = self.store.pairs()
 
         def missed_pairs() -> list[tuple[str, str]]:
@@ -582,15 +585,20 @@ class Learner:
         with self.timed("fine-tuning"):
             missed = missed_pairs()
             before, rounds = len(missed), 0
+            fewest, best = before, self.finetuned.trained_weights() if missed else []
             while missed and rounds < CONSOLIDATE_ROUNDS:
                 rounds += 1                                 # enough steps that each missed pair leads a batch
                 self.finetuned.fit(missed, steps=max(self.cfg.finetune_steps,
                                                      -(-2 * len(missed) // self.finetuned.batch_size)))
                 failpoint("fine-tuning")
                 missed = missed_pairs()
+                if len(missed) < fewest:
+                    fewest, best = len(missed), self.finetuned.trained_weights()
+            if len(missed) > fewest:
+                self.finetuned.load_trained(best)
         if before:
             self.progress(f"  consolidated: the greedy parse missed {before} of the {len(pairs)} stored examples, "
-                          f"{len(missed)} after {rounds} rounds")
+                          f"{fewest} after {rounds} rounds (the best round's weights kept)")
 
     def consolidated(self) -> bool:
         """Does the greedy parse reproduce every stored example (always, without fine-tuning)?"""

@@ -227,6 +227,16 @@ class FinetunedParser:
         self.llm.model.eval()
         return sum(losses) / len(losses)
 
+    def trained_weights(self) -> list[torch.Tensor]:
+        """A copy of the weights fine-tuning changes (the top ``layers`` blocks, or all)."""
+        return [w.detach().clone() for group in self.optimizer.param_groups for w in group["params"]]
+
+    @torch.no_grad()
+    def load_trained(self, weights: list[torch.Tensor]) -> None:
+        """Put back weights from :meth:`trained_weights`."""
+        for w, saved in zip((w for group in self.optimizer.param_groups for w in group["params"]), weights):
+            w.copy_(saved)
+
     @torch.no_grad()
     def reproduced(self, pairs: Sequence[tuple[str, str]], batch_size: int = 32) -> list[bool]:
         """Would the greedy parse of each instruction be exactly its expression?  Checked in one
