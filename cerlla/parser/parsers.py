@@ -227,14 +227,18 @@ class FinetunedParser:
         self.llm.model.eval()
         return sum(losses) / len(losses)
 
+    def trained(self) -> list[torch.Tensor]:
+        """The weights fine-tuning changes (the top ``layers`` blocks, or all): the optimizer's."""
+        return [w for group in self.optimizer.param_groups for w in group["params"]]
+
     def trained_weights(self) -> list[torch.Tensor]:
-        """A copy of the weights fine-tuning changes (the top ``layers`` blocks, or all)."""
-        return [w.detach().clone() for group in self.optimizer.param_groups for w in group["params"]]
+        """A copy of :meth:`trained`."""
+        return [w.detach().clone() for w in self.trained()]
 
     @torch.no_grad()
     def load_trained(self, weights: list[torch.Tensor]) -> None:
         """Put back weights from :meth:`trained_weights`."""
-        for w, saved in zip((w for group in self.optimizer.param_groups for w in group["params"]), weights):
+        for w, saved in zip(self.trained(), weights):
             w.copy_(saved)
 
     @torch.no_grad()
