@@ -115,6 +115,10 @@ def run_pretrain(cfg) -> None:
     print(json.dumps(result))
 
 
+T0_HELP = ("with --run: its T=0 parse, 'grounded' (checked against the words' tied symbols: "
+           "cerlla.parser.grounding), 'plain' greedy, or 'run': as the run's own evaluations parsed")
+
+
 @dataclass
 class EvaluateConfig:
     """Success of the basis WVFs (and, with --oracle, of the oracle on every task), batched."""
@@ -130,16 +134,18 @@ class EvaluateConfig:
                              "and penalty) instead of the learned ones: the ceiling of these episodes; slow")
     run: str | None = arg(None, "evaluate this `cerlla learn` run's T=0 parser instead (its WVFs, its training "
                                    "and held-out tasks, or --family's), beside the oracle on the same episodes")
+    t0_parse: str = arg("run", T0_HELP, choices=("run", "grounded", "plain"))
 
 
 def run_evaluate(cfg: EvaluateConfig) -> None:
     if cfg.run:
         from cerlla.parser.evaluation import evaluate_run
 
-        result = evaluate_run(cfg.run, cfg.episodes, cfg.seed, cfg.loop_guard, cfg.family)
+        result = evaluate_run(cfg.run, cfg.episodes, cfg.seed, cfg.loop_guard, cfg.family, cfg.t0_parse)
         summary = {name: {k: round(v[k], 4) for k in ("eval_mean", "oracle_mean")} for name, v in result.items()}
         if cfg.json:
-            print(json.dumps({"run": cfg.run, "loop_guard": cfg.loop_guard, "episodes": cfg.episodes, **summary}))
+            print(json.dumps({"run": cfg.run, "loop_guard": cfg.loop_guard, "episodes": cfg.episodes,
+                              "t0_parse": cfg.t0_parse, **summary}))
             return
         for name, row in summary.items():
             print(f"{name}: T=0 parse {row['eval_mean']:.2%}, oracle {row['oracle_mean']:.2%} "
@@ -469,6 +475,7 @@ class ParseConfig:
     family: str | None = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
                                       "'extended' for a run that learnt the paper's")
     beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence")
+    t0_parse: str = arg("run", T0_HELP.removeprefix("with --run: "), choices=("run", "grounded", "plain"))
     json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right, "
                             "split}")
 
@@ -489,7 +496,7 @@ def run_parse(cfg: ParseConfig) -> None:
         instructions = list(tasks) if cfg.all else list(cfg.instructions)
         if not instructions:
             raise ValueError("give instructions, or --all, or --examples")
-        parser, wvf = load_run_parser(cfg.run)
+        parser, wvf = load_run_parser(cfg.run, cfg.t0_parse)
         rows = [{**row, **judged(row["goals"], tasks.get(row["instruction"]))}
                 for row in parser.parse(instructions, wvf, beam=0 if cfg.all else cfg.beam)]
     for row in rows:

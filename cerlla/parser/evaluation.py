@@ -59,11 +59,11 @@ def evaluate_parser(parser, wvf, sets: dict[str, list[Task]], episodes: int, see
 
 
 def evaluate_run(run_dir: str | Path, episodes: int, seed: int, loop_guard: bool = True,
-                 family: str | None = None) -> dict:
-    """A learning run's parser (:func:`load_run_parser`) evaluated as :func:`evaluate_parser` on its
+                 family: str | None = None, t0_parse: str = "run") -> dict:
+    """A learning run's parser (:func:`load_run_parser`, its ``t0_parse``) evaluated as :func:`evaluate_parser` on its
     training and held-out tasks, or on every task of ``family``."""
     cfg = run_config(run_dir)
-    run_parser, wvf = load_run_parser(run_dir)
+    run_parser, wvf = load_run_parser(run_dir, t0_parse)
     if family is not None:
         from cerlla.domain.families import family_tasks
 

@@ -65,6 +65,7 @@ from cerlla.domain.tasks import Task
 from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
 from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
 from cerlla.parser.goals import GoalLabels, destinations, disputed, own_episodes_needed
+from cerlla.parser.grounding import GroundedParser
 from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.protocol import (
     CHALLENGERS,
@@ -607,8 +608,10 @@ class Learner:
     # ------------------------------------------------------------ evaluation
 
     def evaluate(self) -> dict:
-        """T=0 parse of every task of each set, ``eval_episodes`` episodes each; the oracle on the same layouts."""
-        result = evaluate_parser(self.parser, self.wvf, {"train": self.train_tasks, "held_out": self.held_out},
+        """T=0 parse (grounded with ``ground``) of every task of each set, ``eval_episodes`` episodes
+        each; the oracle on the same layouts."""
+        t0 = GroundedParser(self.parser, self.wvf.goal_signature) if self.cfg.ground else self.parser
+        result = evaluate_parser(t0, self.wvf, {"train": self.train_tasks, "held_out": self.held_out},
                                  self.cfg.eval_episodes, EVAL_SEED + self.cfg.seed, self.counter, self.cfg.loop_guard,
                                  self.eval_rates)
         self.last_eval, self.evaluated_at = result, self.counter["validate"]

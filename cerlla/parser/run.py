@@ -13,7 +13,7 @@ from cerlla.domain.expression import parse
 from cerlla.domain.tasks import Task
 from cerlla.io import CheckpointError, check_sidecar
 from cerlla.parser.parsers import FinetunedParser, InContextParser
-from cerlla.parser.protocol import LearnConfig
+from cerlla.parser.protocol import LEGACY_SETTINGS, LearnConfig
 from cerlla.parser.search import parse_or_none
 from cerlla.parser.store import ExampleStore
 from cerlla.plots import Line, plot_log
@@ -121,7 +121,7 @@ def run_config(run_dir: str | Path) -> LearnConfig:
     run = Path(run_dir)
     if not (run / STATE_FILE).exists():
         raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
-    saved = read_state(run / STATE_FILE)["config"]
+    saved = {**LEGACY_SETTINGS, **read_state(run / STATE_FILE)["config"]}
     return LearnConfig(**{f.name: saved[f.name] for f in fields(LearnConfig) if f.name in saved})
 
 
@@ -164,9 +164,14 @@ def parser_dir(run: Path) -> Path | None:
     return saved
 
 
-def load_run_parser(run_dir: str | Path):
+T0_PARSES = ("run", "grounded", "plain")
+
+
+def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
     """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
-    else its language model with its example store in the prompt."""
+    else its language model with its example store in the prompt.  ``t0_parse``: its T=0 parse
+    is ``"grounded"`` (:class:`~cerlla.parser.grounding.GroundedParser`), ``"plain"`` greedy, or
+    as the run's own evaluations parsed (``"run"``: its ``ground`` setting)."""
     from cerlla.parser.llm import LocalModel, make_model
     from cerlla.parser.parsers import FinetunedParser, InContextParser
     from cerlla.wvf.checkpoint import load_wvf
@@ -183,7 +188,14 @@ def load_run_parser(run_dir: str | Path):
     else:
         parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
                                  constrained=cfg.constrained)
-    return RunParser(parser, store), load_wvf(cfg.wvf)
+    if t0_parse not in T0_PARSES:
+        raise ValueError(f"t0_parse is one of {', '.join(T0_PARSES)}, got {t0_parse!r}")
+    wvf = load_wvf(cfg.wvf)
+    if t0_parse == "grounded" or t0_parse == "run" and cfg.ground:
+        from cerlla.parser.grounding import GroundedParser
+
+        return RunParser(GroundedParser(parser, wvf.goal_signature), store), wvf
+    return RunParser(parser, store), wvf
 
 
 LEARNING_LINES = (Line("eval_mean", "CERLLA (T=0 parse)", {"marker": "o"}),

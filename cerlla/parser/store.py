@@ -74,6 +74,8 @@ class ExampleStore:
         self.version = 0
         """Counts the changes to ``examples``."""
         self._index: bm25s.BM25 | None = None
+        self._ties: tuple[int, dict[str, str]] = (-1, {})
+        """:meth:`word_symbols` at the ``version`` it was worked out for."""
         if self.path and self.path.exists():
             self._load(report)
 
@@ -182,7 +184,13 @@ class ExampleStore:
 
     def word_symbols(self) -> dict[str, str]:
         """``{word: symbol}`` for the words and symbols of the store that are each other's strongest
-        association (:meth:`associations`): "red" and the red symbol, once verified red tasks use it."""
+        association (:meth:`associations`): "red" and the red symbol, once verified red tasks use it.
+        Worked out once per :attr:`version`; the caller gets its own copy."""
+        if self._ties[0] != self.version:
+            self._ties = (self.version, self._mutual_ties())
+        return dict(self._ties[1])
+
+    def _mutual_ties(self) -> dict[str, str]:
         strength = self.associations(self.vocabulary())
         best_symbol: dict[str, str] = {}
         best_word: dict[str, str] = {}

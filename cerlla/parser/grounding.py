@@ -1,0 +1,99 @@
+"""The grounded parse: the T=0 parse checked against the symbols the store ties the sentence's words to.
+
+A fine-tuned parser that meets a word it never saw ("grab a red *item*") may write a symbol whose
+tied word the sentence lacks (the one "key" ties to), leave out the symbol of a word it holds,
+repeat one ("red or green" as ``a & (a | b)``), or write an expression that rewards no goal.  The
+store's word-symbol ties (:meth:`~cerlla.parser.store.ExampleStore.word_symbols`, learnt from
+verified examples; the symbol map stays hidden) and the goals a composed WVF rewards (read off its
+values) catch each of these without a rollout.  So the grounded parse takes, of the greedy parse
+and the grammar search's expressions over exactly the symbols the sentence's words tie to
+(:func:`~cerlla.parser.search.grammar_search`), those that
+
+1. reward some goal (an instruction never asks for nothing),
+2. disagree least with the ties (:func:`disagreement`),
+3. repeat the fewest symbols,
+4. keep the most of the greedy parse's literals (:func:`literals`: a repair changes no more of
+   the model's reading than it must),
+
+and of these the greedy parse if it is one, else the model's likeliest.  The greedy parse stands
+when it rewards some goal and no candidate keeps any of its literals (nothing of it to repair:
+perhaps one of the room's shorter equivalents, "a key or a box" as "not a ball"), and when it
+rewards the goals of the instruction's own verified example (the equivalents are verified there,
+not guessed).  A symbol no word ties to yet counts as neither named nor missing, so early in
+learning, with few ties, the greedy parse stands.  What it cannot know: a new word that names an
+attribute ("crimson" for red) ties to nothing, and its symbol counts as one the sentence does not
+name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+
+from cerlla.domain.expression import Expr, fold, operands_of
+from cerlla.parser.search import MAX_LEAVES, grammar_search, parse_or_none
+
+
+def named_symbols(instruction: str, ties: Mapping[str, str]) -> list[str]:
+    """The symbols ``ties`` (``{word: symbol}``) gives ``instruction``'s words, in the words' order."""
+    return list(dict.fromkeys(ties[w] for w in instruction.split() if w in ties))
+
+
+def disagreement(instruction: str, tree: Expr, ties: Mapping[str, str]) -> int:
+    """How many of ``tree``'s symbols are tied to a word ``instruction`` lacks, plus how many
+    symbols of its words ``tree`` leaves out.  Symbols tied to no word are not counted."""
+    named, used = set(named_symbols(instruction, ties)), operands_of(tree)
+    return len((used & set(ties.values())) - named) + len(named - used)
+
+
+def repeats(tree: Expr) -> int:
+    """Leaves of ``tree`` beyond one per symbol (``a & (a | b)``: 1)."""
+    leaves = fold(tree, lambda name: 1, lambda x: x, int.__add__, int.__add__)
+    return leaves - len(operands_of(tree))
+
+
+def literals(tree: Expr) -> set[tuple[str, bool]]:
+    """``tree``'s symbols with their polarity, negations pushed to the leaves
+    (``~(a & ~b)``: ``{(a, False), (b, True)}``)."""
+    return fold(tree, lambda name: {(name, True)}, lambda found: {(n, not p) for n, p in found},
+                set.union, set.union)
+
+
+class GroundedParser:
+    """A parser (:class:`~cerlla.parser.parsers.FinetunedParser` or
+    :class:`~cerlla.parser.parsers.InContextParser`) whose :meth:`greedy` parse is grounded (the
+    module's rules).  ``signature``: ``tree -> 18-bit goal mask`` (``WVF.goal_signature``).
+    Everything else is the wrapped parser's."""
+
+    def __init__(self, parser, signature: Callable[[Expr], int]):
+        self.parser, self.signature = parser, signature
+
+    def __getattr__(self, name: str):
+        return getattr(self.parser, name)
+
+    def greedy(self, instructions: Sequence[str]) -> list[str]:
+        """The grounded T=0 parse of each instruction (the plain greedy parse batched first)."""
+        ties = self.parser.store.word_symbols()
+        return [self.grounded(i, plain, ties) for i, plain in zip(instructions, self.parser.greedy(instructions))]
+
+    def grounded(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
+        """``plain`` (the greedy parse of ``instruction``) or the candidate the rules prefer to it."""
+        stored = self.parser.store.examples.get(instruction)
+        plain_tree = parse_or_none(plain)
+        if stored is not None and plain_tree is not None and \
+                self.signature(plain_tree) == self.signature(parse_or_none(stored.expression)):
+            return plain                                   # a verified goal set ("neither a key nor a ball": box)
+        named = named_symbols(instruction, ties)
+        searched = [text for text in grammar_search(named, MAX_LEAVES, len(named))
+                    if len(operands_of(parse_or_none(text))) == len(named)] if len(named) <= MAX_LEAVES else []
+        read = literals(plain_tree) if plain_tree is not None else set()
+        ranked: dict[str, tuple[int, int, int]] = {}
+        for text in dict.fromkeys([plain, *searched]):
+            tree = parse_or_none(text)
+            if tree is not None and self.signature(tree):
+                ranked[text] = (disagreement(instruction, tree, ties), repeats(tree), -len(literals(tree) & read))
+        if not ranked:
+            return plain
+        best = min(ranked.values())
+        if ranked.get(plain) == best or plain in ranked and best[2] == 0:
+            return plain                                   # the likeliest already, or nothing to repair it from
+        return self.parser.likeliest(instruction, [text for text, rank in ranked.items() if rank == best])

@@ -1,0 +1,95 @@
+"""The grounded T=0 parse: symbols tied to absent words, left-out ones, repeats and empty goal
+sets are caught from the store's ties and the WVF's values; the greedy parse stands otherwise."""
+
+import pytest
+
+from cerlla.domain.expression import parse
+from cerlla.parser.grounding import disagreement, literals, named_symbols, repeats
+
+TIES = {"red": "Symbol_7", "green": "Symbol_8", "key": "Symbol_3", "ball": "Symbol_6"}
+
+
+def test_named_symbols_follow_the_words_order_once_each():
+    assert named_symbols("a key or a red key", TIES) == ["Symbol_3", "Symbol_7"]
+    assert named_symbols("grab an item", TIES) == []
+
+
+def test_disagreement_counts_symbols_of_absent_words_and_left_out_ones():
+    assert disagreement("grab a red item", parse("Symbol_7 & Symbol_3"), TIES) == 1      # "key" is absent
+    assert disagreement("grab a red ball", parse("Symbol_6"), TIES) == 1                 # red left out
+    assert disagreement("grab a red ball", parse("Symbol_7 & Symbol_6"), TIES) == 0
+    assert disagreement("a key or a ball", parse("~Symbol_5"), TIES) == 2                # neither word's symbol
+    assert disagreement("grab a red thing", parse("Symbol_7 & Symbol_1"), TIES) == 0     # Symbol_1: no word yet
+
+
+def test_repeats_count_leaves_beyond_one_per_symbol():
+    assert repeats(parse("Symbol_7 & (Symbol_7 | Symbol_8)")) == 1
+    assert repeats(parse("Symbol_7 & Symbol_3 | Symbol_7 & Symbol_6")) == 1
+    assert repeats(parse("~(Symbol_7 & Symbol_3)")) == 0
+
+
+def test_literals_carry_their_polarity_through_negations():
+    assert literals(parse("~(Symbol_7 & ~Symbol_3) | Symbol_7")) == {("Symbol_7", False), ("Symbol_3", True),
+                                                                       ("Symbol_7", True)}
+
+
+@pytest.fixture(scope="module")
+def grounded():
+    """A GroundedParser over the untouched local model and a store that ties red, green, key and
+    ball to their symbols under the shipped WVFs."""
+    from cerlla.parser.grounding import GroundedParser
+    from cerlla.parser.llm import LocalModel
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import Example, ExampleStore
+    from cerlla.wvf.checkpoint import load_wvf
+
+    store = ExampleStore()
+    for instruction, expression in [("pick up a red key", "Symbol_7 & Symbol_3"), ("pick up a green ball", "Symbol_8 & Symbol_6"),
+                                    ("pick up a key", "Symbol_3"), ("pick up a ball", "Symbol_6"),
+                                    ("pick up a red object", "Symbol_7"), ("pick up a green object", "Symbol_8"),
+                                    ("pick up a box", "Symbol_5"), ("pick up a red key or a ball", "Symbol_7 & Symbol_3 | Symbol_6")]:
+        store.add(Example(instruction, expression, 1.0, 0))
+    parser = FinetunedParser(LocalModel(progress=lambda m: None), store)
+    return GroundedParser(parser, load_wvf(None).goal_signature)
+
+
+@pytest.mark.slow
+def test_the_grounded_parse_drops_what_the_words_do_not_name(grounded):
+    ties = grounded.store.word_symbols()
+    assert {w: ties.get(w) for w in TIES} == TIES
+    assert grounded.grounded("grab a red item", "Symbol_7 & Symbol_3", ties) == "Symbol_7"       # not ~Symbol_7
+    assert grounded.grounded("grab anything but a red item", "~Symbol_7 | ~Symbol_3", ties) == "~Symbol_7"
+    assert grounded.grounded("grab a red ball", "Symbol_7 & Symbol_6", ties) == "Symbol_7 & Symbol_6"   # stands
+    assert grounded.grounded("grab a red thing", "Symbol_2", {}) == "Symbol_2"        # nothing tied: greedy stands
+
+
+@pytest.mark.slow
+def test_empty_goal_sets_and_repeats_are_repaired_keeping_the_greedy_literals(grounded):
+    """An empty goal set (``red & ~red``) and a repeat (``red & (red | green)``) are replaced by the
+    model's likeliest of the candidates over the words' symbols that have neither flaw and keep
+    as many of the greedy parse's literals."""
+    ties = grounded.store.word_symbols()
+    alone = grounded.parser.likeliest("grab an object that is not red", ["Symbol_7", "~Symbol_7"])
+    assert grounded.grounded("grab an object that is not red", "Symbol_7 & ~Symbol_7", ties) == alone
+    assert not grounded.signature(parse("Symbol_7 & Symbol_8"))               # no object is both red and green
+    assert grounded.grounded("grab a red or green thing", "Symbol_7 & (Symbol_7 | Symbol_8)", ties) == "Symbol_7 | Symbol_8"
+
+
+@pytest.mark.slow
+def test_greedy_of_the_grounded_parser_is_the_grounded_greedy_parse(grounded):
+    instructions = ["pick up a red key", "grab a red item"]
+    plain = grounded.parser.greedy(instructions)
+    ties = grounded.store.word_symbols()
+    assert grounded.greedy(instructions) == [grounded.grounded(i, p, ties) for i, p in zip(instructions, plain)]
+
+
+@pytest.mark.slow
+def test_verified_goal_sets_and_parses_with_nothing_to_repair_stand(grounded):
+    """The room's shorter equivalents read unlike their words: 'neither a key nor a ball' is a box.
+    Such a parse stands when no candidate over the words' symbols keeps any of its literals, and
+    any parse stands that rewards the goals of the instruction's verified example."""
+    ties = grounded.store.word_symbols()
+    assert grounded.grounded("take a thing that is neither a key nor a ball", "Symbol_5", ties) == "Symbol_5"
+    odd = "Symbol_6 | Symbol_7 & ~Symbol_6 & ~Symbol_5"                       # a red key or a ball, with a repeat
+    assert grounded.grounded("pick up a red key or a ball", odd, ties) == odd
+    assert grounded.grounded("fetch a red key or a ball", odd, ties) != odd   # not verified: repaired
