@@ -4,7 +4,7 @@ sets are caught from the store's ties and the WVF's values; the greedy parse sta
 import pytest
 
 from cerlla.domain.expression import parse
-from cerlla.parser.grounding import disagreement, literals, named_symbols, repeats
+from cerlla.parser.grounding import disagreement, flaws, literals, named_symbols, repeats
 
 TIES = {"red": "Symbol_7", "green": "Symbol_8", "key": "Symbol_3", "ball": "Symbol_6"}
 
@@ -31,6 +31,19 @@ def test_repeats_count_leaves_beyond_one_per_symbol():
 def test_literals_carry_their_polarity_through_negations():
     assert literals(parse("~(Symbol_7 & ~Symbol_3) | Symbol_7")) == {("Symbol_7", False), ("Symbol_3", True),
                                                                        ("Symbol_7", True)}
+
+
+def test_flaws_order_the_rules_words_first_then_repeats_kept_literals_and_word_order():
+    sentence = "get a green key or a red ball"
+    read = literals(parse("(Symbol_8 | Symbol_7) & Symbol_3"))                # the greedy parse left out ball
+    ranked = sorted(["(Symbol_8 | Symbol_7) & Symbol_3", "(Symbol_8 | Symbol_7) & (Symbol_3 | Symbol_6)",
+                     "Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6", "Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6 & Symbol_7",
+                     "Symbol_8 & Symbol_3 | ~Symbol_7 & Symbol_6"], key=lambda text: flaws(sentence, text, TIES, read))
+    assert ranked == ["Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6",             # in the words' order
+                      "(Symbol_8 | Symbol_7) & (Symbol_3 | Symbol_6)",         # red before key: one pair out of order
+                      "Symbol_8 & Symbol_3 | ~Symbol_7 & Symbol_6",            # keeps one literal fewer
+                      "Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6 & Symbol_7",  # a repeat
+                      "(Symbol_8 | Symbol_7) & Symbol_3"]                      # ball left out
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,9 @@ and the grammar search's expressions over exactly the symbols the sentence's wor
 3. repeat the fewest symbols,
 4. keep the most of the greedy parse's literals (:func:`literals`: a repair changes no more of
    the model's reading than it must),
+5. put the fewest symbol pairs out of the order of their words
+   (:func:`~cerlla.parser.spelling.inversions`: the order the store writes its examples in,
+   "a green key or a red ball" as ``green & key | red & ball``, not ``(green | red) & (key | ball)``),
 
 and of these the greedy parse if it is one, else the model's likeliest.  The greedy parse stands
 when it rewards some goal and no candidate keeps any of its literals (nothing of it to repair:
@@ -29,8 +32,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 
-from cerlla.domain.expression import Expr, fold, operands_of
+from cerlla.domain.expression import Expr, fold, operands_of, parse
 from cerlla.parser.search import MAX_LEAVES, grammar_search, parse_or_none
+from cerlla.parser.spelling import inversions
 
 
 def named_symbols(instruction: str, ties: Mapping[str, str]) -> list[str]:
@@ -56,6 +60,15 @@ def literals(tree: Expr) -> set[tuple[str, bool]]:
     (``~(a & ~b)``: ``{(a, False), (b, True)}``)."""
     return fold(tree, lambda name: {(name, True)}, lambda found: {(n, not p) for n, p in found},
                 set.union, set.union)
+
+
+def flaws(instruction: str, text: str, ties: Mapping[str, str], read: set[tuple[str, bool]]) -> tuple[int, ...]:
+    """Rules 2-5 as a key to sort by, fewest flaws first: :func:`disagreement`, :func:`repeats`,
+    literals of the greedy parse (``read``, :func:`literals`) not kept, and
+    :func:`~cerlla.parser.spelling.inversions`."""
+    tree = parse(text)
+    return (disagreement(instruction, tree, ties), repeats(tree), -len(literals(tree) & read),
+            inversions(instruction, text, ties))
 
 
 class GroundedParser:
@@ -86,11 +99,11 @@ class GroundedParser:
         searched = [text for text in grammar_search(named, MAX_LEAVES, len(named))
                     if len(operands_of(parse_or_none(text))) == len(named)] if len(named) <= MAX_LEAVES else []
         read = literals(plain_tree) if plain_tree is not None else set()
-        ranked: dict[str, tuple[int, int, int]] = {}
+        ranked: dict[str, tuple[int, ...]] = {}
         for text in dict.fromkeys([plain, *searched]):
             tree = parse_or_none(text)
             if tree is not None and self.signature(tree):
-                ranked[text] = (disagreement(instruction, tree, ties), repeats(tree), -len(literals(tree) & read))
+                ranked[text] = flaws(instruction, text, ties, read)
         if not ranked:
             return plain
         best = min(ranked.values())
