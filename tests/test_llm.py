@@ -248,11 +248,15 @@ def test_an_interrupted_learning_run_resumes_with_nothing_verified_lost(tmp_path
     assert len(first.store) == 1 and (tmp_path / STATE_FILE).exists()
     steps_then = first.counter["validate"]
     cfg.resume = True
-    resumed = Learner(cfg, progress=lambda m: None, llm=local)
+    lines: list[str] = []
+    resumed = Learner(cfg, progress=lines.append, llm=local)
     assert resumed.store.pairs() == first.store.pairs()
     assert resumed.counter["validate"] == steps_then
+    assert resumed.refit_on_start and not any("fine-tuned" in line for line in lines)   # not before the heartbeat
     summary = resumed.run()
     assert summary["solved"] == 2 and summary["env_steps"] > steps_then
+    refit = next(n for n, line in enumerate(lines) if "fine-tuned the restored parser on 1 examples" in line)
+    assert refit < next(n for n, line in enumerate(lines) if "new:" in line)
 
 
 @pytest.mark.slow

@@ -14,11 +14,13 @@ and the grammar search's expressions over exactly the symbols the sentence's wor
 3. repeat the fewest symbols,
 4. keep the most of the greedy parse's literals (:func:`literals`: a repair changes no more of
    the model's reading than it must),
-5. put the fewest symbol pairs out of the order of their words
-   (:func:`~cerlla.parser.spelling.inversions`: the order the store writes its examples in,
-   "a green key or a red ball" as ``green & key | red & ball``, not ``(green | red) & (key | ball)``),
 
-and of these the greedy parse if it is one, else the model's likeliest.  The greedy parse stands
+and of these the greedy parse if it is one.  Else, a repair is due: of the candidates best by
+those rules, the ones that put the fewest symbol pairs out of the order of their words
+(:func:`~cerlla.parser.spelling.inversions`, the order the store writes its examples in: "a
+green key or a red ball" as ``green & key | red & ball``, not ``(green | red) & (key | ball)``),
+and of those the model's likeliest.  (The words' order never overrides a greedy parse the other
+rules pass: "a red ball or a yellow ball" is rightly ``(red | yellow) & ball``.)  The greedy parse stands
 when it rewards some goal and no candidate keeps any of its literals (nothing of it to repair:
 perhaps one of the room's shorter equivalents, "a key or a box" as "not a ball"), and when it
 rewards the goals of the instruction's own verified example (the equivalents are verified there,
@@ -63,9 +65,9 @@ def literals(tree: Expr) -> set[tuple[str, bool]]:
 
 
 def flaws(instruction: str, text: str, ties: Mapping[str, str], read: set[tuple[str, bool]]) -> tuple[int, ...]:
-    """Rules 2-5 as a key to sort by, fewest flaws first: :func:`disagreement`, :func:`repeats`,
-    literals of the greedy parse (``read``, :func:`literals`) not kept, and
-    :func:`~cerlla.parser.spelling.inversions`."""
+    """Rules 2-4 and the repair's order as a key to sort by, fewest flaws first:
+    :func:`disagreement`, :func:`repeats`, literals of the greedy parse (``read``,
+    :func:`literals`) kept (negated), and :func:`~cerlla.parser.spelling.inversions`."""
     tree = parse(text)
     return (disagreement(instruction, tree, ties), repeats(tree), -len(literals(tree) & read),
             inversions(instruction, text, ties))
@@ -107,6 +109,6 @@ class GroundedParser:
         if not ranked:
             return plain
         best = min(ranked.values())
-        if ranked.get(plain) == best or plain in ranked and best[2] == 0:
-            return plain                                   # the likeliest already, or nothing to repair it from
+        if plain in ranked and (ranked[plain][:3] == best[:3] or best[2] == 0):
+            return plain                                   # nothing to repair, or nothing to repair it from
         return self.parser.likeliest(instruction, [text for text, rank in ranked.items() if rank == best])

@@ -175,6 +175,8 @@ class Learner:
         """The last evaluation's row of the log."""
         self.unfitted: list[tuple[str, str]] = []
         """Examples verified since the last fine-tune (``finetune_every``)."""
+        self.refit_on_start = False
+        """Restored weights owe a refit on the whole store before the first learning episode (:meth:`restore_parser`)."""
         self.eval_rates: dict[str, float] = {}
         """Success rates measured at the evaluations so far (see :func:`evaluate_parser`): every
         evaluation plays the same layouts (``EVAL_SEED + seed``), so a parse measured once is not
@@ -239,8 +241,8 @@ class Learner:
 
     def restore_parser(self, run: Path | None = None) -> None:
         """On resume: the last saved fine-tuned weights of this run (or of ``run``; the optimizer's
-        moments restart), then fine-tuning until the greedy parse reproduces the store, which may
-        have grown since."""
+        moments restart); :meth:`run` then begins by fine-tuning until the greedy parse reproduces
+        the store, which may have grown since (inside the heartbeat, so minutes of it show)."""
         from transformers import AutoModelForCausalLM
 
         saved = parser_dir(run or self.out)
@@ -249,7 +251,7 @@ class Learner:
             self.finetuned.llm.model.load_state_dict(weights)
         if len(self.store):
             self.unfitted = self.store.pairs()               # the saved weights may predate any of them
-            self.refit(max_rounds=8)
+            self.refit_on_start = True
 
     @contextmanager
     def doing(self, activity: str):
@@ -697,6 +699,13 @@ class Learner:
             now = time.perf_counter()
             self.wall_s, mark = self.wall_s + now - mark, now
 
+        if self.refit_on_start:
+            with self.timed("fine-tuning"):
+                loss, rounds = self.refit(max_rounds=8)
+            self.refit_on_start = False
+            self.progress(f"  fine-tuned the restored parser on {len(self.store)} examples ({rounds} rounds), "
+                          f"loss {loss:.3f}")
+            tick()
         if self.eval_row:
             self.log_evaluation()                # resumed: a kill may have come between state and log
         elif not (self.out / LOG_FILE).exists():
