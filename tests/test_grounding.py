@@ -22,6 +22,14 @@ def test_disagreement_counts_symbols_of_absent_words_and_left_out_ones():
     assert disagreement("grab a red thing", parse("Symbol_7 & Symbol_1"), TIES) == 0     # Symbol_1: no word yet
 
 
+def test_the_rooms_complement_is_no_disagreement():
+    """'a red ball or a red box' as red & not key (the types that are not keys): the negated
+    symbol of an absent word stands for the named symbols left out; not so where none is left out."""
+    assert disagreement("a red ball or a red box", parse("Symbol_7 & ~Symbol_3"), TIES) == 0
+    assert disagreement("a red ball or a red box", parse("Symbol_7 & Symbol_3"), TIES) == 2
+    assert disagreement("anything but red or a ball", parse("~Symbol_7 & ~Symbol_6 & ~Symbol_3"), TIES) == 1
+
+
 def test_repeats_count_leaves_beyond_one_per_symbol():
     assert repeats(parse("Symbol_7 & (Symbol_7 | Symbol_8)")) == 1
     assert repeats(parse("Symbol_7 & Symbol_3 | Symbol_7 & Symbol_6")) == 1

@@ -44,24 +44,32 @@ def named_symbols(instruction: str, ties: Mapping[str, str]) -> list[str]:
     return list(dict.fromkeys(ties[w] for w in instruction.split() if w in ties))
 
 
+def literals(tree: Expr) -> set[tuple[str, bool]]:
+    """``tree``'s symbols with their polarity, negations pushed to the leaves
+    (``~(a & ~b)``: ``{(a, False), (b, True)}``)."""
+    return fold(tree, lambda name: {(name, True)}, lambda found: {(n, not p) for n, p in found},
+                set.union, set.union)
+
+
 def disagreement(instruction: str, tree: Expr, ties: Mapping[str, str]) -> int:
     """How many of ``tree``'s symbols are tied to a word ``instruction`` lacks, plus how many
-    symbols of its words ``tree`` leaves out.  Symbols tied to no word are not counted."""
-    named, used = set(named_symbols(instruction, ties)), operands_of(tree)
-    return len((used & set(ties.values())) - named) + len(named - used)
+    symbols of its words ``tree`` leaves out.  Symbols tied to no word are not counted, and
+    neither is the room's complement: symbols of absent words that ``tree`` only negates, while
+    it leaves named ones out, with those it leaves out ("a red ball or a red box" as
+    ``red & ~key``: the types that are not keys)."""
+    named, used, signed = set(named_symbols(instruction, ties)), operands_of(tree), literals(tree)
+    absent = (used & set(ties.values())) - named
+    left_out = named - used
+    complement = {s for s in absent if (s, True) not in signed}
+    if complement and left_out:
+        return len(absent - complement)
+    return len(absent) + len(left_out)
 
 
 def repeats(tree: Expr) -> int:
     """Leaves of ``tree`` beyond one per symbol (``a & (a | b)``: 1)."""
     leaves = fold(tree, lambda name: 1, lambda x: x, int.__add__, int.__add__)
     return leaves - len(operands_of(tree))
-
-
-def literals(tree: Expr) -> set[tuple[str, bool]]:
-    """``tree``'s symbols with their polarity, negations pushed to the leaves
-    (``~(a & ~b)``: ``{(a, False), (b, True)}``)."""
-    return fold(tree, lambda name: {(name, True)}, lambda found: {(n, not p) for n, p in found},
-                set.union, set.union)
 
 
 def flaws(instruction: str, text: str, ties: Mapping[str, str], read: set[tuple[str, bool]]) -> tuple[int, ...]:
