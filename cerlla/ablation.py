@@ -28,9 +28,10 @@ from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend,
 def variant_flags() -> dict[str, list[str]]:
     """``{variant: extra cerlla learn flags}``: the full cerlla protocol, the paper protocol,
     cerlla verifying by success rate (the paper's rule) instead of goal by goal, that with the
-    paper's 92% threshold and with its 100 validation episodes a candidate, and cerlla with each
-    addition off.  The curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns
-    both off (uniform draws over the training set, as the paper)."""
+    paper's 92% threshold and with its 100 validation episodes a candidate, cerlla with each
+    addition off, and cerlla with the grounded T=0 parse (``--ground``, off by default).  The
+    curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns both off (uniform
+    draws over the training set, as the paper)."""
     by_rate = ["--verify", "rollouts"]
     variants = {"cerlla": [], "paper": ["--protocol", "paper"], "verify-rollouts": by_rate,
                 "paper-threshold": [*by_rate, "--threshold", str(PAPER_THRESHOLD)],
@@ -41,6 +42,7 @@ def variant_flags() -> dict[str, list[str]]:
     variants["no-focus-unsolved"].append("--no-curriculum")
     variants["no-search"] = ["--search", "off"]
     variants["template-search"] = ["--search", "templates"]
+    variants["ground"] = ["--ground"]
     return variants
 
 

@@ -114,3 +114,11 @@ def test_verified_goal_sets_and_parses_with_nothing_to_repair_stand(grounded):
     odd = "Symbol_6 | Symbol_7 & ~Symbol_6 & ~Symbol_5"                       # a red key or a ball, with a repeat
     assert grounded.grounded("pick up a red key or a ball", odd, ties) == odd
     assert grounded.grounded("fetch a red key or a ball", odd, ties) != odd   # not verified: repaired
+
+
+@pytest.mark.slow
+def test_a_repeat_that_is_only_a_way_of_writing_keeps_its_goals(grounded):
+    """'a red or green key' as red & key | green & key: the repair keeps its goal set."""
+    ties = grounded.store.word_symbols()
+    assert grounded.grounded("pick up a red or green key", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_3",
+                             ties) == "Symbol_3 & (Symbol_7 | Symbol_8)"

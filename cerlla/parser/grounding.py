@@ -16,7 +16,10 @@ and the grammar search's expressions over exactly the symbols the sentence's wor
    the model's reading than it must),
 
 and of these the greedy parse if it is one.  Else, a repair is due: of the candidates best by
-those rules, the ones that put the fewest symbol pairs out of the order of their words
+those rules, those that reward the greedy parse's goals if any do where a repeat is its only
+flaw (a repeat can be only a way of writing: "a red or green key" as ``red & key | green & key``),
+then those that put the fewest
+symbol pairs out of the order of their words
 (:func:`~cerlla.parser.spelling.inversions`, the order the store writes its examples in: "a
 green key or a red ball" as ``green & key | red & ball``, not ``(green | red) & (key | ball)``),
 and of those the model's likeliest.  (The words' order never overrides a greedy parse the other
@@ -109,11 +112,15 @@ class GroundedParser:
         searched = [text for text in grammar_search(named, MAX_LEAVES, len(named))
                     if len(operands_of(parse_or_none(text))) == len(named)] if len(named) <= MAX_LEAVES else []
         read = literals(plain_tree) if plain_tree is not None else set()
+        goals = self.signature(plain_tree) if plain_tree is not None else 0
+        only_repeats = goals and disagreement(instruction, plain_tree, ties) == 0
         ranked: dict[str, tuple[int, ...]] = {}
         for text in dict.fromkeys([plain, *searched]):
             tree = parse_or_none(text)
-            if tree is not None and self.signature(tree):
-                ranked[text] = flaws(instruction, text, ties, read)
+            signature = self.signature(tree) if tree is not None else 0
+            if signature:
+                *rules, order = flaws(instruction, text, ties, read)
+                ranked[text] = (*rules, bool(only_repeats and signature != goals), order)
         if not ranked:
             return plain
         best = min(ranked.values())

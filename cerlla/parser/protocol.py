@@ -20,15 +20,16 @@ GOAL_WAVE = 8
 """Episodes played at once by goal verification (``verify="goals"``)."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
-LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "ground": False}
+LEGACY_SETTINGS = {"verify": "rollouts", "respell": False}
 """What a run saved before a setting existed ran with, where that is not today's default."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
 """Settings a resumed run must share with the run it continues."""
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell", "ground")
+                    "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell")
 """The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
-``paper``); the grammar search (``search``) and goal verification (``verify``) are the others."""
+``paper``); the grammar search (``search``) and goal verification (``verify``) are the others, and
+the grounded T=0 parse (``ground``), off by default."""
 RATE_ONLY = ("dedupe", "sequential", "challenge")
 """The additions that act on verification by success rate (``verify="rollouts"``) alone."""
 PAPER_THRESHOLD = 0.92
@@ -119,10 +120,11 @@ class LearnConfig:
                               "equally short candidates of that goal set and every order of their operands, those "
                               "whose symbols follow the order of the words they tie to, and of those the fine-tuned "
                               "model's likeliest (examples of one form then read alike)")
-    ground: bool = arg(True, "cerlla: the temperature-0 parse is grounded (cerlla.parser.grounding): of the greedy "
-                             "parse and the grammar's expressions over the symbols the instruction's words tie to, "
-                             "one that rewards some goal, names no symbol tied to a word it lacks, leaves out none "
-                             "of its words' and repeats none; the plain greedy parse where it already is one")
+    ground: bool = arg(False, "cerlla: evaluate with the grounded temperature-0 parse (cerlla.parser.grounding): "
+                              "a greedy parse that names a symbol tied to a word the instruction lacks, leaves out "
+                              "one of its words', repeats one or rewards no goal is repaired from the grammar's "
+                              "expressions over the words' tied symbols; off by default (no fresh evaluation of "
+                              "it yet: docs/EVALUATION.md)")
     loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
                                  "oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
@@ -134,7 +136,8 @@ class LearnConfig:
         """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
         their protocol's defaults."""
         paper = self.protocol == "paper"
-        changes: dict[str, Any] = (dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off", verify="rollouts")
+        changes: dict[str, Any] = (dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off", verify="rollouts",
+                                        ground=False)
                                    if paper else {})
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
