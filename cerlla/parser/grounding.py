@@ -106,7 +106,7 @@ class GroundedParser:
         stored = self.parser.store.examples.get(instruction)
         plain_tree = parse_or_none(plain)
         if stored is not None and plain_tree is not None and \
-                self.signature(plain_tree) == self.signature(parse_or_none(stored.expression)):
+                self.signature(plain_tree) == self.signature(parse(stored.expression)):
             return plain                                   # a verified goal set ("neither a key nor a ball": box)
         named = named_symbols(instruction, ties)
         searched = [text for text in grammar_search(named, MAX_LEAVES, len(named))
