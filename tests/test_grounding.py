@@ -122,3 +122,14 @@ def test_a_repeat_that_is_only_a_way_of_writing_keeps_its_goals(grounded):
     ties = grounded.store.word_symbols()
     assert grounded.grounded("pick up a red or green key", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_3",
                              ties) == "Symbol_3 & (Symbol_7 | Symbol_8)"
+
+
+@pytest.mark.slow
+def test_cerlla_parse_with_a_beam_answers_the_grounded_parse(grounded):
+    """`cerlla parse` draws the T=0 parse as its beam's first row: grounded there too."""
+    from cerlla.parser.run import RunParser
+    from cerlla.wvf.checkpoint import load_wvf
+
+    instruction = "grab a red item"
+    row = RunParser(grounded, grounded.store).parse([instruction], load_wvf(None), beam=4)[0]
+    assert row["expression"] == grounded.greedy([instruction])[0]

@@ -12,6 +12,7 @@ from cerlla.config import check_values
 from cerlla.domain.expression import parse
 from cerlla.domain.tasks import Task
 from cerlla.io import CheckpointError, check_sidecar
+from cerlla.parser.grounding import GroundedParser
 from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.protocol import LEGACY_SETTINGS, LearnConfig
 from cerlla.parser.search import parse_or_none
@@ -54,6 +55,8 @@ class RunParser:
             samples = []
             if beam:                                       # one pass: the T=0 parse is the beam's row 0
                 expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
+                if isinstance(self.parser, GroundedParser):
+                    expression = self.parser.grounded(instruction, expression, self.store.word_symbols())
             tree = parse_or_none(expression)
             mask = wvf.goal_signature(tree) if tree is not None else None
             confidence = None
@@ -192,8 +195,6 @@ def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
         raise ValueError(f"t0_parse is one of {', '.join(T0_PARSES)}, got {t0_parse!r}")
     wvf = load_wvf(cfg.wvf)
     if t0_parse == "grounded" or t0_parse == "run" and cfg.ground:
-        from cerlla.parser.grounding import GroundedParser
-
         return RunParser(GroundedParser(parser, wvf.goal_signature), store), wvf
     return RunParser(parser, store), wvf
 
