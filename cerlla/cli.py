@@ -15,6 +15,7 @@ from cerlla.baseline import ENCODERS, VIEWS
 from cerlla.config import add_config, arg, config_from_args
 from cerlla.domain.families import SPLITS
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
+from cerlla.parser.protocol import T0_PARSES
 
 # ---------------------------------------------------------------- tasks
 
@@ -134,7 +135,7 @@ class EvaluateConfig:
                              "and penalty) instead of the learned ones: the ceiling of these episodes; slow")
     run: str | None = arg(None, "evaluate this `cerlla learn` run's T=0 parser instead (its WVFs, its training "
                                    "and held-out tasks, or --family's), beside the oracle on the same episodes")
-    t0_parse: str = arg("run", T0_HELP, choices=("run", "grounded", "plain"))
+    t0_parse: str = arg("run", T0_HELP, choices=T0_PARSES)
 
 
 def run_evaluate(cfg: EvaluateConfig) -> None:
@@ -475,7 +476,7 @@ class ParseConfig:
     family: str | None = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
                                       "'extended' for a run that learnt the paper's")
     beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence")
-    t0_parse: str = arg("run", T0_HELP.removeprefix("with --run: "), choices=("run", "grounded", "plain"))
+    t0_parse: str = arg("run", T0_HELP.removeprefix("with --run: "), choices=T0_PARSES)
     json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right, "
                             "split}")
 

@@ -46,7 +46,7 @@ def test_flaws_order_the_rules_words_first_then_repeats_kept_literals_and_word_o
     read = literals(parse("(Symbol_8 | Symbol_7) & Symbol_3"))                # the greedy parse left out ball
     ranked = sorted(["(Symbol_8 | Symbol_7) & Symbol_3", "(Symbol_8 | Symbol_7) & (Symbol_3 | Symbol_6)",
                      "Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6", "Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6 & Symbol_7",
-                     "Symbol_8 & Symbol_3 | ~Symbol_7 & Symbol_6"], key=lambda text: flaws(sentence, text, TIES, read))
+                     "Symbol_8 & Symbol_3 | ~Symbol_7 & Symbol_6"], key=lambda text: flaws(sentence, text, parse(text), TIES, read))
     assert ranked == ["Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6",             # in the words' order
                       "(Symbol_8 | Symbol_7) & (Symbol_3 | Symbol_6)",         # red before key: one pair out of order
                       "Symbol_8 & Symbol_3 | ~Symbol_7 & Symbol_6",            # keeps one literal fewer

@@ -75,11 +75,12 @@ def repeats(tree: Expr) -> int:
     return leaves - len(operands_of(tree))
 
 
-def flaws(instruction: str, text: str, ties: Mapping[str, str], read: set[tuple[str, bool]]) -> tuple[int, ...]:
+def flaws(instruction: str, text: str, tree: Expr, ties: Mapping[str, str],
+          read: set[tuple[str, bool]]) -> tuple[int, ...]:
     """Rules 2-4 and the repair's order as a key to sort by, fewest flaws first:
     :func:`disagreement`, :func:`repeats`, literals of the greedy parse (``read``,
-    :func:`literals`) kept (negated), and :func:`~cerlla.parser.spelling.inversions`."""
-    tree = parse(text)
+    :func:`literals`) kept (negated), and :func:`~cerlla.parser.spelling.inversions`.
+    ``tree``: ``text`` parsed."""
     return (disagreement(instruction, tree, ties), repeats(tree), -len(literals(tree) & read),
             inversions(instruction, text, ties))
 
@@ -101,25 +102,34 @@ class GroundedParser:
         ties = self.parser.store.word_symbols()
         return [self.grounded(i, plain, ties) for i, plain in zip(instructions, self.parser.greedy(instructions))]
 
+    def samples(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
+        """The wrapped parser's samples, the greedy one first (``greedy_first``) grounded."""
+        rows = self.parser.samples(instruction, n, temperature, greedy_first)
+        if greedy_first and rows:
+            rows[0] = self.grounded(instruction, rows[0], self.parser.store.word_symbols())
+        return rows
+
     def grounded(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
         """``plain`` (the greedy parse of ``instruction``) or the candidate the rules prefer to it."""
-        stored = self.parser.store.examples.get(instruction)
         plain_tree = parse_or_none(plain)
-        if stored is not None and plain_tree is not None and \
-                self.signature(plain_tree) == self.signature(parse(stored.expression)):
+        goals = self.signature(plain_tree) if plain_tree is not None else 0
+        stored = self.parser.store.examples.get(instruction)
+        if stored is not None and plain_tree is not None and goals == self.signature(parse(stored.expression)):
             return plain                                   # a verified goal set ("neither a key nor a ball": box)
         named = named_symbols(instruction, ties)
-        searched = [text for text in grammar_search(named, MAX_LEAVES, len(named))
-                    if len(operands_of(parse_or_none(text))) == len(named)] if len(named) <= MAX_LEAVES else []
+        candidates = {plain: plain_tree} if plain_tree is not None else {}
+        if len(named) <= MAX_LEAVES:
+            for text in grammar_search(named, MAX_LEAVES, len(named)):
+                tree = parse(text)
+                if len(operands_of(tree)) == len(named):
+                    candidates.setdefault(text, tree)
         read = literals(plain_tree) if plain_tree is not None else set()
-        goals = self.signature(plain_tree) if plain_tree is not None else 0
         only_repeats = goals and disagreement(instruction, plain_tree, ties) == 0
         ranked: dict[str, tuple[int, ...]] = {}
-        for text in dict.fromkeys([plain, *searched]):
-            tree = parse_or_none(text)
-            signature = self.signature(tree) if tree is not None else 0
+        for text, tree in candidates.items():
+            signature = goals if text == plain else self.signature(tree)
             if signature:
-                *rules, order = flaws(instruction, text, ties, read)
+                *rules, order = flaws(instruction, text, tree, ties, read)
                 ranked[text] = (*rules, bool(only_repeats and signature != goals), order)
         if not ranked:
             return plain

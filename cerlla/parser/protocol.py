@@ -30,6 +30,9 @@ CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_uns
 """The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
 ``paper``); the grammar search (``search``) and goal verification (``verify``) are the others, and
 the grounded T=0 parse (``ground``), off by default."""
+T0_PARSES = ("run", "grounded", "plain")
+"""How a finished run's T=0 parse is read back (``cerlla parse|evaluate --t0-parse``): as its own
+evaluations parsed (its ``ground``), grounded, or plain greedy."""
 RATE_ONLY = ("dedupe", "sequential", "challenge")
 """The additions that act on verification by success rate (``verify="rollouts"``) alone."""
 PAPER_THRESHOLD = 0.92

@@ -12,9 +12,8 @@ from cerlla.config import check_values
 from cerlla.domain.expression import parse
 from cerlla.domain.tasks import Task
 from cerlla.io import CheckpointError, check_sidecar
-from cerlla.parser.grounding import GroundedParser
 from cerlla.parser.parsers import FinetunedParser, InContextParser
-from cerlla.parser.protocol import LEGACY_SETTINGS, LearnConfig
+from cerlla.parser.protocol import LEGACY_SETTINGS, T0_PARSES, LearnConfig
 from cerlla.parser.search import parse_or_none
 from cerlla.parser.store import ExampleStore
 from cerlla.plots import Line, plot_log
@@ -55,8 +54,6 @@ class RunParser:
             samples = []
             if beam:                                       # one pass: the T=0 parse is the beam's row 0
                 expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
-                if isinstance(self.parser, GroundedParser):
-                    expression = self.parser.grounded(instruction, expression, self.store.word_symbols())
             tree = parse_or_none(expression)
             mask = wvf.goal_signature(tree) if tree is not None else None
             confidence = None
@@ -167,9 +164,6 @@ def parser_dir(run: Path) -> Path | None:
     return saved
 
 
-T0_PARSES = ("run", "grounded", "plain")
-
-
 def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
     """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
     else its language model with its example store in the prompt.  ``t0_parse``: its T=0 parse
@@ -179,6 +173,8 @@ def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
     from cerlla.parser.parsers import FinetunedParser, InContextParser
     from cerlla.wvf.checkpoint import load_wvf
 
+    if t0_parse not in T0_PARSES:
+        raise ValueError(f"t0_parse is one of {', '.join(T0_PARSES)}, got {t0_parse!r}")
     run, cfg = Path(run_dir), run_config(run_dir)
     store = ExampleStore(run / STORE_FILE)
     parser: FinetunedParser | InContextParser
@@ -191,10 +187,10 @@ def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
     else:
         parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
                                  constrained=cfg.constrained)
-    if t0_parse not in T0_PARSES:
-        raise ValueError(f"t0_parse is one of {', '.join(T0_PARSES)}, got {t0_parse!r}")
     wvf = load_wvf(cfg.wvf)
     if t0_parse == "grounded" or t0_parse == "run" and cfg.ground:
+        from cerlla.parser.grounding import GroundedParser
+
         return RunParser(GroundedParser(parser, wvf.goal_signature), store), wvf
     return RunParser(parser, store), wvf
 
