@@ -116,8 +116,9 @@ def run_pretrain(cfg) -> None:
     print(json.dumps(result))
 
 
-T0_HELP = ("with --run: its T=0 parse, 'grounded' (checked against the words' tied symbols: "
-           "cerlla.parser.grounding), 'plain' greedy, or 'run': as the run's own evaluations parsed")
+T0_HELP = ("with --run: its T=0 parse, 'analogy' (read as the stored sentences nearest in form were verified: "
+           "cerlla.parser.analogy), 'grounded' (checked against the words' tied symbols: cerlla.parser.grounding), "
+           "'plain' greedy, or 'run': as the run's own evaluations parsed")
 
 
 @dataclass

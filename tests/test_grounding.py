@@ -133,3 +133,32 @@ def test_cerlla_parse_with_a_beam_answers_the_grounded_parse(grounded):
     instruction = "grab a red item"
     row = RunParser(grounded, grounded.store).parse([instruction], load_wvf(None), beam=4)[0]
     assert row["expression"] == grounded.greedy([instruction])[0]
+
+
+@pytest.mark.slow
+def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_grounded(grounded):
+    """With ``analogy``: a verified goal set stands; a sentence with a new verb reads as the stored
+    sentence of its form ("pick up a red key or a ball"), whatever the greedy parse; a sentence
+    with more slots than any stored form gets the grounded parse; the analogies follow the store."""
+    from cerlla.parser.grounding import GroundedParser
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import Example, ExampleStore
+
+    store = ExampleStore()
+    for example in grounded.store.examples.values():
+        store.add(example)
+    analogy = GroundedParser(FinetunedParser(grounded.parser.llm, store), grounded.signature, analogy=True)
+    ties = store.word_symbols()
+    assert analogy.t0("pick up a red key", "Symbol_7 & Symbol_3", ties) == "Symbol_7 & Symbol_3"
+    assert analogy.t0("fetch a green key or a ball", "Symbol_2", ties) == "Symbol_8 & Symbol_3 | Symbol_6"
+    assert analogy.t0("pick up a red key", "Symbol_2", ties) == "Symbol_7 & Symbol_3"      # its own reading
+    four = "grab a red key or a green ball"
+    assert analogy.t0(four, "Symbol_7", ties) == grounded.grounded(four, "Symbol_7", ties)
+    instructions = ["fetch a green key or a ball", "grab a red item"]
+    plain = grounded.parser.greedy(instructions)
+    assert analogy.greedy(instructions) == [analogy.t0(i, p, ties) for i, p in zip(instructions, plain)]
+    built = analogy.analogies()
+    assert analogy.analogies() is built
+    store.add(Example("pick up a red key or a green ball", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_6", 1.0, 0))
+    assert analogy.analogies() is not built
+    assert analogy.t0("lift a green key or a red ball", "Symbol_7", ties) == "Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6"

@@ -38,6 +38,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 
 from cerlla.domain.expression import Expr, fold, operands_of, parse
+from cerlla.parser.analogy import Analogies
 from cerlla.parser.search import MAX_LEAVES, grammar_search, parse_or_none
 from cerlla.parser.spelling import inversions
 
@@ -88,34 +89,62 @@ def flaws(instruction: str, text: str, tree: Expr, ties: Mapping[str, str],
 class GroundedParser:
     """A parser (:class:`~cerlla.parser.parsers.FinetunedParser` or
     :class:`~cerlla.parser.parsers.InContextParser`) whose :meth:`greedy` parse is grounded (the
-    module's rules).  ``signature``: ``tree -> 18-bit goal mask`` (``WVF.goal_signature``).
-    Everything else is the wrapped parser's."""
+    module's rules), or with ``analogy`` the analogy parse (:meth:`by_analogy`) where it has one.
+    ``signature``: ``tree -> 18-bit goal mask`` (``WVF.goal_signature``).  Everything else is the
+    wrapped parser's."""
 
-    def __init__(self, parser, signature: Callable[[Expr], int]):
-        self.parser, self.signature = parser, signature
+    def __init__(self, parser, signature: Callable[[Expr], int], analogy: bool = False):
+        self.parser, self.signature, self.analogy = parser, signature, analogy
+        self._analogies: tuple[int, Analogies | None] = (-1, None)
 
     def __getattr__(self, name: str):
         return getattr(self.parser, name)
 
     def greedy(self, instructions: Sequence[str]) -> list[str]:
-        """The grounded T=0 parse of each instruction (the plain greedy parse batched first)."""
+        """The T=0 parse of each instruction (the plain greedy parse batched first)."""
         ties = self.parser.store.word_symbols()
-        return [self.grounded(i, plain, ties) for i, plain in zip(instructions, self.parser.greedy(instructions))]
+        return [self.t0(i, plain, ties) for i, plain in zip(instructions, self.parser.greedy(instructions))]
 
     def samples(self, instruction: str, n: int, temperature: float, greedy_first: bool = False) -> list[str]:
-        """The wrapped parser's samples, the greedy one first (``greedy_first``) grounded."""
+        """The wrapped parser's samples, the greedy one first (``greedy_first``) as :meth:`t0` reads it."""
         rows = self.parser.samples(instruction, n, temperature, greedy_first)
         if greedy_first and rows:
-            rows[0] = self.grounded(instruction, rows[0], self.parser.store.word_symbols())
+            rows[0] = self.t0(instruction, rows[0], self.parser.store.word_symbols())
         return rows
+
+    def t0(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
+        """:meth:`by_analogy` (with ``analogy``) where it answers, else :meth:`grounded`."""
+        return (self.analogy and self.by_analogy(instruction, plain)) or self.grounded(instruction, plain, ties)
+
+    def analogies(self) -> Analogies:
+        """The store's :class:`~cerlla.parser.analogy.Analogies`, built again when the store has changed."""
+        store = self.parser.store
+        if self._analogies[0] != store.version or self._analogies[1] is None:
+            self._analogies = (store.version, Analogies(store.pairs(), store.word_symbols(), self.signature))
+        return self._analogies[1]
+
+    def by_analogy(self, instruction: str, plain: str) -> str | None:
+        """``plain`` where it rewards the instruction's verified goal set, else the analogy parse
+        (:meth:`~cerlla.parser.analogy.Analogies.nearest`) if there is one and it rewards some
+        goal; None otherwise."""
+        if self.verified(instruction, plain):
+            return plain
+        found = self.analogies().nearest(instruction)
+        if found is None or not self.signature(parse(found[0])):
+            return None
+        return found[0]
+
+    def verified(self, instruction: str, text: str) -> bool:
+        """Does ``text`` parse and reward the goals of ``instruction``'s verified example?"""
+        stored, tree = self.parser.store.examples.get(instruction), parse_or_none(text)
+        return stored is not None and tree is not None and self.signature(tree) == self.signature(parse(stored.expression))
 
     def grounded(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
         """``plain`` (the greedy parse of ``instruction``) or the candidate the rules prefer to it."""
+        if self.verified(instruction, plain):
+            return plain                                   # a verified goal set ("neither a key nor a ball": box)
         plain_tree = parse_or_none(plain)
         goals = self.signature(plain_tree) if plain_tree is not None else 0
-        stored = self.parser.store.examples.get(instruction)
-        if stored is not None and plain_tree is not None and goals == self.signature(parse(stored.expression)):
-            return plain                                   # a verified goal set ("neither a key nor a ball": box)
         named = named_symbols(instruction, ties)
         candidates = {plain: plain_tree} if plain_tree is not None else {}
         if len(named) <= MAX_LEAVES:

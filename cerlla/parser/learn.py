@@ -610,9 +610,10 @@ class Learner:
     # ------------------------------------------------------------ evaluation
 
     def evaluate(self) -> dict:
-        """T=0 parse (grounded with ``ground``) of every task of each set, ``eval_episodes`` episodes
-        each; the oracle on the same layouts."""
-        t0 = GroundedParser(self.parser, self.wvf.goal_signature) if self.cfg.ground else self.parser
+        """T=0 parse (grounded with ``ground``, by analogy with ``analogy``) of every task of each
+        set, ``eval_episodes`` episodes each; the oracle on the same layouts."""
+        t0 = GroundedParser(self.parser, self.wvf.goal_signature, analogy=self.cfg.analogy) \
+            if self.cfg.ground or self.cfg.analogy else self.parser
         result = evaluate_parser(t0, self.wvf, {"train": self.train_tasks, "held_out": self.held_out},
                                  self.cfg.eval_episodes, EVAL_SEED + self.cfg.seed, self.counter, self.cfg.loop_guard,
                                  self.eval_rates)

@@ -185,13 +185,19 @@ class FinetunedParser:
         scored = targets != -100                           # position t predicts token t + 1
         states = model.norm(hidden[:, :-1][scored])
         row = torch.arange(len(pairs))[:, None].expand_as(targets)[scored]
-        targets = targets[scored]
+        return (*self.head(states, targets[scored]), row)
+
+    def head(self, states: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The vocabulary projection of final-norm ``states`` ``(..., hidden)``: ``(logits (...,
+        vocab), targets)``.  ``vocab`` is the grammar's (:attr:`vocabulary`) when constrained and
+        every target token (``(...)`` ids) is in it, the targets then re-indexed into it; else the
+        whole vocabulary, the targets as given."""
+        head = self.llm.model.lm_head
         if self.vocabulary is not None and bool((self.vocabulary_index[targets] >= 0).all()):
-            head = self.llm.model.lm_head
             bias = None if head.bias is None else head.bias[self.vocabulary]
             return torch.nn.functional.linear(states, head.weight[self.vocabulary], bias), \
-                self.vocabulary_index[targets], row
-        return self.llm.model.lm_head(states), targets, row
+                self.vocabulary_index[targets]
+        return head(states), targets
 
     def made_pairs(self) -> list[tuple[str, str]]:
         """The store's substitutions (``augment``), recomputed only when the store has changed."""
@@ -278,12 +284,8 @@ class FinetunedParser:
             positions = torch.arange(prompt.shape[1], prompt.shape[1] + width - 1).expand(n, -1)
             rest = model(input_ids=targets[:, :-1], cache=cache, use_cache=True, position_ids=positions)
             states = torch.cat([states, rest.last_hidden_state], dim=1)                     # (n, width, hidden)
-        head = self.llm.model.lm_head
-        weight, bias = head.weight, head.bias
-        if self.vocabulary is not None and bool((self.vocabulary_index[targets] >= 0).all()):
-            weight, bias = weight[self.vocabulary], None if bias is None else bias[self.vocabulary]
-            targets = self.vocabulary_index[targets]
-        scores = torch.log_softmax(torch.nn.functional.linear(states, weight, bias), -1)
+        logits, targets = self.head(states, targets)
+        scores = torch.log_softmax(logits, -1)
         picked = scores.gather(-1, targets[..., None])[..., 0]
         return (picked * real).sum(dim=1).tolist()
 

@@ -29,10 +29,10 @@ CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_uns
                     "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell")
 """The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
 ``paper``); the grammar search (``search``) and goal verification (``verify``) are the others, and
-the grounded T=0 parse (``ground``), off by default."""
-T0_PARSES = ("run", "grounded", "plain")
+the grounded and analogy T=0 parses (``ground``, ``analogy``), off by default."""
+T0_PARSES = ("run", "analogy", "grounded", "plain")
 """How a finished run's T=0 parse is read back (``cerlla parse|evaluate --t0-parse``): as its own
-evaluations parsed (its ``ground``), grounded, or plain greedy."""
+evaluations parsed (its ``ground`` and ``analogy``), the analogy parse, grounded, or plain greedy."""
 RATE_ONLY = ("dedupe", "sequential", "challenge")
 """The additions that act on verification by success rate (``verify="rollouts"``) alone."""
 PAPER_THRESHOLD = 0.92
@@ -128,6 +128,11 @@ class LearnConfig:
                               "one of its words', repeats one or rewards no goal is repaired from the grammar's "
                               "expressions over the words' tied symbols; off by default (no fresh evaluation of "
                               "it yet: docs/EVALUATION.md)")
+    analogy: bool = arg(False, "cerlla: evaluate with the analogy temperature-0 parse (cerlla.parser.analogy): a "
+                               "sentence whose greedy parse is not its verified goal set is read as the stored "
+                               "sentences nearest in form were verified (their words tied to symbols as slots; an "
+                               "edit costs what its word tells of the readings), the grounded parse where no "
+                               "stored form has as many slots; off by default (docs/EVALUATION.md)")
     loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
                                  "oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
@@ -140,7 +145,7 @@ class LearnConfig:
         their protocol's defaults."""
         paper = self.protocol == "paper"
         changes: dict[str, Any] = (dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off", verify="rollouts",
-                                        ground=False)
+                                        ground=False, analogy=False)
                                    if paper else {})
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD

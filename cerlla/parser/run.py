@@ -167,8 +167,8 @@ def parser_dir(run: Path) -> Path | None:
 def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
     """``(RunParser, WVF)`` of the run in ``run_dir``: its fine-tuned model if it has one,
     else its language model with its example store in the prompt.  ``t0_parse``: its T=0 parse
-    is ``"grounded"`` (:class:`~cerlla.parser.grounding.GroundedParser`), ``"plain"`` greedy, or
-    as the run's own evaluations parsed (``"run"``: its ``ground`` setting)."""
+    is ``"analogy"`` or ``"grounded"`` (:class:`~cerlla.parser.grounding.GroundedParser`), ``"plain"``
+    greedy, or as the run's own evaluations parsed (``"run"``: its ``ground`` and ``analogy`` settings)."""
     from cerlla.parser.llm import LocalModel, make_model
     from cerlla.parser.parsers import FinetunedParser, InContextParser
     from cerlla.wvf.checkpoint import load_wvf
@@ -188,10 +188,11 @@ def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
         parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
                                  constrained=cfg.constrained)
     wvf = load_wvf(cfg.wvf)
-    if t0_parse == "grounded" or t0_parse == "run" and cfg.ground:
+    analogy = t0_parse == "analogy" or t0_parse == "run" and cfg.analogy
+    if analogy or t0_parse == "grounded" or t0_parse == "run" and cfg.ground:
         from cerlla.parser.grounding import GroundedParser
 
-        return RunParser(GroundedParser(parser, wvf.goal_signature), store), wvf
+        return RunParser(GroundedParser(parser, wvf.goal_signature, analogy=analogy), store), wvf
     return RunParser(parser, store), wvf
 
 

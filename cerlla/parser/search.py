@@ -3,6 +3,8 @@ literals first (candidates no template of the task family shapes)."""
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 from cerlla.domain.expression import ExpressionError, parse
 
 MAX_LEAVES = 4
@@ -51,7 +53,10 @@ def grammar_search(symbols: list[str], max_leaves: int = MAX_LEAVES, wide: int =
                     yield f"({w} {inner} {x}) {outer} ({y} {inner} {z})"
 
 
+@lru_cache(maxsize=1 << 16)
 def parse_or_none(text: str):
+    """``text`` parsed, or None if it is no expression; memoised (trees are immutable): a learning
+    episode's candidate pool re-reads about 900 texts, most of them the episode's before."""
     try:
         return parse(text)
     except ExpressionError:

@@ -54,18 +54,41 @@ def play_episodes(act: Callable[[np.ndarray, dict], np.ndarray], tasks: Sequence
     env_tasks = list(dict.fromkeys(tasks))
     vec = PickUpVectorEnv(len(tasks) * episodes, tasks=env_tasks)
     obs, _ = vec.reset(seed=seed, options={"layouts": episode_layouts(tasks, env_tasks, episodes, seed)})
-    running = np.ones(vec.num_envs, dtype=bool)
-    won = np.zeros(vec.num_envs, dtype=bool)
     actions = np.zeros(vec.num_envs, dtype=np.int64)
-    while running.any():
+
+    def act_running(obs: dict, running: np.ndarray) -> np.ndarray:
         active = np.flatnonzero(running)
         actions[active] = act(active, obs)
-        obs, _, terminated, truncated, info = vec.step(actions)
-        counter.add(purpose, len(active))
-        ended = running & (terminated | truncated)
-        won[ended] = info["success"][ended]
-        running &= ~ended
+        return actions
+
+    won, _ = play_out(vec, obs, act_running, counter, purpose)
     return won.reshape(len(tasks), episodes).mean(axis=1)
+
+
+def play_out(vec: PickUpVectorEnv, obs: dict, act: Callable[[dict, np.ndarray], np.ndarray], counter: StepCounter,
+             purpose: str, running: np.ndarray | None = None,
+             stop: Callable[[np.ndarray, np.ndarray], bool] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Step ``vec`` from ``obs`` until every slot in ``running`` (``(num_envs,) bool``, default
+    all) has ended its episode: the one episode loop that evaluation, validation and goal
+    verification share.  ``act(obs, running)`` gives the ``(num_envs,)`` actions (those of slots
+    not running are played but never counted); each step's running slots are added to
+    ``counter`` under ``purpose``.  ``stop(success, ended)`` (``ended``: the slots whose episode
+    that step ended), called after each step, ends the loop early when true.
+
+    Returns ``(success (num_envs,) bool, picked (num_envs,) int64)``: each ended slot's reward
+    and the goal it picked up (-1: none before the step limit); False and -1 where no episode ended.
+    """
+    running = np.ones(vec.num_envs, dtype=bool) if running is None else running.copy()
+    success, picked = np.zeros(vec.num_envs, dtype=bool), np.full(vec.num_envs, -1, dtype=np.int64)
+    while running.any():
+        obs, _, terminated, truncated, info = vec.step(act(obs, running))
+        counter.add(purpose, int(running.sum()))
+        ended = running & (terminated | truncated)
+        success[ended], picked[ended] = info["success"][ended], info["picked"][ended]
+        running &= ~ended
+        if stop is not None and stop(success, ended):
+            break
+    return success, picked
 
 
 def run_pairs(policy: ActionValues, tasks: Sequence[Task], episodes: int, seed: int, counter: StepCounter,
@@ -169,25 +192,30 @@ def validate(q_values: QFunction, task: Task, tree: Expr, episodes: int, thresho
     vec = PickUpVectorEnv(wave if stop_early else episodes, tasks=[task])
     guard, envs = LoopGuard(vec.num_envs, enabled=loop_guard), np.arange(vec.num_envs)
     wins = losses = played = 0
+
+    def act(obs: dict, running: np.ndarray) -> np.ndarray:
+        q_min, q_max = q_values(obs["image"])
+        return guard.act(envs, obs["image"], action_values(compose(tree, q_min, q_max, symbols)))
+
+    def decided() -> bool:
+        return stop_early and (losses > episodes - need or (stop_on_pass and wins >= need))
+
+    def count(success: np.ndarray, ended: np.ndarray) -> bool:
+        nonlocal wins, losses
+        outcomes[index[ended]] = success[ended]
+        wins += int(success[ended].sum())
+        losses += int((~success[ended]).sum())
+        return decided()
+
     while played < episodes:
         size = min(wave, episodes - need - losses + 1, episodes - played) if stop_early else episodes
         index = order[np.arange(played, played + vec.num_envs).clip(max=episodes - 1)]   # pad a short wave
         obs, _ = vec.reset(options={"layouts": layouts[index]})
         guard.reset()
-        running = np.arange(vec.num_envs) < size
         played += size
-        while running.any():
-            q_min, q_max = q_values(obs["image"])
-            actions = guard.act(envs, obs["image"], action_values(compose(tree, q_min, q_max, symbols)))
-            obs, _, terminated, truncated, info = vec.step(actions)
-            counter.add(purpose, int(running.sum()))
-            ended = running & (terminated | truncated)
-            outcomes[index[ended]] = info["success"][ended]
-            wins += int(info["success"][ended].sum())
-            losses += int((~info["success"][ended]).sum())
-            running &= ~ended
-            if stop_early and (losses > episodes - need or (stop_on_pass and wins >= need)):
-                return Validation(wins >= need, wins, wins + losses, outcomes)
+        play_out(vec, obs, act, counter, purpose, running=np.arange(vec.num_envs) < size, stop=count)
+        if decided():
+            break
     return Validation(wins >= need, wins, wins + losses, outcomes)
 
 
@@ -231,15 +259,12 @@ def goal_episodes(q_values: QFunction, task: Task, tree: Expr, send: Callable[[l
     goals = torch.from_numpy((sent[:, None] >> np.arange(NUM_OBJECTS)) & 1 == 1)
     probe = torch.from_numpy(sent != 0)[:, None]
     guard, envs = LoopGuard(episodes, enabled=loop_guard), np.arange(episodes)
-    picked, success = np.full(episodes, -1, dtype=np.int64), np.zeros(episodes, dtype=bool)
-    running = np.ones(episodes, dtype=bool)
-    while running.any():
+
+    def act(obs: dict, running: np.ndarray) -> np.ndarray:
         q_min, q_max = q_values(obs["image"])
         values = torch.where(probe, action_values(select(q_min, q_max, goals)),
                              action_values(compose(tree, q_min, q_max, symbols)))
-        obs, _, terminated, truncated, info = vec.step(guard.act(envs, obs["image"], values))
-        counter.add(purpose, int(running.sum()))
-        ended = running & (terminated | truncated)
-        picked[ended], success[ended] = info["picked"][ended], info["success"][ended]
-        running &= ~ended
+        return guard.act(envs, obs["image"], values)
+
+    success, picked = play_out(vec, obs, act, counter, purpose)
     return GoalEpisodes(sent, picked, success)
