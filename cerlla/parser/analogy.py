@@ -46,7 +46,10 @@ def form(instruction: str, ties: Mapping[str, str]) -> tuple[tuple[str, ...], di
 
 def renamed(tree: Expr, names: Mapping[str, str]) -> Expr:
     """``tree`` with each operand in ``names`` renamed (the others kept)."""
-    return fold(tree, lambda name: Var(names.get(name, name)), Not, And, Or)
+    def leaf(name: str) -> Expr:
+        return Var(names.get(name, name))
+
+    return fold(tree, leaf, Not, And, Or)
 
 
 def word_edits(a: Sequence[str], b: Sequence[str], cost: Callable[[str], float] = lambda word: 1.0) -> float:

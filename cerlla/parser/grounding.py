@@ -119,9 +119,11 @@ class GroundedParser:
     def analogies(self) -> Analogies:
         """The store's :class:`~cerlla.parser.analogy.Analogies`, built again when the store has changed."""
         store = self.parser.store
-        if self._analogies[0] != store.version or self._analogies[1] is None:
-            self._analogies = (store.version, Analogies(store.pairs(), store.word_symbols(), self.signature))
-        return self._analogies[1]
+        version, built = self._analogies
+        if version != store.version or built is None:
+            built = Analogies(store.pairs(), store.word_symbols(), self.signature)
+            self._analogies = (store.version, built)
+        return built
 
     def by_analogy(self, instruction: str, plain: str) -> str | None:
         """``plain`` where it rewards the instruction's verified goal set, else the analogy parse
