@@ -16,6 +16,7 @@ from cerlla.config import add_config, arg, config_from_args
 from cerlla.domain.families import SPLITS
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.protocol import T0_PARSES
+from cerlla.timing import median_seconds
 
 # ---------------------------------------------------------------- tasks
 
@@ -349,22 +350,6 @@ class BenchBaselineConfig:
     json: bool = arg(False, "print the result as JSON (one object per width, in a list)")
 
 
-def median_seconds(step: Callable[[], object], repeats: int, warm_up: bool = True) -> float:
-    """Median wall seconds of ``repeats`` calls of ``step`` (after one untimed call with ``warm_up``)."""
-    import time
-
-    import numpy as np
-
-    if warm_up:
-        step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
-
-
 def bench_updates(encoder: str = "gru", channels: int = 32, updates: int = 30, seed: int = 0,
                   view: str = "room") -> dict:
     """Median milliseconds of one learner update (:meth:`BaselineTrainer.update`, batch 64) and of
@@ -393,6 +378,35 @@ def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
             print(f"{r['encoder']}, {r['channels']} channels, {r['view']} view: update {r['update_ms']} ms "
                   f"(batch {r['batch']}), acting step {r['collect_ms']} ms ({r['num_envs']} rooms), "
                   f"{r['threads']} threads")
+
+
+@dataclass
+class BenchSB3Config:
+    """The baseline agent's DQN loop against Stable-Baselines3's DQN: the same network (GRU
+    encoder) on the same tasks and settings, side by side in one run (needs the sb3 extra)."""
+
+    family: str = arg("paper", "task family: 'paper', 'extended' or a JSON/JSONL task file")
+    channels: int = arg(32, "channels of every convolution (BabyAI: 128)")
+    env_steps: int = arg(4_096, "environment steps timed for each loop, acting and updating (one update per 4)")
+    learning_starts: int = arg(1_024, "environment steps of acting before the timed part (fills the replay)")
+    seed: int = arg(0, "random seed of both")
+    json: bool = arg(False, "print the result as JSON")
+
+
+def run_bench_sb3(cfg: BenchSB3Config) -> None:
+    from cerlla.baseline.sb3 import bench_against_sb3
+
+    r = bench_against_sb3(cfg.family, cfg.channels, cfg.env_steps, cfg.learning_starts, cfg.seed)
+    if cfg.json:
+        print(json.dumps(r))
+        return
+    for name, label in (("cerlla", "cerlla (twin, cell codes, double DQN)"), ("sb3", "Stable-Baselines3 DQN")):
+        s = r[name]
+        print(f"{label}: {s['updates_per_s']} updates/s, {s['env_steps_per_s']} env steps/s over {r['env_steps']:,} "
+              f"steps ({s['updates']} updates, {s['seconds']} s); one update alone {s['update_ms']} ms")
+    print(f"cerlla / SB3: {r['ratio']['updates_per_s']}x the updates per second of the training loop, "
+          f"{r['ratio']['update_ms']}x for an update alone ({r['channels']} channels, batch {r['batch']}, "
+          f"{r['num_envs']} rooms, {r['threads']} threads)")
 
 
 def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
@@ -452,7 +466,8 @@ COMMANDS: dict[str, tuple[type, Callable]] = {
 GROUPS: dict[str, tuple[str, dict[str, tuple[type, Callable]]]] = {
     "bench": ("benchmarks of speed and sample efficiency", {"env": (BenchEnvConfig, run_bench_env),
                                                             "parse": (BenchParseConfig, run_bench_parse),
-                                                            "baseline": (BenchBaselineConfig, run_bench_baseline)}),
+                                                            "baseline": (BenchBaselineConfig, run_bench_baseline),
+                                                            "sb3": (BenchSB3Config, run_bench_sb3)}),
 }
 
 

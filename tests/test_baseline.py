@@ -197,3 +197,35 @@ def test_a_short_run_learns_measurably(tmp_path):
     trainer.rng.bit_generator.state = rng_state
     after = [trainer.update() for _ in range(5)]
     assert np.mean(after) < 0.5 * np.mean(before)
+
+
+def test_sb3_runs_the_same_network_on_the_same_rooms():
+    """Under Stable-Baselines3 the Q-network is the baseline's own: with the trainer's weights
+    copied in, SB3's values of a rendered room (pixels, through its preprocessing) are the
+    trainer's values of the same room (cell codes)."""
+    from cerlla.baseline.sb3 import sb3_dqn
+
+    model = sb3_dqn(TASKS, channels=8, seed=0, num_envs=2, buffer_size=64, learning_starts=16)
+    extractor = model.q_net.features_extractor
+    ours = BaselineTrainer(BaselineConfig(encoder="gru", channels=8, seed=0, out="", num_envs=2))
+    extractor.network.load_state_dict(ours.online.state_dict())
+    obs = model.env.reset()                                               # (2, 3, 56, 56), channels first
+    frames = np.ascontiguousarray(obs["image"].transpose(0, 2, 3, 1))
+    model.q_net.set_training_mode(False)                                  # batch norm's running statistics
+    with torch.no_grad():
+        sb3_values = model.q_net(model.q_net.obs_to_tensor(obs)[0])
+    ours_values = ours.action_values(frames, obs["task"].reshape(-1))
+    assert sb3_values.shape == (2, 7)
+    assert torch.allclose(sb3_values, ours_values, atol=1e-5)
+    assert sum(p.numel() for p in model.q_net.parameters()) == sum(p.numel() for p in ours.online.parameters())
+
+
+def test_bench_sb3_times_both_loops_over_the_same_updates():
+    from cerlla.baseline.sb3 import bench_against_sb3
+
+    r = bench_against_sb3("paper", channels=8, env_steps=64, learning_starts=64)
+    assert r["cerlla"]["updates"] == r["sb3"]["updates"] == 64 // 4          # one update per 4 env steps
+    for side in ("cerlla", "sb3"):
+        assert r[side]["updates_per_s"] == pytest.approx(r[side]["updates"] / r[side]["seconds"], rel=0.05)
+    assert r["ratio"]["updates_per_s"] == pytest.approx(r["cerlla"]["updates_per_s"] / r["sb3"]["updates_per_s"],
+                                                        rel=0.05)

@@ -7,7 +7,8 @@ from pathlib import Path
 import cerlla
 
 LAYERS = [
-    ("base", ("cerlla", "cerlla.config", "cerlla.io", "cerlla.plots", "cerlla.progress", "cerlla.steps", "cerlla.training")),
+    ("base", ("cerlla", "cerlla.config", "cerlla.io", "cerlla.plots", "cerlla.progress", "cerlla.steps",
+              "cerlla.timing", "cerlla.training")),
     ("domain", ("cerlla.domain",)),
     ("env", ("cerlla.env",)),
     ("wvf", ("cerlla.wvf",)),
