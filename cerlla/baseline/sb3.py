@@ -161,12 +161,15 @@ def bench_against_sb3(family: str = "paper", channels: int = 32, env_steps: int 
         ours_seconds, ours_updates = time.perf_counter() - start, trainer.updates - first
         ours_update_ms = 1000 * median_seconds(trainer.update, 20)
 
+    def figures(x: float) -> float:
+        return float(f"{x:.3g}")                                    # 3 significant figures
+
     def side(updates: int, seconds: float, update_ms: float) -> dict:
-        return {"updates": updates, "seconds": round(seconds, 2), "updates_per_s": round(updates / seconds, 1),
-                "env_steps_per_s": round(env_steps / seconds), "update_ms": round(update_ms, 2)}
+        return {"updates": updates, "seconds": figures(seconds), "updates_per_s": figures(updates / seconds),
+                "env_steps_per_s": figures(env_steps / seconds), "update_ms": figures(update_ms)}
 
     ours, sb3 = side(ours_updates, ours_seconds, ours_update_ms), side(sb3_updates, sb3_seconds, sb3_update_ms)
     return {"family": family, "channels": channels, "env_steps": env_steps, "num_envs": 16, "batch": 64,
             "threads": torch.get_num_threads(), "cerlla": ours, "sb3": sb3,
-            "ratio": {"updates_per_s": round(ours["updates_per_s"] / sb3["updates_per_s"], 2),
-                      "update_ms": round(sb3["update_ms"] / ours["update_ms"], 2)}}
+            "ratio": {"updates_per_s": figures(ours_updates / ours_seconds / (sb3_updates / sb3_seconds)),
+                      "update_ms": figures(sb3_update_ms / ours_update_ms)}}
