@@ -29,8 +29,8 @@ def variant_flags() -> dict[str, list[str]]:
     """``{variant: extra cerlla learn flags}``: the full cerlla protocol, the paper protocol,
     cerlla verifying by success rate (the paper's rule) instead of goal by goal, that with the
     paper's 92% threshold and with its 100 validation episodes a candidate, cerlla with each
-    addition off, and cerlla with the grounded and the analogy T=0 parses (``--ground``,
-    ``--analogy``, off by default).  The
+    addition off (``no-analogy``: the plain greedy T=0 parse), and cerlla with the grounded T=0
+    parse instead of the analogy one (``--ground --no-analogy``).  The
     curriculum draws among unsolved tasks too, so ``no-focus-unsolved`` turns both off (uniform
     draws over the training set, as the paper)."""
     by_rate = ["--verify", "rollouts"]
@@ -43,8 +43,7 @@ def variant_flags() -> dict[str, list[str]]:
     variants["no-focus-unsolved"].append("--no-curriculum")
     variants["no-search"] = ["--search", "off"]
     variants["template-search"] = ["--search", "templates"]
-    variants["ground"] = ["--ground"]
-    variants["analogy"] = ["--analogy"]
+    variants["ground"] = ["--ground", "--no-analogy"]
     return variants
 
 

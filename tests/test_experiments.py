@@ -218,7 +218,7 @@ def test_the_ablation_runs_each_variant_and_tabulates_them(tmp_path):
     from cerlla.parser.protocol import CERLLA_ADDITIONS
 
     assert set(variant_flags()) == {"cerlla", "paper", "paper-threshold", "paper-rollouts", "verify-rollouts", "no-search",
-                                    "template-search", "ground", "analogy"} | {"no-" + a.replace("_", "-") for a in CERLLA_ADDITIONS}
+                                    "template-search", "ground"} | {"no-" + a.replace("_", "-") for a in CERLLA_ADDITIONS}
     assert variant_flags()["template-search"] == ["--search", "templates"]
     cfg = AblationConfig(variants="cerlla,no-atoms", task_ids="150", steps=3_000, eval_episodes=5,
                          out=str(tmp_path))

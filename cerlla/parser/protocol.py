@@ -20,16 +20,18 @@ GOAL_WAVE = 8
 """Episodes played at once by goal verification (``verify="goals"``)."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
-LEGACY_SETTINGS = {"verify": "rollouts", "respell": False}
+LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False}
 """What a run saved before a setting existed ran with, where that is not today's default."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
 """Settings a resumed run must share with the run it continues."""
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
-                    "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell")
+                    "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell",
+                    "analogy")
 """The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
-``paper``); the grammar search (``search``) and goal verification (``verify``) are the others, and
-the grounded and analogy T=0 parses (``ground``, ``analogy``), off by default."""
+``paper``; ``analogy``, the analogy T=0 parse, since 2026-12-18); the grammar search (``search``)
+and goal verification (``verify``) are the others, and the grounded T=0 parse (``ground``, off by
+default; with ``analogy`` it answers where no stored form has as many slots)."""
 T0_PARSES = ("run", "analogy", "grounded", "plain")
 """How a finished run's T=0 parse is read back (``cerlla parse|evaluate --t0-parse``): as its own
 evaluations parsed (its ``ground`` and ``analogy``), the analogy parse, grounded, or plain greedy."""
@@ -128,11 +130,11 @@ class LearnConfig:
                               "one of its words', repeats one or rewards no goal is repaired from the grammar's "
                               "expressions over the words' tied symbols; off by default (no fresh evaluation of "
                               "it yet: docs/EVALUATION.md)")
-    analogy: bool = arg(False, "cerlla: evaluate with the analogy temperature-0 parse (cerlla.parser.analogy): a "
-                               "sentence whose greedy parse is not its verified goal set is read as the stored "
-                               "sentences nearest in form were verified (their words tied to symbols as slots; an "
-                               "edit costs what its word tells of the readings), the grounded parse where no "
-                               "stored form has as many slots; off by default (docs/EVALUATION.md)")
+    analogy: bool = arg(True, "cerlla: evaluate with the analogy temperature-0 parse (cerlla.parser.analogy): a "
+                              "sentence whose greedy parse is not its verified goal set is read as the stored "
+                              "sentences nearest in form were verified (their words tied to symbols as slots; an "
+                              "edit costs what its word tells of the readings), the grounded parse where no "
+                              "stored form has as many slots (--no-analogy: plain greedy; docs/EVALUATION.md)")
     loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
                                  "oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
@@ -145,7 +147,7 @@ class LearnConfig:
         their protocol's defaults."""
         paper = self.protocol == "paper"
         changes: dict[str, Any] = (dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off", verify="rollouts",
-                                        ground=False, analogy=False)
+                                        ground=False)
                                    if paper else {})
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
