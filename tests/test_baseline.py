@@ -205,9 +205,10 @@ def test_sb3_runs_the_same_network_on_the_same_rooms():
     trainer's values of the same room (cell codes)."""
     from cerlla.baseline.sb3 import sb3_dqn
 
-    model = sb3_dqn(TASKS, channels=8, seed=0, num_envs=2, buffer_size=64, learning_starts=16)
+    cfg = BaselineConfig(encoder="gru", channels=8, seed=0, out="", num_envs=2, buffer_size=64, learning_starts=16)
+    model = sb3_dqn(TASKS, cfg)
     extractor = model.q_net.features_extractor
-    ours = BaselineTrainer(BaselineConfig(encoder="gru", channels=8, seed=0, out="", num_envs=2))
+    ours = BaselineTrainer(cfg)
     extractor.network.load_state_dict(ours.online.state_dict())
     obs = model.env.reset()                                               # (2, 3, 56, 56), channels first
     frames = np.ascontiguousarray(obs["image"].transpose(0, 2, 3, 1))

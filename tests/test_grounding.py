@@ -78,10 +78,10 @@ def grounded():
 def test_the_grounded_parse_drops_what_the_words_do_not_name(grounded):
     ties = grounded.store.word_symbols()
     assert {w: ties.get(w) for w in TIES} == TIES
-    assert grounded.grounded("grab a red item", "Symbol_7 & Symbol_3", ties) == "Symbol_7"       # not ~Symbol_7
-    assert grounded.grounded("grab anything but a red item", "~Symbol_7 | ~Symbol_3", ties) == "~Symbol_7"
-    assert grounded.grounded("grab a red ball", "Symbol_7 & Symbol_6", ties) == "Symbol_7 & Symbol_6"   # stands
-    assert grounded.grounded("grab a red thing", "Symbol_2", {}) == "Symbol_2"        # nothing tied: greedy stands
+    assert grounded.t0("grab a red item", "Symbol_7 & Symbol_3", ties) == "Symbol_7"       # not ~Symbol_7
+    assert grounded.t0("grab anything but a red item", "~Symbol_7 | ~Symbol_3", ties) == "~Symbol_7"
+    assert grounded.t0("grab a red ball", "Symbol_7 & Symbol_6", ties) == "Symbol_7 & Symbol_6"   # stands
+    assert grounded.t0("grab a red thing", "Symbol_2", {}) == "Symbol_2"        # nothing tied: greedy stands
 
 
 @pytest.mark.slow
@@ -91,9 +91,9 @@ def test_empty_goal_sets_and_repeats_are_repaired_keeping_the_greedy_literals(gr
     as many of the greedy parse's literals."""
     ties = grounded.store.word_symbols()
     alone = grounded.parser.likeliest("grab an object that is not red", ["Symbol_7", "~Symbol_7"])
-    assert grounded.grounded("grab an object that is not red", "Symbol_7 & ~Symbol_7", ties) == alone
+    assert grounded.t0("grab an object that is not red", "Symbol_7 & ~Symbol_7", ties) == alone
     assert not grounded.signature(parse("Symbol_7 & Symbol_8"))               # no object is both red and green
-    assert grounded.grounded("grab a red or green thing", "Symbol_7 & (Symbol_7 | Symbol_8)", ties) == "Symbol_7 | Symbol_8"
+    assert grounded.t0("grab a red or green thing", "Symbol_7 & (Symbol_7 | Symbol_8)", ties) == "Symbol_7 | Symbol_8"
 
 
 @pytest.mark.slow
@@ -101,7 +101,7 @@ def test_greedy_of_the_grounded_parser_is_the_grounded_greedy_parse(grounded):
     instructions = ["pick up a red key", "grab a red item"]
     plain = grounded.parser.greedy(instructions)
     ties = grounded.store.word_symbols()
-    assert grounded.greedy(instructions) == [grounded.grounded(i, p, ties) for i, p in zip(instructions, plain)]
+    assert grounded.greedy(instructions) == [grounded.t0(i, p, ties) for i, p in zip(instructions, plain)]
 
 
 @pytest.mark.slow
@@ -110,17 +110,17 @@ def test_verified_goal_sets_and_parses_with_nothing_to_repair_stand(grounded):
     Such a parse stands when no candidate over the words' symbols keeps any of its literals, and
     any parse stands that rewards the goals of the instruction's verified example."""
     ties = grounded.store.word_symbols()
-    assert grounded.grounded("take a thing that is neither a key nor a ball", "Symbol_5", ties) == "Symbol_5"
+    assert grounded.t0("take a thing that is neither a key nor a ball", "Symbol_5", ties) == "Symbol_5"
     odd = "Symbol_6 | Symbol_7 & ~Symbol_6 & ~Symbol_5"                       # a red key or a ball, with a repeat
-    assert grounded.grounded("pick up a red key or a ball", odd, ties) == odd
-    assert grounded.grounded("fetch a red key or a ball", odd, ties) != odd   # not verified: repaired
+    assert grounded.t0("pick up a red key or a ball", odd, ties) == odd
+    assert grounded.t0("fetch a red key or a ball", odd, ties) != odd   # not verified: repaired
 
 
 @pytest.mark.slow
 def test_a_repeat_that_is_only_a_way_of_writing_keeps_its_goals(grounded):
     """'a red or green key' as red & key | green & key: the repair keeps its goal set."""
     ties = grounded.store.word_symbols()
-    assert grounded.grounded("pick up a red or green key", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_3",
+    assert grounded.t0("pick up a red or green key", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_3",
                              ties) == "Symbol_3 & (Symbol_7 | Symbol_8)"
 
 
@@ -153,7 +153,7 @@ def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_
     assert analogy.t0("fetch a green key or a ball", "Symbol_2", ties) == "Symbol_8 & Symbol_3 | Symbol_6"
     assert analogy.t0("pick up a red key", "Symbol_2", ties) == "Symbol_7 & Symbol_3"      # its own reading
     four = "grab a red key or a green ball"
-    assert analogy.t0(four, "Symbol_7", ties) == grounded.grounded(four, "Symbol_7", ties)
+    assert analogy.t0(four, "Symbol_7", ties) == grounded.t0(four, "Symbol_7", ties)
     instructions = ["fetch a green key or a ball", "grab a red item"]
     plain = grounded.parser.greedy(instructions)
     assert analogy.greedy(instructions) == [analogy.t0(i, p, ties) for i, p in zip(instructions, plain)]

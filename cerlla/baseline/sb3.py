@@ -32,6 +32,7 @@ from torch import nn
 
 from cerlla.baseline.encoders import make_encoder
 from cerlla.baseline.model import BabyAIQNetwork
+from cerlla.baseline.train import BaselineConfig
 from cerlla.domain.families import family_tasks
 from cerlla.domain.tasks import Task
 from cerlla.timing import median_seconds
@@ -104,25 +105,26 @@ def make_policy_class():
     return BabyAIDQNPolicy
 
 
-def sb3_dqn(tasks: Sequence[Task], channels: int, seed: int, num_envs: int = 16, batch_size: int = 64,
-            steps_per_update: int = 4, buffer_size: int = 20_000, learning_starts: int = 1_000,
-            lr: float = 2.5e-4, gamma: float = 0.9, tau: float = 0.01):
-    """SB3's DQN over ``num_envs`` rooms with the baseline's network and settings."""
+def sb3_dqn(tasks: Sequence[Task], cfg: BaselineConfig):
+    """SB3's DQN over ``cfg.num_envs`` rooms with the baseline's network (GRU encoder) and
+    ``cfg``'s settings (``channels``, ``seed``, replay, batch, updates per step, Adam, gamma, tau)."""
     require_sb3()
     from stable_baselines3 import DQN
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    env = DummyVecEnv([lambda: make_env(tasks) for _ in range(num_envs)])
-    env.seed(seed)
+    env = DummyVecEnv([lambda: make_env(tasks) for _ in range(cfg.num_envs)])
+    env.seed(cfg.seed)
     instructions = [t.instruction for t in tasks]
     with warnings.catch_warnings():      # its note that the target moves once per step of all rooms: as meant
         warnings.filterwarnings("ignore", message="The number of environments used is greater")
-        return DQN(make_policy_class(), env, learning_rate=lr, buffer_size=buffer_size, learning_starts=learning_starts,
-                   batch_size=batch_size, tau=tau, gamma=gamma, train_freq=1, target_update_interval=1,
-                   gradient_steps=num_envs // steps_per_update, exploration_fraction=0.5,
-                   optimize_memory_usage=False, max_grad_norm=10.0, seed=seed, verbose=0, device="cpu",
+        return DQN(make_policy_class(), env, learning_rate=cfg.lr, buffer_size=cfg.buffer_size,
+                   learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.target_tau,
+                   gamma=cfg.gamma, train_freq=1, target_update_interval=1,
+                   gradient_steps=cfg.num_envs // cfg.steps_per_update, exploration_fraction=0.5,
+                   optimize_memory_usage=False, max_grad_norm=10.0, seed=cfg.seed, verbose=0, device="cpu",
                    policy_kwargs={"features_extractor_class": make_extractor_class(), "net_arch": [],
-                                  "features_extractor_kwargs": {"instructions": instructions, "channels": channels},
+                                  "features_extractor_kwargs": {"instructions": instructions,
+                                                                "channels": cfg.channels},
                                   "optimizer_class": torch.optim.Adam})
 
 
@@ -136,27 +138,27 @@ def bench_against_sb3(family: str = "paper", channels: int = 32, env_steps: int 
     of the loop, and ``update_ms`` (median of one update alone); the ratios are cerlla's over SB3's."""
     import tempfile
 
-    from cerlla.baseline.train import BaselineConfig, BaselineTrainer
+    from cerlla.baseline.train import BaselineTrainer
 
-    model = sb3_dqn(family_tasks(family), channels, seed, learning_starts=learning_starts)
+    scratch = tempfile.TemporaryDirectory()
+    cfg = BaselineConfig(encoder="gru", family=family, channels=channels, seed=seed, out=scratch.name,
+                         buffer_size=20_000, learning_starts=learning_starts)
+    model = sb3_dqn(family_tasks(family), cfg)
     model.learn(learning_starts)                                    # fills the replay; no update yet
     updates, start = model._n_updates, time.perf_counter()
     model.learn(env_steps, reset_num_timesteps=False)
     sb3_seconds, sb3_updates = time.perf_counter() - start, model._n_updates - updates
     model.policy.set_training_mode(True)
-    sb3_update_ms = 1000 * median_seconds(lambda: model.train(gradient_steps=1, batch_size=64), 20)
+    sb3_update_ms = 1000 * median_seconds(lambda: model.train(gradient_steps=1, batch_size=cfg.batch_size), 20)
 
-    with tempfile.TemporaryDirectory() as scratch:
-        trainer = BaselineTrainer(BaselineConfig(encoder="gru", family=family,
-                                                 channels=channels, seed=seed, out=scratch,
-                                                 buffer_size=20_000, learning_starts=learning_starts))
-        for _ in range(learning_starts // trainer.cfg.num_envs):
+    with scratch:
+        trainer = BaselineTrainer(cfg)
+        for _ in range(learning_starts // cfg.num_envs):
             trainer.collect()
-        per_step = trainer.cfg.num_envs // trainer.cfg.steps_per_update
         start, first = time.perf_counter(), trainer.updates
-        for _ in range(env_steps // trainer.cfg.num_envs):
+        for _ in range(env_steps // cfg.num_envs):
             trainer.collect()
-            for _ in range(per_step):
+            for _ in range(cfg.num_envs // cfg.steps_per_update):
                 trainer.update()
         ours_seconds, ours_updates = time.perf_counter() - start, trainer.updates - first
         ours_update_ms = 1000 * median_seconds(trainer.update, 20)
@@ -169,7 +171,7 @@ def bench_against_sb3(family: str = "paper", channels: int = 32, env_steps: int 
                 "env_steps_per_s": figures(env_steps / seconds), "update_ms": figures(update_ms)}
 
     ours, sb3 = side(ours_updates, ours_seconds, ours_update_ms), side(sb3_updates, sb3_seconds, sb3_update_ms)
-    return {"family": family, "channels": channels, "env_steps": env_steps, "num_envs": 16, "batch": 64,
+    return {"family": family, "channels": channels, "env_steps": env_steps, "num_envs": cfg.num_envs, "batch": cfg.batch_size,
             "threads": torch.get_num_threads(), "cerlla": ours, "sb3": sb3,
             "ratio": {"updates_per_s": figures(ours_updates / ours_seconds / (sb3_updates / sb3_seconds)),
                       "update_ms": figures(sb3_update_ms / ours_update_ms)}}

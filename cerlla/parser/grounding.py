@@ -89,7 +89,8 @@ def flaws(instruction: str, text: str, tree: Expr, ties: Mapping[str, str],
 class GroundedParser:
     """A parser (:class:`~cerlla.parser.parsers.FinetunedParser` or
     :class:`~cerlla.parser.parsers.InContextParser`) whose :meth:`greedy` parse is grounded (the
-    module's rules), or with ``analogy`` the analogy parse (:meth:`by_analogy`) where it has one.
+    module's rules), or with ``analogy`` the analogy parse (:meth:`by_analogy`) where it has one
+    (:meth:`t0`).
     ``signature``: ``tree -> 18-bit goal mask`` (``WVF.goal_signature``).  Everything else is the
     wrapped parser's."""
 
@@ -113,8 +114,12 @@ class GroundedParser:
         return rows
 
     def t0(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
-        """:meth:`by_analogy` (with ``analogy``) where it answers, else :meth:`grounded`."""
-        return (self.analogy and self.by_analogy(instruction, plain)) or self.grounded(instruction, plain, ties)
+        """The T=0 parse: ``plain`` where it rewards the instruction's verified goal set ("neither a
+        key nor a ball": box); else (with ``analogy``) :meth:`by_analogy` where it answers; else
+        :meth:`repaired` (the grounded parse)."""
+        if self.verified(instruction, plain):
+            return plain
+        return (self.analogy and self.by_analogy(instruction)) or self.repaired(instruction, plain, ties)
 
     def analogies(self) -> Analogies:
         """The store's :class:`~cerlla.parser.analogy.Analogies`, built again when the store has changed."""
@@ -125,12 +130,9 @@ class GroundedParser:
             self._analogies = (store.version, built)
         return built
 
-    def by_analogy(self, instruction: str, plain: str) -> str | None:
-        """``plain`` where it rewards the instruction's verified goal set, else the analogy parse
-        (:meth:`~cerlla.parser.analogy.Analogies.nearest`) if there is one and it rewards some
-        goal; None otherwise."""
-        if self.verified(instruction, plain):
-            return plain
+    def by_analogy(self, instruction: str) -> str | None:
+        """The analogy parse (:meth:`~cerlla.parser.analogy.Analogies.nearest`) if there is one and
+        it rewards some goal; None otherwise."""
         found = self.analogies().nearest(instruction)
         if found is None or not self.signature(parse(found[0])):
             return None
@@ -141,10 +143,8 @@ class GroundedParser:
         stored, tree = self.parser.store.examples.get(instruction), parse_or_none(text)
         return stored is not None and tree is not None and self.signature(tree) == self.signature(parse(stored.expression))
 
-    def grounded(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
-        """``plain`` (the greedy parse of ``instruction``) or the candidate the rules prefer to it."""
-        if self.verified(instruction, plain):
-            return plain                                   # a verified goal set ("neither a key nor a ball": box)
+    def repaired(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
+        """``plain`` or the candidate the module's rules prefer to it."""
         plain_tree = parse_or_none(plain)
         goals = self.signature(plain_tree) if plain_tree is not None else 0
         named = named_symbols(instruction, ties)
