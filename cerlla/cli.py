@@ -9,14 +9,12 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 from cerlla.baseline import ENCODERS, VIEWS
 from cerlla.config import add_config, arg, config_from_args
 from cerlla.domain.families import SPLITS
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.protocol import T0_PARSES
-from cerlla.timing import median_seconds
 
 # ---------------------------------------------------------------- tasks
 
@@ -308,32 +306,9 @@ class BenchParseConfig:
 
 
 def run_bench_parse(cfg: BenchParseConfig) -> None:
-    import time
+    from cerlla.parser.bench import bench_parse
 
-    import numpy as np
-    import torch
-
-    from cerlla.domain.tasks import TASKS
-    from cerlla.parser.llm import LocalModel
-    from cerlla.parser.parsers import FinetunedParser
-    from cerlla.parser.store import ExampleStore
-
-    llm = LocalModel(progress=lambda m: print(m, file=sys.stderr), path=Path(cfg.run) / "parser" if cfg.run else None)
-    parser = FinetunedParser(llm, ExampleStore())
-    instructions = [TASKS[i].instruction for i in range(0, len(TASKS), max(1, len(TASKS) // cfg.repeats))][: cfg.repeats]
-    parser.propose(instructions[0], cfg.beam, 1.0)                     # compile the grammar, warm up
-    beams, greedy = [], []
-    for instruction in instructions:
-        start = time.perf_counter()
-        parser.propose(instruction, cfg.beam, 1.0)
-        beams.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        parser.greedy([instruction])
-        greedy.append(time.perf_counter() - start)
-    result = {"beam": cfg.beam, "beam_median_s": round(float(np.median(beams)), 3),
-              "beam_max_s": round(max(beams), 3), "greedy_median_s": round(float(np.median(greedy)), 3),
-              "instructions": len(instructions), "threads": torch.get_num_threads()}
-    result.update(bench_finetune(llm))
+    result = bench_parse(cfg.beam, cfg.repeats, cfg.run, progress=lambda m: print(m, file=sys.stderr))
     print(json.dumps(result) if cfg.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
 
 
@@ -350,26 +325,9 @@ class BenchBaselineConfig:
     json: bool = arg(False, "print the result as JSON (one object per width, in a list)")
 
 
-def bench_updates(encoder: str = "gru", channels: int = 32, updates: int = 30, seed: int = 0,
-                  view: str = "room") -> dict:
-    """Median milliseconds of one learner update (:meth:`BaselineTrainer.update`, batch 64) and of
-    one acting step of the 16 rooms (:meth:`BaselineTrainer.collect`; its 64 timed steps fill the
-    replay); nothing is written."""
-    import tempfile
-
-    import torch
-
-    from cerlla.baseline.train import BaselineConfig, BaselineTrainer
-
-    with tempfile.TemporaryDirectory() as out:
-        trainer = BaselineTrainer(BaselineConfig(encoder=encoder, channels=channels, seed=seed, out=out, view=view))
-        collect_ms = round(1000 * median_seconds(trainer.collect, 64, warm_up=False), 2)
-        return {"encoder": encoder, "channels": channels, "view": view, "batch": trainer.cfg.batch_size,
-                "update_ms": round(1000 * median_seconds(trainer.update, updates), 2), "collect_ms": collect_ms,
-                "num_envs": trainer.cfg.num_envs, "threads": torch.get_num_threads()}
-
-
 def run_bench_baseline(cfg: BenchBaselineConfig) -> None:
+    from cerlla.baseline.bench import bench_updates
+
     results = [bench_updates(cfg.encoder, int(c), cfg.updates, view=cfg.view) for c in cfg.channels.split(",")]
     if cfg.json:
         print(json.dumps(results))
@@ -407,51 +365,6 @@ def run_bench_sb3(cfg: BenchSB3Config) -> None:
     print(f"cerlla / SB3: {r['ratio']['updates_per_s']}x the updates per second of the training loop, "
           f"{r['ratio']['update_ms']}x for an update alone ({r['channels']} channels, batch {r['batch']}, "
           f"{r['num_envs']} rooms, {r['threads']} threads)")
-
-
-def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
-    """Median seconds of one fine-tuning step (batch of 8 task pairs, the top ``layers`` blocks
-    trained) the cached way and through transformers' whole model, and of the reproduce check on
-    16 pairs as one teacher-forced pass and as greedy decoding.  The weights are restored after."""
-    import re
-
-    import torch
-
-    from cerlla.domain.attributes import ATTRIBUTES
-    from cerlla.domain.tasks import TASKS
-    from cerlla.parser.parsers import FinetunedParser
-    from cerlla.parser.store import ExampleStore
-
-    symbol = {a: f"Symbol_{i}" for i, a in enumerate(ATTRIBUTES)}
-    pairs = [(t.instruction, re.sub(r"\w+", lambda m: symbol.get(m.group(), m.group()),
-                                    cast(str, t.expression)))       # every paper task has its expression
-             for t in TASKS[::10]][:16]
-    saved = {k: v.clone() for k, v in llm.model.state_dict().items()}
-    parser = FinetunedParser(llm, ExampleStore(), layers=layers)
-    batch = pairs[:8]
-
-    def timed(step) -> float:                                      # the warm-up fills the trunk cache
-        return round(median_seconds(step, steps), 3)
-
-    def cached_step():
-        logits, targets, _ = parser.target_logits(batch)
-        loss = torch.nn.functional.cross_entropy(logits, targets)
-        loss.backward()
-        parser.optimizer.zero_grad(set_to_none=True)
-
-    def whole_model_step():
-        ids, mask, labels = parser.padded_batch(batch)
-        llm.model(input_ids=ids, attention_mask=mask, labels=labels).loss.backward()
-        parser.optimizer.zero_grad(set_to_none=True)
-
-    result = {"finetune_layers": layers, "finetune_step_cached_s": timed(cached_step),
-              "finetune_step_whole_model_s": timed(whole_model_step),
-              "check_16_teacher_forced_s": timed(lambda: parser.reproduces(pairs)),
-              "check_16_greedy_decoding_s": timed(lambda: parser.greedy([i for i, _ in pairs]))}
-    llm.model.load_state_dict(saved)
-    for weight in llm.model.parameters():
-        weight.requires_grad_(True)
-    return result
 
 
 # ---------------------------------------------------------------- main
