@@ -539,11 +539,11 @@ class Learner:
         fitted = len(self.store) - len(self.unfitted)
         return bool(self.unfitted) and len(self.unfitted) >= self.cfg.finetune_every * max(fitted, 1)
 
-    def refit(self, max_rounds: int = 4) -> tuple[float, int]:
+    def refit(self, max_rounds: int | None = None) -> tuple[float, int]:
         """Fine-tune on the store, each batch leading with the examples verified since the last
         fine-tune (:attr:`unfitted`; all of them on resume), until the greedy parse reproduces
         (:meth:`FinetunedParser.reproduces`) the stored expressions of a check set, or
-        ``max_rounds`` rounds; ``(last loss, rounds)``.  The check set is those new examples and up
+        ``max_rounds`` rounds (default ``finetune_rounds``); ``(last loss, rounds)``.  The check set is those new examples and up
         to ``REFIT_CHECKS`` other stored pairs drawn at random, so its cost does not grow with the
         store.  There is always a first round, even when the model already writes the new
         examples: two 162-task runs that skipped it (for 29% and 40% of their examples) had 76 and
@@ -554,7 +554,7 @@ class Learner:
         fresh = set(new)
         others = [p for p in pairs if p not in fresh]
         check = new + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]
-        rounds = 0
+        rounds, max_rounds = 0, max_rounds or self.cfg.finetune_rounds
         while rounds < max_rounds:
             rounds += 1
             loss = self.finetuned.fit(new)

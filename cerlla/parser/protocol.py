@@ -96,6 +96,8 @@ class LearnConfig:
     finetune_every: float = arg(0.0, "cerlla: fine-tune once the examples verified since the last fine-tune number "
                                        "this fraction of those fitted before (0: after every new example; "
                                        "always before an evaluation)")
+    finetune_rounds: int = arg(4, "cerlla: most rounds of --finetune-steps in a fine-tune, until the greedy parse "
+                                  "reproduces the new examples and a sample of the others")
     finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
     augment: bool = arg(True, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
                                "word and its symbol for another of its kind (ExampleStore.substitutions)")
