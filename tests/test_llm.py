@@ -528,3 +528,24 @@ def test_the_fine_tuned_weights_put_back_give_back_the_same_parses(tmp_path, loc
     parser.load_trained(before)
     assert all(torch.equal(a, b) for a, b in zip(parser.trained_weights(), before))
     assert parser.log_likelihoods("pick up a key", ["Symbol_1", "Symbol_2"]) == scores
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_a_fine_tune_takes_at_most_its_rounds(tmp_path, local, rounds):
+    """``finetune_rounds`` bounds the rounds of a refit: with a check that cannot come back (a
+    stored expression the greedy parse cannot write: 20 symbols long) every round is taken, and no more."""
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.store import Example
+
+    cfg = LearnConfig(task_ids="150,144", seed=0, out=str(tmp_path), finetune_rounds=rounds, finetune_steps=1)
+    learner = Learner(cfg, progress=lambda m: None, llm=local)
+    long = " | ".join(f"Symbol_{i % 9}" for i in range(20))
+    learner.store.add(Example("pick up a red object", long, 1.0, 0))
+    learner.unfitted = [("pick up a red object", long)]
+    fits = []
+    fit = learner.finetuned.fit
+    learner.finetuned.fit = lambda *a, **k: fits.append(1) or fit(*a, **k)
+    _, taken = learner.refit()
+    assert taken == rounds == len(fits) and learner.unfitted == []
