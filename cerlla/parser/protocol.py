@@ -20,7 +20,7 @@ GOAL_WAVE = 8
 """Episodes played at once by goal verification (``verify="goals"``)."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
-LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False}
+LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "finetune_rounds": 4}
 """What a run saved before a setting existed ran with, where that is not today's default."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
@@ -93,11 +93,12 @@ class LearnConfig:
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
     finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
-    finetune_every: float = arg(0.0, "cerlla: fine-tune once the examples verified since the last fine-tune number "
-                                       "this fraction of those fitted before (0: after every new example; "
-                                       "always before an evaluation)")
-    finetune_rounds: int = arg(4, "cerlla: most rounds of --finetune-steps in a fine-tune, until the greedy parse "
-                                  "reproduces the new examples and a sample of the others")
+    finetune_every: float = arg(0.25, "cerlla: fine-tune once the examples verified since the last fine-tune "
+                                        "number this fraction of those fitted before (0: after every new example, "
+                                        "the default before 2026-12-18 evening; always before an evaluation)")
+    finetune_rounds: int = arg(1, "cerlla: most rounds of --finetune-steps in a fine-tune, until the greedy parse "
+                                  "reproduces the new examples and a sample of the others (4 before 2026-12-18 "
+                                  "evening; the evaluations' consolidation still checks every stored example)")
     finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
     augment: bool = arg(True, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
                                "word and its symbol for another of its kind (ExampleStore.substitutions)")
