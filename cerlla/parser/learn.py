@@ -543,9 +543,9 @@ class Learner:
         """Fine-tune on the store, each batch leading with the examples verified since the last
         fine-tune (:attr:`unfitted`; all of them on resume), until the greedy parse reproduces
         (:meth:`FinetunedParser.reproduces`) the stored expressions of a check set, or
-        ``max_rounds`` rounds (default ``finetune_rounds``); ``(last loss, rounds)``.  The check set is those new examples and up
-        to ``REFIT_CHECKS`` other stored pairs drawn at random, so its cost does not grow with the
-        store.  There is always a first round, even when the model already writes the new
+        ``max_rounds`` rounds (default ``finetune_rounds``); ``(last loss, rounds)``.  The check set
+        is those new examples and up to ``REFIT_CHECKS`` other stored pairs drawn at random, so its
+        cost does not grow with the store.  There is always a first round, even when the model already writes the new
         examples: two 162-task runs that skipped it (for 29% and 40% of their examples) had 76 and
         79 tasks verified by 89k steps, a run that did not had 93 (seed 0 each, docs/HISTORY.md)."""
         pairs = self.store.pairs()

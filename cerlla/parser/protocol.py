@@ -92,7 +92,7 @@ class LearnConfig:
     eval_every: int = arg(25_000, "learning steps between temperature-0 evaluations on all tasks of the set")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     finetune: bool = arg(True, "cerlla: fine-tune the local model on the verified examples (off: in-context)")
-    finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) after each new example")
+    finetune_steps: int = arg(12, "cerlla: gradient steps (batches of 8 from the store) in each round of a fine-tune")
     finetune_every: float = arg(0.25, "cerlla: fine-tune once the examples verified since the last fine-tune "
                                         "number this fraction of those fitted before (0: after every new example, "
                                         "the default before 2026-12-18 evening; always before an evaluation)")
