@@ -545,7 +545,8 @@ class Learner:
         (:meth:`FinetunedParser.reproduces`) the stored expressions of a check set, or
         ``max_rounds`` rounds (default ``finetune_rounds``); ``(last loss, rounds)``.  The check set
         is those new examples and up to ``REFIT_CHECKS`` other stored pairs drawn at random, so its
-        cost does not grow with the store.  There is always a first round, even when the model already writes the new
+        cost does not grow with the store; after the last round allowed it would decide nothing, so
+        it is not run.  There is always a first round, even when the model already writes the new
         examples: two 162-task runs that skipped it (for 29% and 40% of their examples) had 76 and
         79 tasks verified by 89k steps, a run that did not had 93 (seed 0 each, docs/HISTORY.md)."""
         pairs = self.store.pairs()
@@ -553,13 +554,13 @@ class Learner:
         new = [p for p in self.unfitted if p in stored] or pairs   # a replaced example is not in the store
         fresh = set(new)
         others = [p for p in pairs if p not in fresh]
-        check = new + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]
-        rounds, max_rounds = 0, max_rounds or self.cfg.finetune_rounds
+        check = new + [others[i] for i in self.rng.permutation(len(others))[:REFIT_CHECKS]]   # drawn always: one RNG stream
+        rounds, max_rounds = 0, self.cfg.finetune_rounds if max_rounds is None else max_rounds
         while rounds < max_rounds:
             rounds += 1
             loss = self.finetuned.fit(new)
             failpoint("fine-tuning")
-            if self.finetuned.reproduces(check):
+            if rounds < max_rounds and self.finetuned.reproduces(check):
                 break
         self.unfitted = []
         return loss, rounds
