@@ -150,3 +150,51 @@ def test_bad_actions_and_options_are_clear_errors():
         vec.reset(options={"task": [0, 500]})
     with pytest.raises(ValueError, match="obs_mode must be one of rgb, symbolic"):
         PickUpVectorEnv(2, obs_mode="pixels")
+
+
+def test_layouts_are_the_inverse_cdf_goal_and_the_lowest_drawn_cells():
+    """``sample_layouts`` against a plain NumPy reading of the same draws: the goal by inverse
+    CDF over the task's goal set, the objects then the agent on the free cells in order of
+    their draws, distinct cells every time."""
+    from cerlla.env.layout import goal_cumulative, sample_layouts
+    from cerlla.env.pickup import goal_table
+
+    cumulative = goal_cumulative(goal_table(TASKS))
+    for seed in range(5):
+        task = np.random.default_rng(seed).integers(len(TASKS), size=300)
+        got = sample_layouts(np.random.default_rng(seed), task, cumulative)
+        rng = np.random.default_rng(seed)
+        goal = (rng.random((300, 1)) > cumulative[task]).sum(axis=1).clip(max=17)
+        distractors = rng.integers(0, 18, size=(300, 4))
+        cells = rng.random((300, 25)).argsort(axis=1)[:, :6]
+        xy = np.stack([cells % 5 + 1, cells // 5 + 1], axis=-1)
+        assert np.array_equal(got.objects, np.concatenate([goal[:, None], distractors], axis=1))
+        assert np.array_equal(got.object_pos, xy[:, :5]) and np.array_equal(got.agent_pos, xy[:, 5])
+        assert np.array_equal(got.agent_dir, rng.integers(0, 4, size=300))
+        assert goal_table(TASKS)[task, got.objects[:, 0]].all()          # the goal is in the task's set
+        placed = np.concatenate([got.object_pos, got.agent_pos[:, None]], axis=1)   # (300, 6, 2)
+        assert all(len({tuple(cell) for cell in room}) == 6 for room in placed)
+
+
+@pytest.mark.parametrize("obs_mode", ["rgb", "symbolic"])
+def test_a_bad_action_steps_no_room(obs_mode):
+    """The range check comes before any room moves: a batch with one unknown action changes nothing."""
+    vec = PickUpVectorEnv(4, obs_mode=obs_mode)
+    vec.reset(seed=1)
+    before = {name: getattr(vec, name).copy() for name in ("grid", "codes", "image", "agent_pos", "agent_dir",
+                                                           "step_count")}
+    for bad in ([2, 2, 7, 2], np.array([2, 2, 2, -1]), np.array([3, 3, 3, 200], dtype=np.uint8)):
+        with pytest.raises(ValueError, match="Unknown action"):
+            vec.step(bad)
+        for name, array in before.items():
+            assert np.array_equal(getattr(vec, name), array), name
+
+
+def test_own_buffers_are_reused_fresh_arrays_are_not():
+    """``copy=False`` hands out the same reward buffer every step; ``copy=True`` a new one."""
+    for copy in (False, True):
+        vec = PickUpVectorEnv(3, obs_mode="symbolic", copy=copy)
+        vec.reset(seed=0)
+        first = vec.step([2, 2, 2])[1]
+        second = vec.step([2, 2, 2])[1]
+        assert (first is second) == (not copy)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from cerlla.domain.attributes import NUM_OBJECTS
 
@@ -77,15 +78,48 @@ def sample_layouts(rng: np.random.Generator, task: np.ndarray, cumulative: np.nd
         task: ``(B,) int``, the task of each layout.
         cumulative: ``(T, 18)``, each task's goal distribution, :func:`goal_cumulative` of the
             tasks' goal table (computed once by whoever draws).
+
+    The draws, in this order: ``(B,)`` uniforms for the goals, ``(B, 4)`` distractors, ``(B, 25)``
+    uniforms whose ranks order the free cells (the first five hold the objects, the sixth the
+    agent), ``(B,)`` directions; :func:`place` turns them into the layout.
     """
     task = np.asarray(task, dtype=np.int64)
     n = len(task)
-    goal = (rng.random((n, 1)) > cumulative[task]).sum(axis=1).clip(max=NUM_OBJECTS - 1)
+    goal_draw = rng.random(n)
     distractors = rng.integers(0, NUM_OBJECTS, size=(n, NUM_DISTRACTORS))
-    cells = rng.random((n, NUM_FREE_CELLS)).argsort(axis=1)[:, : NUM_PLACED_OBJECTS + 1]
-    xy = np.stack([cells % (GRID_SIZE - 2) + 1, cells // (GRID_SIZE - 2) + 1], axis=-1)
-    return Layouts(task=task,
-                   objects=np.concatenate([goal[:, None], distractors], axis=1),
-                   object_pos=xy[:, :NUM_PLACED_OBJECTS],
-                   agent_pos=xy[:, NUM_PLACED_OBJECTS],
+    cell_draw = rng.random((n, NUM_FREE_CELLS))
+    objects = np.empty((n, NUM_PLACED_OBJECTS), dtype=np.int64)
+    object_pos = np.empty((n, NUM_PLACED_OBJECTS, 2), dtype=np.int64)
+    agent_pos = np.empty((n, 2), dtype=np.int64)
+    place(goal_draw, np.ascontiguousarray(cumulative, dtype=np.float64), task, distractors, cell_draw,
+          objects, object_pos, agent_pos)
+    return Layouts(task=task, objects=objects, object_pos=object_pos, agent_pos=agent_pos,
                    agent_dir=rng.integers(0, 4, size=n))
+
+
+@njit(cache=True, nogil=True)
+def place(goal_draw, cumulative, task, distractors, cell_draw, objects, object_pos, agent_pos):
+    """:func:`sample_layouts`'s draws made layouts, in place: the goal is the first object whose
+    cumulative probability the draw does not exceed (inverse CDF); the objects and then the
+    agent take the free cells of lowest ``cell_draw``, in order (``(x, y)`` from the cell's
+    row-major index over the 5x5 free cells; the draws are distinct floats, so the order is the
+    one ``argsort`` gives)."""
+    side = GRID_SIZE - 2
+    for i in range(task.shape[0]):
+        goal = 0
+        for k in range(cumulative.shape[1]):
+            goal += goal_draw[i] > cumulative[task[i], k]
+        objects[i, 0] = min(goal, NUM_OBJECTS - 1)
+        objects[i, 1:] = distractors[i]
+        last = -1.0                      # the k-th lowest draw is the lowest above the (k-1)-th
+        for k in range(NUM_PLACED_OBJECTS + 1):
+            cell, lowest = 0, 2.0
+            for c in range(cell_draw.shape[1]):
+                if last < cell_draw[i, c] < lowest:
+                    cell, lowest = c, cell_draw[i, c]
+            last = lowest
+            x, y = cell % side + 1, cell // side + 1
+            if k < NUM_PLACED_OBJECTS:
+                object_pos[i, k, 0], object_pos[i, k, 1] = x, y
+            else:
+                agent_pos[i, 0], agent_pos[i, 1] = x, y

@@ -3,10 +3,10 @@
 Same dynamics, layouts, rewards and pixels as the Minigrid environment (tested
 frame by frame), at array speed.  Grids are ``(B, 7, 7)`` cell codes indexed
 ``[b, y, x]``.  The dynamics and the drawing run in compiled loops over the
-rooms (:func:`step_rooms`, :func:`start_rooms`; numba, ``nogil``) that write
-into preallocated buffers and redraw only the tiles a step changes: the
-agent's cell and the one in front of it when their code changed, and whole
-frames only for rooms that start an episode.
+rooms (:func:`step_rooms`, :func:`draw_tiles`, :func:`start_rooms`; numba,
+``nogil``) that write into preallocated buffers and redraw only the tiles a
+step changes: the agent's cell and the one in front of it when their code
+changed, and whole frames only for rooms that start an episode.
 
 Autoreset is Gymnasium's ``SAME_STEP`` mode: when an episode ends, the
 observation returned is the first of the next episode and the last one is in
@@ -42,40 +42,42 @@ IS_BOX = np.array([OBJECT_CODE <= c < AGENT_CODE and (c - OBJECT_CODE) % len(TYP
 OBS_MODES = ("rgb", "symbolic")
 
 
-@njit(cache=True, nogil=True)
-def _draw(codes, image, tiles, b, x, y, code):
-    """Show ``code`` at cell ``(x, y)`` of room ``b``: in ``codes`` and, when ``image`` has
-    rooms (RGB mode), as its tile; nothing is written when the cell already shows it.
-    ``image`` and ``tiles`` come as rows of pixels ``(B, 56, 56 * 3)``, ``(NUM_CODES, 8, 8 * 3)``."""
+@njit(cache=True, nogil=True, inline="always")
+def _show(codes, changed, b, slot, x, y, code):
+    """Show ``code`` at cell ``(x, y)`` of room ``b`` in ``codes``; ``changed[b, slot]`` is the
+    cell's row-major index if its code changed, else -1."""
     if codes[b, y, x] == code:
-        return
-    codes[b, y, x] = code
-    if image.shape[0]:
-        t, row = tiles.shape[1], tiles.shape[2]
-        for i in range(t):
-            for k in range(row):
-                image[b, y * t + i, x * row + k] = tiles[code, i, k]
+        changed[b, slot] = -1
+    else:
+        codes[b, y, x] = code
+        changed[b, slot] = y * codes.shape[2] + x
 
 
 @njit(cache=True, nogil=True)
-def step_rooms(actions, grid, codes, image, tiles, agent_pos, agent_dir, task, step_count, goal_table,
-               max_steps, picked, success, terminated, truncated, rewards):
-    """One step of every room, in place.
+def step_rooms(actions, grid, codes, changed, agent_pos, agent_dir, task, step_count, goal_table,
+               max_steps, picked, success, terminated, truncated, rewards, ended, done):
+    """One step of every room, in place: ``(-1, n)`` with ``n`` rooms whose episode ended, or
+    ``(b, 0)`` with ``b`` the first action outside ``0..6`` (and then nothing is stepped).
 
     Args:
-        actions: ``(B,) int64``, checked to lie in ``0..6``.
+        actions: ``(B,) int64``.
         grid: ``(B, 7, 7) uint8`` cell codes without the agent; objects picked or toggled away are cleared.
         codes: ``(B, 7, 7) uint8``, what each cell shows (the agent drawn in); the symbolic observation.
-        image: ``(B, 56, 56 * 3) uint8``, the frames' rows of pixels, kept equal to ``codes``
-            (``(0, 56, 168)`` in symbolic mode).
-        tiles: ``(NUM_CODES, 8, 8 * 3) uint8``, :func:`~cerlla.env.render.tile_table`'s rows of pixels.
+        changed: ``(B, 2) int64`` output: the cells (row-major index, or -1) whose code the step
+            changed, the ones :func:`draw_tiles` redraws (the agent's cell and the one in front).
         agent_pos, agent_dir, task, step_count: ``(B, 2)``, ``(B,)``, ``(B,)``, ``(B,)`` int64, updated.
         goal_table: ``(T, 18) bool``.
         max_steps: steps after which an episode is truncated.
         picked, success, terminated, truncated, rewards: ``(B,)`` outputs: the picked object or -1,
             whether it satisfies the task, whether the episode ended by a pickup or by time, and
             ``STEP_REWARD + GOAL_REWARD * success``.
+        ended, done: ``(B,) bool`` whether each room's episode ended, and ``(B,) int64`` whose
+            first ``n`` entries are those rooms, in order.
     """
+    for b in range(actions.shape[0]):
+        if actions[b] < LEFT or actions[b] > DONE:
+            return b, 0
+    n = 0
     for b in range(actions.shape[0]):
         x0, y0, d = agent_pos[b, 0], agent_pos[b, 1], agent_dir[b]
         fx, fy = x0 + DIR_TO_VEC[d, 0], y0 + DIR_TO_VEC[d, 1]
@@ -96,26 +98,55 @@ def step_rooms(actions, grid, codes, image, tiles, agent_pos, agent_dir, task, s
         agent_dir[b] = d
         if moved:
             agent_pos[b, 0], agent_pos[b, 1] = fx, fy
-            _draw(codes, image, tiles, b, x0, y0, grid[b, y0, x0])
-            _draw(codes, image, tiles, b, fx, fy, AGENT_CODE + d)
+            _show(codes, changed, b, 0, x0, y0, grid[b, y0, x0])
+            _show(codes, changed, b, 1, fx, fy, AGENT_CODE + d)
         else:
-            _draw(codes, image, tiles, b, x0, y0, AGENT_CODE + d)
-            _draw(codes, image, tiles, b, fx, fy, grid[b, fy, fx])
+            _show(codes, changed, b, 0, x0, y0, AGENT_CODE + d)
+            _show(codes, changed, b, 1, fx, fy, grid[b, fy, fx])
         right = p >= 0 and goal_table[task[b], p]
         picked[b], success[b], terminated[b] = p, right, p >= 0
         step_count[b] += 1
         truncated[b] = step_count[b] >= max_steps
         rewards[b] = STEP_REWARD + GOAL_REWARD if right else STEP_REWARD
+        ended[b] = terminated[b] or truncated[b]
+        if ended[b]:
+            done[n] = b
+            n += 1
+    return -1, n
 
 
 @njit(cache=True, nogil=True)
-def start_rooms(envs, objects, object_pos, agent_pos, agent_dir, grid, codes, image, tiles):
-    """Lay out rooms ``envs`` ``(n,)`` from a layout batch of ``n`` (objects ``(n, k)``, object_pos
-    ``(n, k, 2)``, agent_pos ``(n, 2)``, agent_dir ``(n,)``) and draw them whole into ``grid``,
-    ``codes`` and ``image`` (see :func:`step_rooms`)."""
+def draw_tiles(changed, codes, image, tiles):
+    """Redraw the ``changed`` cells ``(B, 2)`` (row-major indices, -1 none) of each room's frame
+    from ``codes``: ``image`` and ``tiles`` come as rows of pixels ``(B, 56, 56 * 3)`` and
+    ``(NUM_CODES, 8, 8 * 3)``.  Apart from :func:`step_rooms` so that its loop never touches
+    pixels: in one loop, the pixel writes (which could alias the codes) slow the symbolic step 3x."""
+    t, row, size = tiles.shape[1], tiles.shape[2], codes.shape[2]
+    for b in range(changed.shape[0]):
+        for slot in range(changed.shape[1]):
+            cell = changed[b, slot]
+            if cell >= 0:
+                y, x = cell // size, cell % size
+                code = codes[b, y, x]
+                for i in range(t):
+                    for k in range(row):
+                        image[b, y * t + i, x * row + k] = tiles[code, i, k]
+
+
+@njit(cache=True, nogil=True)
+def start_rooms(envs, layout, started, room, grid, codes, image, tiles):
+    """Start episodes in rooms ``envs`` ``(n,)``: ``layout`` is their batch of ``n`` layouts
+    (task ``(n,)``, objects ``(n, k)``, object_pos ``(n, k, 2)``, agent_pos ``(n, 2)``, agent_dir
+    ``(n,)``), copied into ``started`` (objects, object_pos, agent_pos, agent_dir of every room's
+    episode: the env's :class:`~cerlla.env.layout.Layouts`); ``room`` (task, agent_pos,
+    agent_dir, step_count of every room) is set to the episode's start, and each room is drawn
+    whole into ``grid``, ``codes`` and ``image`` (see :func:`step_rooms`)."""
+    task, objects, object_pos, agent_pos, agent_dir = layout
     size = grid.shape[1]
     for i in range(envs.shape[0]):
         b = envs[i]
+        started[0][b], started[1][b], started[2][b], started[3][b] = objects[i], object_pos[i], agent_pos[i], agent_dir[i]
+        room[0][b], room[1][b], room[2][b], room[3][b] = task[i], agent_pos[i], agent_dir[i], 0
         grid[b] = EMPTY
         grid[b, 0, :] = WALL
         grid[b, size - 1, :] = WALL
@@ -187,6 +218,10 @@ class PickUpVectorEnv(VectorEnv):
                                agent_pos=np.zeros((b, 2), dtype=np.int64),
                                agent_dir=np.zeros(b, dtype=np.int64))
         """The layout each env slot's current episode started from."""
+        self._started_layouts = (self.layouts.objects, self.layouts.object_pos, self.layouts.agent_pos,
+                                 self.layouts.agent_dir)
+        self._room = (self.task, self.agent_pos, self.agent_dir, self.step_count)
+        """:func:`start_rooms`'s views of the layouts and of the rooms' state."""
         pixels = GRID_SIZE * TILE_SIZE
         self.image = np.zeros((b if obs_mode == "rgb" else 0, pixels, pixels, 3), dtype=np.uint8)
         """The frames (RGB mode; no rooms in symbolic mode)."""
@@ -197,6 +232,13 @@ class PickUpVectorEnv(VectorEnv):
         self._outputs = {"picked": np.int64, "success": np.bool_, "terminated": np.bool_,
                          "truncated": np.bool_, "rewards": np.float64}
         self._arange = np.arange(b)
+        self._changed = np.full((b, 2), -1, dtype=np.int64)
+        self._done = np.zeros(b, dtype=np.int64)
+        self._ended = np.zeros(b, dtype=np.bool_)
+        """:func:`step_rooms`'s cells to redraw, rooms whose episode ended, and (with ``copy=False``) which."""
+        self._out: dict[str, np.ndarray] | None = \
+            None if copy else {name: np.empty(b, dtype) for name, dtype in self._outputs.items()}
+        """With ``copy=False``, the step's outputs are buffers too."""
         self._started = False
 
     # ------------------------------------------------------------ spaces, built on first use
@@ -243,14 +285,8 @@ class PickUpVectorEnv(VectorEnv):
 
     def _start(self, envs: np.ndarray, layouts: Layouts) -> None:
         """Start episodes in env slots ``envs`` from ``layouts`` and draw them."""
-        for name in ("objects", "object_pos", "agent_pos", "agent_dir"):
-            getattr(self.layouts, name)[envs] = getattr(layouts, name)
-        start_rooms(envs, layouts.objects, layouts.object_pos, layouts.agent_pos, layouts.agent_dir,
-                    self.grid, self.codes, self._rows, self._tiles)
-        self.agent_pos[envs] = layouts.agent_pos
-        self.agent_dir[envs] = layouts.agent_dir
-        self.task[envs] = layouts.task
-        self.step_count[envs] = 0
+        start_rooms(envs, (layouts.task, layouts.objects, layouts.object_pos, layouts.agent_pos, layouts.agent_dir),
+                    self._started_layouts, self._room, self.grid, self.codes, self._rows, self._tiles)
         for env, instruction in zip(envs.tolist(), self.instructions[layouts.task].tolist()):
             self._mission_list[env] = instruction
         self._missions = tuple(self._mission_list)
@@ -312,8 +348,10 @@ class PickUpVectorEnv(VectorEnv):
     # ------------------------------------------------------------ dynamics
 
     def actions_of(self, actions) -> np.ndarray:
-        """``(B,) int64`` actions, or the ValueError Minigrid gives for an action it does not know
-        (out of range, not a whole number, NaN), or one naming a batch of the wrong shape."""
+        """``(B,) int64`` actions, or the ValueError Minigrid gives for one that is not a whole
+        number (or NaN), or one naming a batch of the wrong shape; :meth:`step` checks the range."""
+        if type(actions) is np.ndarray and actions.dtype == np.int64 and actions.shape == (self.num_envs,):
+            return actions
         raw = np.asarray(actions)
         if raw.shape not in ((self.num_envs,), (self.num_envs, 1)):
             raise ValueError(f"expected {self.num_envs} actions (shape ({self.num_envs},)), got shape {raw.shape}")
@@ -322,26 +360,26 @@ class PickUpVectorEnv(VectorEnv):
             whole = np.isfinite(raw) & (raw == np.round(raw)) if raw.dtype.kind == "f" else np.zeros(raw.shape, bool)
             if not whole.all():
                 raise ValueError(f"Unknown action: {raw[np.flatnonzero(~whole)[0]]}")
-        out = raw.astype(np.int64)
-        bad = (out < 0) | (out > DONE)
-        if bad.any():
-            raise ValueError(f"Unknown action: {out[np.flatnonzero(bad)[0]]}")
-        return out
+        return raw.astype(np.int64)
 
     def step(self, actions):
         if not self._started:
             raise ResetNeeded("step() called before reset(); call reset()")
         actions = self.actions_of(actions)
-        out = {name: np.empty(self.num_envs, dtype) for name, dtype in self._outputs.items()}
-        step_rooms(actions, self.grid, self.codes, self._rows, self._tiles, self.agent_pos, self.agent_dir,
-                   self.task, self.step_count, self.goal_table, self.max_steps, out["picked"], out["success"],
-                   out["terminated"], out["truncated"], out["rewards"])
+        out = self._out if self._out is not None else \
+            {name: np.empty(self.num_envs, dtype) for name, dtype in self._outputs.items()}
+        ended = np.empty(self.num_envs, np.bool_) if self.copy else self._ended
+        bad, count = step_rooms(actions, self.grid, self.codes, self._changed, self.agent_pos, self.agent_dir,
+                                self.task, self.step_count, self.goal_table, self.max_steps, out["picked"],
+                                out["success"], out["terminated"], out["truncated"], out["rewards"], ended, self._done)
+        if bad >= 0:
+            raise ValueError(f"Unknown action: {actions[bad]}")
+        if self.obs_mode == "rgb":
+            draw_tiles(self._changed, self.codes, self._rows, self._tiles)
         terminated, truncated = out["terminated"], out["truncated"]
         info: dict[str, Any] = {"task": self.task.copy(), "picked": out["picked"], "success": out["success"]}
-
-        ended = terminated | truncated
-        done = np.flatnonzero(ended)
-        if len(done):
+        if count:
+            done = self._done[:count]
             key, pixels = self._pixels
             last = np.zeros(pixels.shape, pixels.dtype) if self._final is None else self._final
             last[done] = pixels[done]
