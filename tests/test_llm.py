@@ -57,14 +57,31 @@ def test_constrained_in_context_parsing_samples_a_beam_of_expressions(local):
     assert len(parser.propose("pick up a red ball", 6, 0.0)) == 1
 
 
+def generate_greedy(local, prompts, max_new_tokens, constrained):
+    """transformers' own greedy ``generate`` (left-padded batch; xgrammar's logits processor
+    when ``constrained``): the reference the project's decoder is held to."""
+    import xgrammar as xgr
+
+    tok = local.tokenizer
+    tok.padding_side = "left"
+    batch = tok(prompts, return_tensors="pt", padding=True)
+    processors = [xgr.contrib.hf.LogitsProcessor(local.compiled_grammar())] if constrained else []
+    ids = local.model.generate(**batch, max_new_tokens=max_new_tokens, do_sample=False, temperature=None,
+                               top_p=None, top_k=None, logits_processor=processors, pad_token_id=tok.eos_token_id)
+    return [t.strip() for t in tok.batch_decode(ids[:, batch.input_ids.shape[1]:], skip_special_tokens=True)]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("constrained", [True, False])
-def test_one_pass_beam_decoding_agrees_with_transformers_generate(local, constrained):
-    """The beam's own decoder (prompt run once, rows leaving at EOS, a restricted vocabulary
-    projection when constrained): its greedy row is transformers' greedy completion."""
+def test_one_pass_decoding_agrees_with_transformers_generate(local, constrained):
+    """The project's decoder (prompt run once, rows leaving at EOS, a restricted vocabulary
+    projection when constrained): its batched greedy parses (prompts of different lengths,
+    left-padded) and the greedy row of a beam are transformers' greedy completions."""
     prompts = ["Sentence: pick up a red ball\nExpression:", "Sentence: pick up a box that is not yellow\nExpression:",
                "What is the capital of France?"]
-    reference = local.greedy_batch(prompts, max_new_tokens=12, constrained=constrained)
+    reference = generate_greedy(local, prompts, 12, constrained)
+    assert local.greedy_batch(prompts, max_new_tokens=12, constrained=constrained) == reference
+    assert local.greedy_batch(prompts, max_new_tokens=12, constrained=constrained, batch_size=2) == reference
     for prompt, expected in zip(prompts, reference):
         beam = local.complete(prompt, 4, 1.0, max_new_tokens=12, constrained=constrained, greedy_first=True)
         assert len(beam) == 5 and beam[0] == expected

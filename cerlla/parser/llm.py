@@ -5,9 +5,8 @@
   in float32.  Dequantising the GGUF takes 16-18 s, so the converted weights
   are cached (safetensors, keyed by the GGUF's hash) under
   :func:`cache_dir`; later loads read the cache.  Optional grammar-constrained
-  decoding (xgrammar) makes every completion a valid expression.  A beam is
-  sampled by :meth:`LocalModel.decode`, batched evaluation parses by
-  transformers' ``generate`` (:meth:`LocalModel.greedy_batch`).
+  decoding (xgrammar) makes every completion a valid expression.  Beams and
+  batched greedy parses are both decoded by :meth:`LocalModel.decode`.
 - :class:`OpenAIModel` (``openai:MODEL``): any OpenAI-compatible
   chat-completions server through the official ``openai`` client.
 
@@ -156,14 +155,6 @@ class LocalModel:
             self._grammar = xgr.GrammarCompiler(info).compile_grammar(EXPRESSION_GRAMMAR)
         return self._grammar
 
-    def logits_processors(self, constrained: bool) -> list:
-        """For one ``generate`` call: a fresh xgrammar processor (it keeps per-call matcher state)
-        over the compiled grammar; none when unconstrained."""
-        if not constrained:
-            return []
-        import xgrammar as xgr
-        return [xgr.contrib.hf.LogitsProcessor(self.compiled_grammar())]
-
     def encode(self, prompt: Prompt) -> torch.Tensor:
         if isinstance(prompt, str):
             return self.tokenizer(prompt, return_tensors="pt").input_ids
@@ -191,12 +182,13 @@ class LocalModel:
         return texts * (n + greedy_first) if greedy else texts
 
     def decode(self, ids: torch.Tensor, rows: int, temperature: float, greedy_row: bool, max_new_tokens: int,
-               constrained: bool) -> list[str]:
-        """``rows`` completions of one prompt (``ids``: ``(1, tokens)``) sampled at ``temperature``,
-        row 0 greedy when ``greedy_row``.
+               constrained: bool, mask: torch.Tensor | None = None) -> list[str]:
+        """``rows`` completions sampled at ``temperature``, row 0 greedy when ``greedy_row``: of one
+        prompt (``ids`` ``(1, tokens)``), or of one prompt a row (``ids`` and ``mask``
+        ``(rows, tokens)``, left-padded where ``mask`` is 0).
 
         Cheaper than ``generate(num_return_sequences=rows)``, which runs the prompt once per row
-        and every row until the longest ends: the prompt runs once and its key/value cache is
+        and every row until the longest ends: one prompt runs once and its key/value cache is
         copied to every row, a row leaves the batch at its EOS, and when ``constrained`` the
         next-token logits are computed only over :meth:`grammar_vocabulary` (the vocabulary
         projection is a fifth of the model's weights) before xgrammar masks them.
@@ -205,8 +197,15 @@ class LocalModel:
 
         model, eos = self.model.model, self.tokenizer.eos_token_id
         cache = DynamicCache(config=self.model.config)
-        hidden = model(input_ids=ids, cache=cache, use_cache=True).last_hidden_state[:, -1].expand(rows, -1)
-        cache.batch_repeat_interleave(rows)
+        if mask is None:                                   # one prompt: positions from 0, no padding
+            hidden = model(input_ids=ids, cache=cache, use_cache=True).last_hidden_state[:, -1].expand(rows, -1)
+            cache.batch_repeat_interleave(rows)
+            position = torch.full((rows, 1), ids.shape[1])
+        else:                                              # as generate: padding takes no position
+            positions = (mask.cumsum(-1) - 1).clamp(min=0)
+            hidden = model(input_ids=ids, attention_mask=mask, position_ids=positions, cache=cache,
+                           use_cache=True).last_hidden_state[:, -1]
+            position = positions[:, -1:] + 1
         head, bias = self.model.lm_head.weight, self.model.lm_head.bias
         vocabulary = None
         if constrained:
@@ -218,7 +217,7 @@ class LocalModel:
             word, bit = vocabulary // 32, vocabulary % 32
         tokens: list[list[int]]
         alive, tokens = list(range(rows)), [[] for _ in range(rows)]
-        for position in range(ids.shape[1], ids.shape[1] + max_new_tokens):
+        for step in range(max_new_tokens):
             logits = torch.nn.functional.linear(hidden, head, bias)        # (alive, k or vocab)
             if constrained:
                 for r, row in enumerate(alive):
@@ -239,29 +238,33 @@ class LocalModel:
                 if token != eos:
                     tokens[row].append(token)
                     keep.append(r)
-            if not keep or position == ids.shape[1] + max_new_tokens - 1:
+            if not keep or step == max_new_tokens - 1:
                 break
             if len(keep) < len(alive):
-                cache.batch_select_indices(torch.tensor(keep))
-                alive = [alive[r] for r in keep]
-            step = torch.tensor([[picked[r]] for r in keep])
-            hidden = model(input_ids=step, cache=cache, use_cache=True,
-                           position_ids=torch.full((len(keep), 1), position)).last_hidden_state[:, -1]
+                kept = torch.tensor(keep)
+                cache.batch_select_indices(kept)
+                alive, position = [alive[r] for r in keep], position[kept]
+                mask = None if mask is None else mask[kept]
+            if mask is not None:
+                mask = torch.cat([mask, torch.ones((len(keep), 1), dtype=mask.dtype)], dim=1)
+            step_ids = torch.tensor([[picked[r]] for r in keep])
+            hidden = model(input_ids=step_ids, attention_mask=mask, cache=cache, use_cache=True,
+                           position_ids=position).last_hidden_state[:, -1]
+            position = position + 1
         return [self.tokenizer.decode(t, skip_special_tokens=True).strip() for t in tokens]
 
     @torch.no_grad()
     def greedy_batch(self, prompts: Sequence[str], max_new_tokens: int = 48, constrained: bool = False,
                      batch_size: int = 32) -> list[str]:
-        """The greedy completion of each plain-text prompt, ``batch_size`` prompts per ``generate``."""
+        """The greedy completion of each plain-text prompt, ``batch_size`` prompts per
+        :meth:`decode` (left-padded; the same completions as transformers' ``generate``)."""
         tok = self.tokenizer
         tok.padding_side = "left"
         out = []
         for start in range(0, len(prompts), batch_size):
             batch = tok(list(prompts[start:start + batch_size]), return_tensors="pt", padding=True)
-            ids = self.model.generate(**batch, max_new_tokens=max_new_tokens, do_sample=False, temperature=None,
-                                      top_p=None, top_k=None, logits_processor=self.logits_processors(constrained),
-                                      pad_token_id=tok.eos_token_id)
-            out += [t.strip() for t in tok.batch_decode(ids[:, batch.input_ids.shape[1]:], skip_special_tokens=True)]
+            out += self.decode(batch.input_ids, len(batch.input_ids), 0.0, False, max_new_tokens, constrained,
+                               mask=batch.attention_mask)
         return out
 
 
