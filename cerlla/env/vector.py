@@ -172,8 +172,9 @@ class PickUpVectorEnv(VectorEnv):
     "mission": tuple of B str}``; with ``obs_mode="symbolic"``, ``"codes": (B, 7, 7)
     uint8`` cell codes (see :mod:`cerlla.env.render`; exactly ``FrameCodec().encode``
     of the frames) instead of ``"image"``, and no pixels are drawn at all.  With
-    ``copy=False`` (Gymnasium's flag of the same name) the arrays handed out, final
-    observations included, are the environment's own buffers, valid until the next step.  ``info`` always holds,
+    ``copy=False`` (Gymnasium's flag of the same name) the arrays handed out (observations,
+    rewards, flags, ``info``'s arrays, final observations) are the environment's own buffers,
+    valid until the next step.  ``info`` always holds,
     for every env: ``"task"`` ``(B,)`` the task index (of the episode that was
     stepped), ``"picked"`` ``(B,)`` the picked object index or -1, ``"success"``
     ``(B,)`` bool.
@@ -235,7 +236,8 @@ class PickUpVectorEnv(VectorEnv):
         self._changed = np.full((b, 2), -1, dtype=np.int64)
         self._done = np.zeros(b, dtype=np.int64)
         self._ended = np.zeros(b, dtype=np.bool_)
-        """:func:`step_rooms`'s cells to redraw, rooms whose episode ended, and (with ``copy=False``) which."""
+        """:func:`step_rooms`'s cells to redraw, the indices of the rooms whose episode ended, and
+        (handed out as ``info["_final_obs"]`` with ``copy=False``) the mask of them."""
         self._out: dict[str, np.ndarray] | None = \
             None if copy else {name: np.empty(b, dtype) for name, dtype in self._outputs.items()}
         """With ``copy=False``, the step's outputs are buffers too."""
