@@ -173,7 +173,7 @@ class PickUpVectorEnv(VectorEnv):
     uint8`` cell codes (see :mod:`cerlla.env.render`; exactly ``FrameCodec().encode``
     of the frames) instead of ``"image"``, and no pixels are drawn at all.  With
     ``copy=False`` (Gymnasium's flag of the same name) the arrays handed out (observations,
-    rewards, flags, ``info``'s arrays, final observations) are the environment's own buffers,
+    rewards, flags, ``picked`` and ``success``, final observations) are the environment's own buffers,
     valid until the next step.  ``info`` always holds,
     for every env: ``"task"`` ``(B,)`` the task index (of the episode that was
     stepped), ``"picked"`` ``(B,)`` the picked object index or -1, ``"success"``
