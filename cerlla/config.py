@@ -7,6 +7,27 @@ import types
 import typing
 from dataclasses import MISSING, field, fields
 
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def precision_arg(what: str):
+    """The ``--precision`` field of a command whose ``what`` can compute in bfloat16."""
+    return arg("auto", f"bf16: {what} (the weights that learn, their optimizer state and the outputs "
+                       "stay float32): several times faster where the CPU has bfloat16 instructions; fp32; auto: "
+                       "bf16 where the CPU has them (AVX512-BF16 or AMX), else fp32", choices=PRECISIONS)
+
+
+def use_bf16(precision: str) -> bool:
+    """Whether ``--precision`` means bfloat16 here: ``bf16``, or ``auto`` on a CPU that computes in
+    bfloat16 natively (oneDNN's check: AVX512-BF16 or AMX; elsewhere it is emulated, slower than float32)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision is one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision != "auto":
+        return precision == "bf16"
+    import torch
+
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
 
 def arg(default, help: str, positional: bool = False, choices=None):
     """A config field with its ``--help`` text."""

@@ -65,7 +65,7 @@ class LoopConfig:
     eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
-    progress_every: float = arg(30.0, "seconds between progress lines between evaluations")
+    progress_every: float = arg(10.0, "seconds between progress lines between evaluations")
     resume: bool = arg(False, "continue the run in --out from its last checkpoint")
     overwrite: bool = arg(False, "start again in an --out that holds a run (its checkpoint and log are deleted)")
 
@@ -278,6 +278,8 @@ class OffPolicyTrainer:
             for name in (self.log_file, *self.extra_files):   # what a killed life before it left
                 path = self.out / name
                 shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+            progress(f"started {self.out}: {c.steps:,} steps, {c.num_envs} rooms, an update every "
+                     f"{c.steps_per_update} steps from step {c.learning_starts:,}")
         start, start_steps = time.perf_counter(), self.counter["train"]
         next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
         next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every

@@ -129,13 +129,14 @@ def test_progress_shows_between_evaluations_every_progress_every_seconds(tmp_pat
     lines = []
     BaselineTrainer(cfg).run(progress=lines.append)
     between = [line for line in lines if "last evaluation" in line]
-    assert len(lines) == 128 // 8 and len(between) == 128 // 8 - 2     # 8 envs; evaluations at 64, 128
+    assert lines[0].startswith(f"started {cfg.out}: 128 steps, 8 rooms")  # at once, before any step
+    assert len(lines) == 1 + 128 // 8 and len(between) == 128 // 8 - 2  # 8 envs; evaluations at 64, 128
     assert between[0].startswith("steps 8/128 ") and "last evaluation: not evaluated since start" in between[0]
     assert "last evaluation: success" in between[-1] and "ETA" in between[-1] and "steps/s" in between[-1]
     quiet, cfg = [], tiny(tmp_path / "b", 128)
     cfg.progress_every = 3600.0                                   # none between: the last step's line only
     BaselineTrainer(cfg).run(progress=quiet.append)
-    assert len(quiet) == 1 and quiet[0].startswith("steps 128/128 ") and "last evaluation" not in quiet[0]
+    assert len(quiet) == 2 and quiet[1].startswith("steps 128/128 ") and "last evaluation" not in quiet[1]
 
 
 @pytest.mark.slow

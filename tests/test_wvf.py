@@ -380,3 +380,51 @@ def test_pretraining_keeps_the_wvf_of_its_best_evaluation_and_overwrite_drops_it
     script = iter([0.1] * 4)
     cfg.overwrite = True
     assert Pretrainer(cfg).run(progress=lambda _: None)["best"]["env_steps"] == 128
+
+
+def test_the_agent_frame_is_the_shift_from_the_agents_cell_rotated_to_its_direction():
+    """One matrix product over (direction, cell) pairs gives what shifting by the soft cell and then
+    rotating by the soft direction gives; a sure pose gives each cell's geometric offset."""
+    from cerlla.wvf.network import NUM_CELLS, OFFSETS, ROTATE, SHIFT, SIDE, agent_frame
+
+    g = torch.Generator().manual_seed(0)
+    agent, occupied = torch.rand(8, 4, NUM_CELLS, generator=g), torch.rand(8, NUM_CELLS, generator=g)
+    offset, scene = agent_frame(agent, occupied)
+    where = agent.sum(1) / agent.sum((1, 2))[:, None]
+    facing = agent.sum(2) / agent.sum((1, 2))[:, None]
+    reference = torch.bmm(torch.einsum("bp,pco->bco", where, SHIFT), torch.einsum("bd,dij->bij", facing, ROTATE))
+    assert torch.allclose(offset, reference, atol=1e-6)
+    assert torch.allclose(scene, torch.einsum("bc,bco->bo", occupied, reference), atol=1e-5)
+    sure = torch.zeros(1, 4, NUM_CELLS)
+    sure[0, 1, 12] = 1.0                                  # the centre cell, facing down (Minigrid direction 1)
+    offset, _ = agent_frame(sure, torch.zeros(1, NUM_CELLS))
+    span = 2 * SIDE - 1
+    for c in range(NUM_CELLS):
+        dx, dy = c % SIDE - 2, c // SIDE - 2              # right and down of the agent in the room
+        ahead, right = dy, -dx                            # facing down: ahead is +y, its right is -x
+        assert offset[0, c].argmax() == (ahead + SIDE - 1) * span + right + SIDE - 1 and offset[0, c].sum() == 1
+    assert offset.shape == (1, NUM_CELLS, OFFSETS)
+
+
+def test_bf16_hidden_layers_keep_the_values_and_the_greedy_basis_actions():
+    """The shipped WVFs on 1,024 frames of random play: bfloat16 hidden layers move no value by
+    more than 0.02 (values span -2..1.9) and keep at least 95% of the basis tasks' greedy actions
+    (the rest are near-ties); the float32 outputs are untouched once the flag is off."""
+    from cerlla.env.vector import PickUpVectorEnv
+
+    net = load_wvf().network
+    env, rng, frames = PickUpVectorEnv(256), np.random.default_rng(0), []
+    obs, _ = env.reset(seed=1)
+    for _ in range(4):
+        frames.append(obs["image"].copy())
+        obs, *_ = env.step(rng.integers(0, 7, 256))
+    batch = torch.from_numpy(np.concatenate(frames))
+    with torch.no_grad():
+        exact = net(batch)
+        net.bf16 = True
+        fast = net(batch)
+        net.bf16 = False
+        again = net(batch)
+    assert fast.dtype == torch.float32 and (fast - exact).abs().max() < 0.02
+    assert (fast.argmax(-1) == exact.argmax(-1)).float().mean() > 0.95
+    assert torch.equal(again, exact)

@@ -30,9 +30,11 @@ OFFSETS = (2 * SIDE - 1) ** 2
 """Offsets between two cells inside the walls: 9 x 9 (-4..4 on each axis)."""
 
 
-def _offset_tables() -> tuple[torch.Tensor, torch.Tensor]:
+def _offset_tables() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``SHIFT (25, 25, 81)``: one-hot of the offset of cell c from cell p, in the agent's
-    frame once ``ROTATE (4, 81, 81)`` for its direction is applied (forward, then right)."""
+    frame once ``ROTATE (4, 81, 81)`` for its direction is applied (forward, then right);
+    ``POSE_OFFSET (4 * 25, 25 * 81)``: both at once, row ``d * 25 + p`` (the agent at cell p
+    facing d) holding the offset of every cell c from it, ``SHIFT[p] @ ROTATE[d]``."""
     dir_to_vec = [(1, 0), (0, 1), (-1, 0), (0, -1)]
     span = 2 * SIDE - 1
     shift = torch.zeros(SIDE * SIDE, SIDE * SIDE, OFFSETS)
@@ -47,10 +49,28 @@ def _offset_tables() -> tuple[torch.Tensor, torch.Tensor]:
             dx, dy = o % span - (SIDE - 1), o // span - (SIDE - 1)
             ahead, right = dx * fx + dy * fy, dx * rx + dy * ry
             rotate[d, o, (ahead + SIDE - 1) * span + right + SIDE - 1] = 1
-    return shift, rotate
+    pose_offset = torch.einsum("pco,doi->dpci", shift, rotate).reshape(4 * NUM_CELLS, NUM_CELLS * OFFSETS)
+    return shift, rotate, pose_offset
 
 
-SHIFT, ROTATE = _offset_tables()
+SHIFT, ROTATE, POSE_OFFSET = _offset_tables()
+
+
+def agent_frame(agent: torch.Tensor, occupied: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The room in the agent's frame, from the identity head's soft reading of it.
+
+    ``agent (B, 4, 25)``: p(the agent faces d at cell p); ``occupied (B, 25)``: p(cell c holds an
+    object).  Returns every cell's offset from the agent as a soft one-hot ``(B, 25, 81)`` (the
+    agent's cell and direction each normalised, their product weighing :data:`POSE_OFFSET`'s rows:
+    one matrix product) and the egocentric occupancy map ``(B, 81)``.
+    """
+    where = agent.sum(dim=1)
+    where = where / where.sum(dim=1, keepdim=True).clamp(min=1e-6)                    # (B, 25)
+    facing = agent.sum(dim=2)
+    facing = facing / facing.sum(dim=1, keepdim=True).clamp(min=1e-6)                 # (B, 4)
+    pose = (facing[:, :, None] * where[:, None, :]).flatten(1)                       # (B, 4 * 25)
+    offset = (pose @ POSE_OFFSET).view(-1, NUM_CELLS, OFFSETS)                        # (B, 25, 81)
+    return offset, (occupied[:, :, None] * offset).sum(dim=1)
 
 
 class WVFNetwork(nn.Module):
@@ -92,6 +112,10 @@ class WVFNetwork(nn.Module):
     def __init__(self, channels: int = 32, hidden: int = 256):
         super().__init__()
         self.config = {"channels": channels, "hidden": hidden}
+        self.bf16 = False
+        """Run the hidden layers of the value MLPs in bfloat16 (weights, outputs and gradients
+        stay float32): several times faster where the CPU has bfloat16 instructions (AVX512-BF16,
+        AMX; :func:`cerlla.config.use_bf16`), values within about 0.01.  Not saved with the weights."""
         self.pixels = nn.Conv2d(3, channels, kernel_size=TILE_SIZE, stride=TILE_SIZE)
         self.identity = nn.Conv2d(channels, NUM_KINDS, kernel_size=1)
         self.cell_values = nn.Sequential(nn.Linear(2 * OFFSETS, hidden), nn.ReLU(),
@@ -121,8 +145,15 @@ class WVFNetwork(nn.Module):
 
     def identity_logits(self, frames: torch.Tensor) -> torch.Tensor:
         """``(B, 56, 56, 3) uint8`` -> the identity logits ``(B, 23, 5, 5)`` of the cells inside the walls."""
-        image = frames.permute(0, 3, 1, 2).float().div_(255.0)
-        return self.identity(torch.relu(self.pixels(image))[:, :, INNER, INNER])
+        inner = slice(INNER.start * TILE_SIZE, INNER.stop * TILE_SIZE)       # the pixels of the cells inside the walls
+        image = frames[:, inner, inner].permute(0, 3, 1, 2).float().div_(255.0)
+        return self.identity(torch.relu(self.pixels(image)))
+
+    def mlp(self, layers: nn.Sequential, inputs: torch.Tensor) -> torch.Tensor:
+        """``layers`` on ``inputs``, the hidden ones in bfloat16 if :attr:`bf16` (the last in float32)."""
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            hidden = layers[:-1](inputs)
+        return layers[-1](hidden.float())
 
     def forward_with_identity(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Q ``(B, 2, 18, 7)`` and the identity logits ``(B, 23, 5, 5)``."""
@@ -130,17 +161,10 @@ class WVFNetwork(nn.Module):
         kinds = identity.softmax(dim=1).flatten(2)                                        # (B, 23, 25)
         cover = kinds[:, :NUM_OBJECTS].sum(dim=2).clamp(max=1.0)[:, None, :, None]      # (B, 1, 18, 1)
         occupied = kinds[:, :NUM_OBJECTS].sum(dim=1)                                      # (B, 25)
-        agent = kinds[:, AGENT_KIND:]                                                     # (B, 4, 25)
-        where = agent.sum(dim=1)
-        where = where / where.sum(dim=1, keepdim=True).clamp(min=1e-6)                    # (B, 25)
-        facing = agent.sum(dim=2)
-        facing = facing / facing.sum(dim=1, keepdim=True).clamp(min=1e-6)                 # (B, 4)
-        to_ego = torch.einsum("bd,dij->bij", facing, ROTATE)                              # (B, 81, 81)
-        offset = torch.bmm(torch.einsum("bp,pco->bco", where, SHIFT), to_ego)             # (B, 25, 81)
-        scene = torch.einsum("bc,bco->bo", occupied, offset)                              # (B, 81)
+        offset, scene = agent_frame(kinds[:, AGENT_KIND:], occupied)                      # (B, 25, 81), (B, 81)
         inputs = torch.cat([offset, scene[:, None].expand(-1, NUM_CELLS, -1)], dim=2)     # (B, 25, 162)
-        v_cells = self.cell_values(inputs).view(-1, NUM_CELLS, 2, NUM_ACTIONS).permute(0, 2, 3, 1)  # (B, 2, 7, 25)
-        v_absent = self.absent_values(scene).view(-1, 2, NUM_ACTIONS)                     # (B, 2, 7)
+        v_cells = self.mlp(self.cell_values, inputs).view(-1, NUM_CELLS, 2, NUM_ACTIONS).permute(0, 2, 3, 1)
+        v_absent = self.mlp(self.absent_values, scene).view(-1, 2, NUM_ACTIONS)           # (B, 2, 7)
         kind = identity.argmax(dim=1).flatten(1)[:, None, None].expand(-1, 2, NUM_ACTIONS, -1)  # (B, 2, 7, 25)
         best = torch.full(kind.shape[:3] + (NUM_KINDS,), -torch.inf).scatter_reduce(
             3, kind, v_cells, reduce="amax")                                              # (B, 2, 7, 23)
