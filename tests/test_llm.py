@@ -390,6 +390,41 @@ def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, l
 
 
 @pytest.mark.slow
+def test_a_bf16_trunk_keeps_the_parses_and_fine_tunes_to_reproduce_the_store(tmp_path, local):
+    """``bf16``: the frozen blocks are stored in bfloat16 (the trained ones stay float32), the
+    model's parses and expression likelihoods are the float32 model's within bfloat16 rounding,
+    and fine-tuning under autocast teaches it the stored pairs as in float32."""
+    import torch
+
+    from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.store import Example, ExampleStore
+
+    store = ExampleStore(tmp_path / "examples.jsonl")
+    pairs = [("pick up a red ball", "Symbol_3 & Symbol_7"), ("pick up a key", "Symbol_1"),
+             ("pick up a box that is not yellow", "~Symbol_5 & Symbol_0")]
+    for instruction, expression in pairs:
+        store.add(Example(instruction, expression, 1.0, 0))
+    fp32 = FinetunedParser(local, store, layers=6)
+    model = LocalModel(progress=lambda m: None)            # trained in place: not the shared one
+    bf16 = FinetunedParser(model, store, layers=6, bf16=True)
+    blocks = model.model.model.layers
+    assert {w.dtype for b in blocks[:bf16.frozen] for w in b.parameters()} == {torch.bfloat16}
+    assert {w.dtype for w in bf16.trained()} == {torch.float32}
+    sentences = [i for i, _ in pairs] + ["fetch anything but a purple box"]
+    assert bf16.greedy(sentences) == fp32.greedy(sentences)
+    expressions = ["Symbol_3 & Symbol_7", "Symbol_1", "~Symbol_5 & Symbol_0"]
+    scores = torch.tensor(bf16.log_likelihoods("pick up a red ball", expressions))
+    assert torch.allclose(scores, torch.tensor(fp32.log_likelihoods("pick up a red ball", expressions)), rtol=0.02)
+    assert not bf16.reproduces(pairs)
+    for _ in range(6):
+        bf16.fit()
+        if bf16.reproduces(pairs):
+            break
+    assert bf16.reproduces(pairs)
+    assert bf16.greedy([i for i, _ in pairs]) == [e for _, e in pairs]
+
+
+@pytest.mark.slow
 def test_augmented_fine_tuning_trains_on_pairs_made_by_substitution(tmp_path):
     """``augment``: the store's substitutions ("a red ball" -> ``A & C`` and "a key" -> ``D``
     make "a red key" -> ``A & D``) are made once per change of the store and fill half of

@@ -59,6 +59,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cerlla.config import use_bf16
 from cerlla.domain.expression import SYMBOLS, Expr, length, parse
 from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import Task
@@ -149,7 +150,8 @@ class Learner:
         if self.cfg.finetune and isinstance(self.llm, LocalModel):     # (finetune without it was refused above)
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
                                           constrained=self.cfg.constrained, prefixes=self.cfg.prefixes,
-                                          seed=cfg.seed, layers=self.cfg.finetune_layers, augment=self.cfg.augment)
+                                          seed=cfg.seed, layers=self.cfg.finetune_layers, augment=self.cfg.augment,
+                                          bf16=use_bf16(self.cfg.precision))
         else:
             self.parser = InContextParser(self.llm, self.store, constrained=self.cfg.constrained)
         self.rng = np.random.default_rng(cfg.seed)

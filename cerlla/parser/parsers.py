@@ -71,6 +71,27 @@ def top_level_prefixes(expression: str) -> list[str]:
     return out + [expression.strip()]
 
 
+def _into_bf16(block, args, kwargs):
+    """A frozen block's forward pre-hook: its floating-point inputs (hidden states, rotary tables,
+    an additive attention mask) in bfloat16."""
+    def cast(value):
+        if isinstance(value, tuple):
+            return tuple(cast(v) for v in value)
+        return value.to(torch.bfloat16) if torch.is_tensor(value) and value.is_floating_point() else value
+    return cast(args), {k: cast(v) for k, v in kwargs.items()}
+
+
+def bf16_blocks(blocks) -> None:
+    """Store transformer ``blocks`` in bfloat16 and run them so, each taking its inputs in bfloat16
+    and giving its hidden states back in float32: a frozen trunk reads half the memory per token
+    and multiplies in the CPU's bfloat16 instructions, wherever the model is run from (its own
+    forward, :func:`run_blocks`, ``generate``)."""
+    for block in blocks:
+        block.to(torch.bfloat16)
+        block.register_forward_pre_hook(_into_bf16, with_kwargs=True)
+        block.register_forward_hook(lambda _block, _args, out: out.float())
+
+
 def run_blocks(model, hidden: torch.Tensor, blocks) -> torch.Tensor:
     """``hidden`` ``(rows, tokens, width)``, right-padded, through transformer ``blocks`` of the
     base ``model`` (causal attention, positions from 0)."""
@@ -94,6 +115,10 @@ class FinetunedParser:
     (:meth:`trunk_states`); each step runs just the trained blocks, and the
     vocabulary projection only at the expression's positions, the ones with a loss.
 
+    With ``bf16`` the frozen blocks are stored and run in bfloat16 (:func:`bf16_blocks`) and the
+    trained ones fine-tune under bfloat16 autocast (their weights and AdamW state float32);
+    decoding and the reproduction checks run the trained blocks in float32.
+
     Args:
         llm: the local model (trained in place).
         layers: train only the top ``layers`` transformer blocks (0: every weight).
@@ -104,7 +129,7 @@ class FinetunedParser:
 
     def __init__(self, llm: LocalModel, store: ExampleStore, lr: float = 3e-4, steps: int = 12,
                  batch_size: int = 8, constrained: bool = True, prefixes: bool = True, seed: int = 0,
-                 layers: int = 0, augment: bool = False):
+                 layers: int = 0, augment: bool = False, bf16: bool = False):
         if not isinstance(llm, LocalModel):
             raise ValueError("the cerlla protocol fine-tunes the local model; use --protocol paper with openai:MODEL")
         self.llm, self.store = llm, store
@@ -115,6 +140,9 @@ class FinetunedParser:
         blocks = llm.model.model.layers
         self.frozen = len(blocks) - layers if layers else 0
         """Number of frozen blocks at the bottom (their output is cached per pair)."""
+        self.bf16 = bf16
+        if bf16:
+            bf16_blocks(blocks[:self.frozen])
         trained = list(llm.model.parameters())
         if layers:
             for weight in trained:
@@ -224,8 +252,9 @@ class FinetunedParser:
                 batch[-half:] = [made[i] for i in pick]
             lead = [newest[i] for i in torch.randperm(len(newest), generator=self.generator)[:self.batch_size // 2]]
             batch[:len(lead)] = lead
-            logits, targets, _ = self.target_logits(batch)
-            loss = torch.nn.functional.cross_entropy(logits, targets)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                logits, targets, _ = self.target_logits(batch)
+            loss = torch.nn.functional.cross_entropy(logits.float(), targets)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Any
 
-from cerlla.config import arg
+from cerlla.config import arg, precision_arg
 from cerlla.domain.families import SPLITS
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.search import MAX_LEAVES
@@ -20,7 +20,7 @@ GOAL_WAVE = 8
 """Episodes played at once by goal verification (``verify="goals"``)."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
-LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "finetune_rounds": 4}
+LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "finetune_rounds": 4, "precision": "fp32"}
 """What a run saved before a setting existed ran with, where that is not today's default."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
@@ -100,6 +100,8 @@ class LearnConfig:
                                   "reproduces the new examples and a sample of the others (4 before 2026-12-18 "
                                   "evening; the evaluations' consolidation still checks every stored example)")
     finetune_layers: int = arg(6, "cerlla: fine-tune the top N transformer blocks only (0: all weights)")
+    precision: str = precision_arg("cerlla: the language model's frozen blocks stored and run in bfloat16, the "
+                                   "fine-tuned ones trained under bfloat16 autocast")
     augment: bool = arg(True, "cerlla: half of each fine-tuning batch is pairs made from the store by swapping a "
                                "word and its symbol for another of its kind (ExampleStore.substitutions)")
     focus_unsolved: bool = arg(True, "cerlla: draw learning tasks among those without a verified example while any remain")

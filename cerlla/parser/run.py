@@ -8,7 +8,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-from cerlla.config import check_values
+from cerlla.config import check_values, use_bf16
 from cerlla.domain.expression import parse
 from cerlla.domain.tasks import Task
 from cerlla.io import CheckpointError, check_sidecar
@@ -183,7 +183,8 @@ def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
         if saved is None:
             raise FileNotFoundError(f"{run} has no fine-tuned parser yet ({PARSER_DIR}/ is written at its first "
                                     "evaluation and when the run ends)")
-        parser = FinetunedParser(LocalModel(path=saved), store, constrained=cfg.constrained)
+        parser = FinetunedParser(LocalModel(path=saved), store, constrained=cfg.constrained,
+                                 layers=cfg.finetune_layers, bf16=use_bf16(cfg.precision))   # as the run ran it
     else:
         parser = InContextParser(make_model(cfg.llm, cfg.base_url, timeout=cfg.timeout), store,
                                  constrained=cfg.constrained)
