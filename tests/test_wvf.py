@@ -406,11 +406,27 @@ def test_the_agent_frame_is_the_shift_from_the_agents_cell_rotated_to_its_direct
     assert offset.shape == (1, NUM_CELLS, OFFSETS)
 
 
-def test_bf16_hidden_layers_keep_the_values_and_the_greedy_basis_actions():
-    """The shipped WVFs on 1,024 frames of random play: bfloat16 hidden layers move no value by
-    more than 0.02 (values span -2..1.9) and keep at least 95% of the basis tasks' greedy actions
-    (the rest are near-ties); the float32 outputs are untouched once the flag is off."""
+def test_cell_values_computed_at_object_cells_only_are_the_dense_networks_values_and_gradients():
+    """Q reads the cell-value MLP only where the most likely kind is an object, so running it
+    there alone gives, on the shipped WVFs and 1,024 frames of random play, the values of the
+    dense reference (the MLP at all 25 cells, the max over the cells of each kind) and its
+    gradients."""
     from cerlla.env.vector import PickUpVectorEnv
+    from cerlla.wvf.network import AGENT_KIND, NUM_CELLS, NUM_KINDS, NUM_OBJECTS, agent_frame
+
+    def dense(net, frames):
+        identity = net.identity_logits(frames)
+        kinds = identity.softmax(dim=1).flatten(2)
+        cover = kinds[:, :NUM_OBJECTS].sum(dim=2).clamp(max=1.0)[:, None, :, None]
+        offset, scene = agent_frame(kinds[:, AGENT_KIND:], kinds[:, :NUM_OBJECTS].sum(dim=1))
+        inputs = torch.cat([offset, scene[:, None].expand(-1, NUM_CELLS, -1)], dim=2)
+        v_cells = net.cell_values(inputs).view(-1, NUM_CELLS, 2, 7).permute(0, 2, 3, 1)        # (B, 2, 7, 25)
+        v_absent = net.absent_values(scene).view(-1, 2, 7)
+        kind = identity.argmax(dim=1).flatten(1)[:, None, None].expand(-1, 2, 7, -1)
+        best = torch.full(kind.shape[:3] + (NUM_KINDS,), -torch.inf).scatter_reduce(3, kind, v_cells, reduce="amax")
+        best = best[..., :NUM_OBJECTS].transpose(2, 3)
+        selected = torch.where(best.isinf(), v_absent[:, :, None], best)
+        return cover * selected + (1 - cover) * v_absent[:, :, None]
 
     net = load_wvf().network
     env, rng, frames = PickUpVectorEnv(256), np.random.default_rng(0), []
@@ -419,12 +435,13 @@ def test_bf16_hidden_layers_keep_the_values_and_the_greedy_basis_actions():
         frames.append(obs["image"].copy())
         obs, *_ = env.step(rng.integers(0, 7, 256))
     batch = torch.from_numpy(np.concatenate(frames))
-    with torch.no_grad():
-        exact = net(batch)
-        net.bf16 = True
-        fast = net(batch)
-        net.bf16 = False
-        again = net(batch)
-    assert fast.dtype == torch.float32 and (fast - exact).abs().max() < 0.02
-    assert (fast.argmax(-1) == exact.argmax(-1)).float().mean() > 0.95
-    assert torch.equal(again, exact)
+    grads = []
+    for forward in (net, lambda frames: dense(net, frames)):
+        net.zero_grad()
+        q = forward(batch)
+        (q * torch.linspace(-1, 1, q.numel()).view_as(q)).sum().backward()
+        grads.append((q.detach(), [w.grad.clone() for w in net.parameters()]))
+    (sparse_q, sparse_grads), (dense_q, dense_grads) = grads
+    assert torch.allclose(sparse_q, dense_q, atol=1e-6)
+    for a, b in zip(sparse_grads, dense_grads):
+        assert (a - b).abs().max() <= 1e-4 * b.abs().max()          # float32 sums in another order

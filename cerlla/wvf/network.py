@@ -92,7 +92,9 @@ class WVFNetwork(nn.Module):
       offsets hold an object), ``(B, 81)``;
     - ``cell_values``: an MLP, the same for every cell ``c``, from c's offset
       and the occupancy map: ``V_c(task, a)``, the action values *if the goal
-      were the object at c*, ``(B, 2, 7, 25)``; ``absent_values``, from the
+      were the object at c*, computed only at the cells whose most likely kind
+      is an object (the only ones Q reads: about 5 of the 25), ``(n, 2 * 7)``;
+      ``absent_values``, from the
       occupancy map: ``V_absent(task, a)``, the values when no goal object is
       in the room;
     - ``Q(s, task, g, a) = cover_g * max_{c holds a g} V_c(task, a) + (1 - cover_g) * V_absent(task, a)``,
@@ -112,10 +114,6 @@ class WVFNetwork(nn.Module):
     def __init__(self, channels: int = 32, hidden: int = 256):
         super().__init__()
         self.config = {"channels": channels, "hidden": hidden}
-        self.bf16 = False
-        """Run the hidden layers of the value MLPs in bfloat16 (weights, outputs and gradients
-        stay float32): several times faster where the CPU has bfloat16 instructions (AVX512-BF16,
-        AMX; :func:`cerlla.config.use_bf16`), values within about 0.01.  Not saved with the weights."""
         self.pixels = nn.Conv2d(3, channels, kernel_size=TILE_SIZE, stride=TILE_SIZE)
         self.identity = nn.Conv2d(channels, NUM_KINDS, kernel_size=1)
         self.cell_values = nn.Sequential(nn.Linear(2 * OFFSETS, hidden), nn.ReLU(),
@@ -149,12 +147,6 @@ class WVFNetwork(nn.Module):
         image = frames[:, inner, inner].permute(0, 3, 1, 2).float().div_(255.0)
         return self.identity(torch.relu(self.pixels(image)))
 
-    def mlp(self, layers: nn.Sequential, inputs: torch.Tensor) -> torch.Tensor:
-        """``layers`` on ``inputs``, the hidden ones in bfloat16 if :attr:`bf16` (the last in float32)."""
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            hidden = layers[:-1](inputs)
-        return layers[-1](hidden.float())
-
     def forward_with_identity(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Q ``(B, 2, 18, 7)`` and the identity logits ``(B, 23, 5, 5)``."""
         identity = self.identity_logits(frames)
@@ -162,12 +154,14 @@ class WVFNetwork(nn.Module):
         cover = kinds[:, :NUM_OBJECTS].sum(dim=2).clamp(max=1.0)[:, None, :, None]      # (B, 1, 18, 1)
         occupied = kinds[:, :NUM_OBJECTS].sum(dim=1)                                      # (B, 25)
         offset, scene = agent_frame(kinds[:, AGENT_KIND:], occupied)                      # (B, 25, 81), (B, 81)
-        inputs = torch.cat([offset, scene[:, None].expand(-1, NUM_CELLS, -1)], dim=2)     # (B, 25, 162)
-        v_cells = self.mlp(self.cell_values, inputs).view(-1, NUM_CELLS, 2, NUM_ACTIONS).permute(0, 2, 3, 1)
-        v_absent = self.mlp(self.absent_values, scene).view(-1, 2, NUM_ACTIONS)           # (B, 2, 7)
-        kind = identity.argmax(dim=1).flatten(1)[:, None, None].expand(-1, 2, NUM_ACTIONS, -1)  # (B, 2, 7, 25)
-        best = torch.full(kind.shape[:3] + (NUM_KINDS,), -torch.inf).scatter_reduce(
-            3, kind, v_cells, reduce="amax")                                              # (B, 2, 7, 23)
-        best = best[..., :NUM_OBJECTS].transpose(2, 3)                                     # (B, 2, 18, 7)
+        kind = identity.argmax(dim=1).flatten(1)                                          # (B, 25)
+        frame, cell = torch.nonzero(kind < NUM_OBJECTS, as_tuple=True)                    # the n object cells
+        inputs = torch.cat([offset[frame, cell], scene[frame]], dim=1)                    # (n, 162)
+        v_cells = self.cell_values(inputs)                                      # (n, 14)
+        v_absent = self.absent_values(scene).view(-1, 2, NUM_ACTIONS)           # (B, 2, 7)
+        slot = (frame * NUM_OBJECTS + kind[frame, cell])[:, None].expand(-1, 2 * NUM_ACTIONS)
+        best = torch.full((len(frames) * NUM_OBJECTS, 2 * NUM_ACTIONS), -torch.inf).scatter_reduce(
+            0, slot, v_cells, reduce="amax")                                              # (B * 18, 14)
+        best = best.view(-1, NUM_OBJECTS, 2, NUM_ACTIONS).transpose(1, 2)                 # (B, 2, 18, 7)
         selected = torch.where(best.isinf(), v_absent[:, :, None], best)
         return cover * selected + (1 - cover) * v_absent[:, :, None], identity

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cerlla.config import arg, precision_arg, use_bf16
+from cerlla.config import arg
 from cerlla.domain.attributes import ATTRIBUTES, NUM_OBJECTS, attribute_mask
 from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
 from cerlla.env.render import FrameCodec
@@ -84,7 +84,6 @@ class PretrainConfig(LoopConfig):
     augment: bool = arg(True, "show each sampled transition under a random one of the room's 8 symmetries")
     channels: int = arg(32, "convolution channels")
     hidden: int = arg(256, "hidden units of the value MLPs")
-    precision: str = precision_arg("the value MLPs' hidden layers in bfloat16")
 
 
 class Replay:
@@ -269,7 +268,6 @@ class Pretrainer(OffPolicyTrainer):
         self.online.init_values(never_ending_value(cfg.gamma))
         self.target = WVFNetwork(cfg.channels, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
-        self.online.bf16 = self.target.bf16 = use_bf16(cfg.precision)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
         self.replay = Replay(cfg.buffer_size, cfg.num_envs)
         self.codec = FrameCodec()
