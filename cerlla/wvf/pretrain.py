@@ -66,12 +66,12 @@ LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "basis_mean",
 class PretrainConfig(LoopConfig):
     """Pretrain the min and max task world value functions (DQN, all-goal targets)."""
 
-    steps: int = arg(100_000, "environment steps of experience")
+    steps: int = arg(50_000, "environment steps of experience")
     seed: int = arg(0, "random seed (also draws the hidden symbol-to-attribute map)")
     out: str = arg("runs/wvf", "run directory: checkpoints, log.csv, curve.png")
     num_envs: int = arg(64, "rooms stepped together")
-    steps_per_update: int = arg(8, "environment steps per gradient update")
-    batch_size: int = arg(256, "transitions per gradient update")
+    steps_per_update: int = arg(16, "environment steps per gradient update")
+    batch_size: int = arg(512, "transitions per gradient update")
     lr: float = arg(5e-4, "Adam learning rate")
     gamma: float = arg(0.9, "discount")
     penalty: float = arg(-2.0, "r-bar_MIN: reward for ending at a goal other than the intended one; "
@@ -84,6 +84,10 @@ class PretrainConfig(LoopConfig):
     augment: bool = arg(True, "show each sampled transition under a random one of the room's 8 symmetries")
     channels: int = arg(32, "convolution channels")
     hidden: int = arg(256, "hidden units of the value MLPs")
+    epsilon_decay_steps: int = arg(50_000, "environment steps over which epsilon decays linearly")
+    eval_every: int = arg(12_500, "environment steps between evaluations (their steps are counted apart)")
+    eval_episodes: int = arg(1000, "episodes per basis task at each evaluation (1,000: the target's measure, ~5 s)")
+    checkpoint_every: int = arg(12_500, "environment steps between checkpoints")
 
 
 class Replay:
