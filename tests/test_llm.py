@@ -9,6 +9,14 @@ from cerlla.parser.prompt import sentence_prompt
 
 @pytest.fixture(scope="module")
 def local():
+    """The model the learning tests share (they fine-tune it, and cast its trunk to bfloat16 where
+    the CPU has the instructions, in place)."""
+    return LocalModel(progress=lambda m: None)
+
+
+@pytest.fixture(scope="module")
+def float32():
+    """A float32 model no test trains or casts: for the checks that two float32 paths agree."""
     return LocalModel(progress=lambda m: None)
 
 
@@ -73,19 +81,19 @@ def generate_greedy(local, prompts, max_new_tokens, constrained):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("constrained", [True, False])
-def test_one_pass_decoding_agrees_with_transformers_generate(local, constrained):
+def test_one_pass_decoding_agrees_with_transformers_generate(float32, constrained):
     """The project's decoder (prompt run once, rows leaving at EOS, a restricted vocabulary
     projection when constrained): its batched greedy parses (prompts of different lengths,
     left-padded) and the greedy row of a beam are transformers' greedy completions."""
     prompts = ["Sentence: pick up a red ball\nExpression:", "Sentence: pick up a box that is not yellow\nExpression:",
                "What is the capital of France?"]
-    reference = generate_greedy(local, prompts, 12, constrained)
-    assert local.greedy_batch(prompts, max_new_tokens=12, constrained=constrained) == reference
-    assert local.greedy_batch(prompts, max_new_tokens=12, constrained=constrained, batch_size=2) == reference
+    reference = generate_greedy(float32, prompts, 12, constrained)
+    assert float32.greedy_batch(prompts, max_new_tokens=12, constrained=constrained) == reference
+    assert float32.greedy_batch(prompts, max_new_tokens=12, constrained=constrained, batch_size=2) == reference
     for prompt, expected in zip(prompts, reference):
-        beam = local.complete(prompt, 4, 1.0, max_new_tokens=12, constrained=constrained, greedy_first=True)
+        beam = float32.complete(prompt, 4, 1.0, max_new_tokens=12, constrained=constrained, greedy_first=True)
         assert len(beam) == 5 and beam[0] == expected
-        assert local.complete(prompt, 3, 0.0, max_new_tokens=12, constrained=constrained) == [expected] * 3
+        assert float32.complete(prompt, 3, 0.0, max_new_tokens=12, constrained=constrained) == [expected] * 3
 
 
 @pytest.mark.slow
@@ -390,7 +398,7 @@ def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, l
 
 
 @pytest.mark.slow
-def test_a_bf16_trunk_keeps_the_parses_and_fine_tunes_to_reproduce_the_store(tmp_path, local):
+def test_a_bf16_trunk_keeps_the_parses_and_fine_tunes_to_reproduce_the_store(tmp_path, float32):
     """``bf16``: the frozen blocks are stored in bfloat16 (the trained ones stay float32), the
     model's parses and expression likelihoods are the float32 model's within bfloat16 rounding,
     and fine-tuning under autocast teaches it the stored pairs as in float32."""
@@ -404,7 +412,7 @@ def test_a_bf16_trunk_keeps_the_parses_and_fine_tunes_to_reproduce_the_store(tmp
              ("pick up a box that is not yellow", "~Symbol_5 & Symbol_0")]
     for instruction, expression in pairs:
         store.add(Example(instruction, expression, 1.0, 0))
-    fp32 = FinetunedParser(local, store, layers=6)
+    fp32 = FinetunedParser(float32, store, layers=6)
     model = LocalModel(progress=lambda m: None)            # trained in place: not the shared one
     bf16 = FinetunedParser(model, store, layers=6, bf16=True)
     blocks = model.model.model.layers
@@ -515,7 +523,7 @@ def test_a_task_with_one_word_new_to_the_store_gets_the_atom_pairs_at_once(tmp_p
 
 
 @pytest.mark.slow
-def test_expression_likelihoods_from_one_prompt_pass_are_the_teacher_forced_ones(tmp_path, local):
+def test_expression_likelihoods_from_one_prompt_pass_are_the_teacher_forced_ones(tmp_path, float32):
     """``log_likelihoods`` (the prompt once, its cache shared) gives each expression the summed
     log-probability that a teacher-forced pass over prompt and expression gives it; ``likeliest``
     is the highest."""
@@ -524,7 +532,7 @@ def test_expression_likelihoods_from_one_prompt_pass_are_the_teacher_forced_ones
     from cerlla.parser.parsers import FinetunedParser
     from cerlla.parser.store import ExampleStore
 
-    parser = FinetunedParser(local, ExampleStore(), layers=6)
+    parser = FinetunedParser(float32, ExampleStore(), layers=6)
     sentence = "pick up a blue key or a green box"
     texts = ["Symbol_2 & Symbol_3 | Symbol_8 & Symbol_5", "(Symbol_2 | Symbol_5) & (Symbol_8 | Symbol_3)", "Symbol_1"]
     logits, targets, row = parser.target_logits([(sentence, t) for t in texts])

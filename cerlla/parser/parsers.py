@@ -87,6 +87,8 @@ def bf16_blocks(blocks) -> None:
     and multiplies in the CPU's bfloat16 instructions, wherever the model is run from (its own
     forward, :func:`run_blocks`, ``generate``)."""
     for block in blocks:
+        if next(block.parameters()).dtype == torch.bfloat16:
+            continue                                   # cast already (a second parser on the same model)
         block.to(torch.bfloat16)
         block.register_forward_pre_hook(_into_bf16, with_kwargs=True)
         block.register_forward_hook(lambda _block, _args, out: out.float())
