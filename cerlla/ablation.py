@@ -22,7 +22,7 @@ import numpy as np
 from cerlla.config import arg
 from cerlla.parser.protocol import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD, RATE_ONLY
 from cerlla.parser.run import STATE_FILE
-from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend, run_trials
+from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend, run_trials, seeds_arg, trial_seeds
 
 
 def variant_flags() -> dict[str, list[str]]:
@@ -57,7 +57,7 @@ class AblationConfig:
                                         "(default: every task of the family)")
     steps: int = arg(150_000, "each run's budget of validation steps")
     trials: int = arg(1, "seeds per variant (0..N-1)")
-    seeds: str | None = arg(None, "comma-separated seeds to run instead of 0..trials-1 (adds seeds to a table)")
+    seeds: str | None = seeds_arg()
     eval_episodes: int = arg(100, "episodes per task at the start and end evaluations")
     jobs: int = arg(1, "runs at once (each gets cores / jobs threads)")
     backend: str = backend_arg()
@@ -73,7 +73,7 @@ def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
     unknown = sorted(set(names) - set(flags))
     if unknown:
         raise ValueError(f"unknown variants {', '.join(unknown)}: choose among {', '.join(flags)}")
-    seeds = [int(s) for s in cfg.seeds.split(",")] if cfg.seeds else list(range(cfg.trials))
+    seeds = trial_seeds(cfg.trials, cfg.seeds)
     check_backend(cfg.backend, cfg.address)
     out = Path(cfg.out)
     trials = []

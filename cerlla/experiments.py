@@ -33,7 +33,16 @@ import numpy as np
 
 from cerlla.baseline import VIEWS
 from cerlla.config import arg
-from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend, run_trials, unfinished
+from cerlla.trials import (
+    SUMMARY_FILE,
+    address_arg,
+    backend_arg,
+    check_backend,
+    run_trials,
+    seeds_arg,
+    trial_seeds,
+    unfinished,
+)
 
 AGENTS = ("cerlla", "oracle", "baseline", "lm-baseline")
 BASELINE_ENCODERS = {"baseline": "gru", "lm-baseline": "mpnet"}
@@ -49,7 +58,8 @@ class ExperimentConfig:
                     positional=True, choices=KINDS)
     agents: str = arg(",".join(AGENTS), "comma-separated agents: " + ", ".join(AGENTS))
     family: str = arg("paper", "task family of every agent: 'paper', 'extended' or a JSON/JSONL task file")
-    trials: int = arg(3, "trials per agent (seeds 0..N-1)")
+    trials: int = arg(3, "trials per agent (seeds 0..N-1, or those of --seeds)")
+    seeds: str | None = seeds_arg()
     cerlla_steps: int = arg(150_000, "CERLLA's budget of environment steps after pretraining")
     baseline_steps: int = arg(200_000, "each baseline's budget of environment steps (paper: 21M)")
     eval_every: int = arg(25_000, "environment steps between evaluations on all tasks, for every agent")
@@ -138,8 +148,11 @@ def run_experiment(cfg: ExperimentConfig, progress=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     lock = claim_run_dir(out)                                # a second experiment on the same --out is refused
     try:
-        atomic_write_text(out / "experiment.json", json.dumps({"kind": cfg.kind, "agents": agents, "trials": cfg.trials,
-                                                               "baseline_view": cfg.baseline_view}))
+        record = out / "experiment.json"                     # seeds added by a later run join the earlier ones
+        earlier = json.loads(record.read_text()).get("seeds", []) if record.exists() else []
+        seeds = sorted(set(earlier) | set(trial_seeds(cfg.trials, cfg.seeds)))
+        atomic_write_text(record, json.dumps({"kind": cfg.kind, "agents": agents, "seeds": seeds,
+                                              "baseline_view": cfg.baseline_view}))
         run_trials(trials, cfg.jobs, cfg.resume, progress, cfg.backend, cfg.address)
     finally:
         lock.close()
@@ -156,7 +169,8 @@ def experiment_trials(cfg: ExperimentConfig, agents: list[str], out: Path) -> li
         view = sorted(views - {cfg.baseline_view})[0]
         raise ValueError(f"{out}'s baselines see the {view!r} view: pass --baseline-view {view}, or another --out")
     trials = [(f"{agent} trial {seed}", run_dir, trial_command(cfg, agent, seed, run_dir))   # seed by seed, so
-              for seed in range(cfg.trials) for agent in agents if agent != "oracle"        # a cut run has every
+              for seed in trial_seeds(cfg.trials, cfg.seeds)                                 # a cut run has every
+              for agent in agents if agent != "oracle"
               for run_dir in [out / agent / f"trial-{seed}"]]                               # agent's first trials
     unfinished(trials, cfg.resume)
     return trials

@@ -49,6 +49,27 @@ def address_arg():
                      "instance on this machine)")
 
 
+def seeds_arg():
+    return arg(None, "comma-separated seeds to run instead of 0..trials-1, e.g. evaluation seeds written down before "
+                     "the run (trials added to an experiment directory join its figures)")
+
+
+def trial_seeds(trials: int, seeds: str | None) -> list[int]:
+    """The seeds of the trials: those of ``--seeds`` ("131,132"), else ``0..trials-1``; a ValueError
+    names an entry that is not a non-negative integer, or a repeated one."""
+    if not seeds:
+        return list(range(trials))
+    entries = [s.strip() for s in seeds.split(",")]
+    bad = [s for s in entries if not s.isdigit()]
+    if bad:
+        raise ValueError(f"--seeds: {bad[0]!r} is not a seed (a non-negative integer); expected e.g. --seeds 131,132,133")
+    values = [int(s) for s in entries]
+    repeated = sorted({v for v in values if values.count(v) > 1})
+    if repeated:
+        raise ValueError(f"--seeds: seed {repeated[0]} is given twice")
+    return values
+
+
 def usable_cores() -> int:
     """The cores this process may run on (its CPU affinity where the system has one)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

@@ -178,6 +178,25 @@ def test_baseline_args_reach_every_baseline_trial_and_the_view_is_the_experiment
     assert not (tmp_path / "baseline").exists()
 
 
+def test_seeds_name_the_trials_and_bad_seeds_are_refused_before_any_trial(tmp_path):
+    """``--seeds 131,133`` runs those seeds (evaluation seeds written down before the run) in
+    ``AGENT/trial-SEED``, each with its own ``--seed``; an entry that is not a seed, or one given
+    twice, is an error that names it."""
+    from cerlla.experiments import experiment_trials
+    from cerlla.trials import trial_seeds
+
+    cfg = tiny(tmp_path, agents="cerlla,baseline", seeds="131, 133")
+    trials = experiment_trials(cfg, ["cerlla", "baseline"], tmp_path)
+    assert [(run.relative_to(tmp_path).as_posix(), command[command.index("--seed") + 1])
+            for _, run, command in trials] == [("cerlla/trial-131", "131"), ("baseline/trial-131", "131"),
+                                               ("cerlla/trial-133", "133"), ("baseline/trial-133", "133")]
+    assert trial_seeds(3, None) == [0, 1, 2] and trial_seeds(3, "") == [0, 1, 2]
+    for bad, message in (("1,x", "'x' is not a seed"), ("2,-1", "'-1' is not a seed"), ("2,2", "seed 2 is given twice")):
+        with pytest.raises(ValueError, match=message):
+            run_experiment(tiny(tmp_path, seeds=bad), progress=lambda _: None)
+    assert not (tmp_path / "baseline").exists()
+
+
 @pytest.mark.slow
 def test_cerlla_may_be_evaluated_more_often_than_the_baselines(tmp_path):
     from cerlla.experiments import trial_command
