@@ -216,6 +216,41 @@ def test_goal_verification_settles_exact_goal_sets_without_the_hidden_symbol_map
 
 
 @pytest.mark.slow
+def test_a_goal_set_the_store_holds_for_another_instruction_passes_its_own_check_on_one_won_episode(tmp_path, local):
+    """``pooled_confirm``: with no rival left, a candidate whose goal set the store already holds
+    for another instruction is kept after one won episode of its own; a goal set the store holds
+    only for this instruction, or any with ``--no-pooled-confirm``, plays ``GOAL_CONFIRM``."""
+    from cerlla.domain.expression import parse as parse_expression
+    from cerlla.domain.tasks import Task
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.store import Example
+
+    task = Task("grab a red key", "red & key")
+
+    def own_check(name: str, stored_for: str, pooled: bool) -> tuple[int, int]:
+        cfg = LearnConfig(task_ids="0", steps=30_000, seed=0, out=str(tmp_path / name), eval_every=10**9,
+                          eval_episodes=10, verify="goals", pooled_confirm=pooled)
+        learner = Learner(cfg, progress=lambda m: None, llm=local)
+        symbol = {attribute: s for s, attribute in learner.wvf.symbol_map.items()}   # the test's own knowledge
+        text = f"{symbol['red']} & {symbol['key']}"
+        tree = parse_expression(text)
+        learner.store.add(Example(stored_for, text, 1.0, 0))
+        example = learner.verified_by_goals(task, [(text, tree, learner.wvf.goal_signature(tree), [text])])
+        assert example is not None and learner.wvf.goal_signature(parse_expression(example.expression)) == \
+            task.goal_mask
+        labels = learner.labels[task.instruction]
+        return learner.counter["validate"], labels.right
+
+    pooled_steps, right = own_check("pooled", "pick up the red key", pooled=True)
+    own_steps, _ = own_check("own", "grab a red key", pooled=True)
+    off_steps, _ = own_check("off", "pick up the red key", pooled=False)
+    assert right == task.goal_mask                         # its one won episode picked the red key
+    assert own_steps == off_steps                          # the same GOAL_CONFIRM episodes on the same layouts
+    assert pooled_steps * 4 < off_steps                    # one episode of them, not eight
+
+
+@pytest.mark.slow
 def test_a_run_can_begin_from_another_and_learn_new_instructions_online(tmp_path, local):
     """``--start-from``: a run on new instructions begins with the first run's examples (counted
     as solved only where they are its own tasks, verified at step 0 of it) and its parser, then

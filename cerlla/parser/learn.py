@@ -164,6 +164,8 @@ class Learner:
         """Goal signature of each expression text met (:meth:`signature`)."""
         self.attempts: dict[str, int] = {}
         """Learning episodes spent on each instruction (curriculum)."""
+        self._stored_goal_sets: tuple[int, dict[int, set[str]]] = (-1, {})
+        """``(store version, {goal signature: instructions})`` of the store's examples (:meth:`stored_goal_sets`)."""
         self.labels: dict[str, GoalLabels] = {}
         """What goal verification's episodes settled of each instruction's goal set (``verify="goals"``)."""
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
@@ -466,7 +468,8 @@ class Learner:
         labels (:class:`~cerlla.parser.goals.GoalLabels`) still allow; each wave's episodes go to
         the goals on which it and the other allowed candidates disagree (where their rooms hold
         one), or else play it.  Once no rival is left and it has won at least ``threshold`` of its
-        own episodes, ``GOAL_CONFIRM`` or more, it is the example returned (:meth:`spelled`).  The labels persist:
+        own episodes, ``GOAL_CONFIRM`` or more (one, with ``pooled_confirm``, for a goal set the store holds
+        for another instruction: :meth:`stored_goal_sets`), it is the example returned (:meth:`spelled`).  The labels persist:
         a later learning episode of the task goes on from them."""
         from cerlla.wvf.evaluate import goal_episodes
 
@@ -480,12 +483,13 @@ class Learner:
             if goals != best_goals:                         # a new best candidate: its own check starts
                 best_goals, own_wins, own_played = goals, 0, 0
             rivals = [candidate[2] for candidate in live[1:]]
-            if not rivals and own_played >= GOAL_CONFIRM and own_wins >= self.threshold * own_played:
+            least = 1 if self.cfg.pooled_confirm and goals in self.stored_goal_sets(task) else GOAL_CONFIRM
+            if not rivals and own_played >= least and own_wins >= self.threshold * own_played:
                 return Example(task.instruction, self.spelled(task, spellings), own_wins / own_played,
                                self.counter["validate"])
             dispute = disputed(goals, rivals, labels)
             wave = GOAL_WAVE if rivals else max(own_episodes_needed(own_wins, own_played, self.threshold,
-                                                                    GOAL_CONFIRM, GOAL_WAVE), 1)
+                                                                    least, GOAL_WAVE), 1)
             with self.timed("rollouts"):
                 seen = goal_episodes(self.wvf.q_values, task, tree,
                                      partial(destinations, best=goals, disputed_goals=dispute, labels=labels),
@@ -498,6 +502,16 @@ class Learner:
             own = seen.sent == 0
             own_played, own_wins = own_played + int(own.sum()), own_wins + int(seen.success[own].sum())
         return None
+
+    def stored_goal_sets(self, task: Task) -> set[int]:
+        """The goal signatures of the store's examples of instructions other than ``task``'s:
+        goal sets whose composed WVFs have already passed an own check (``pooled_confirm``)."""
+        if self._stored_goal_sets[0] != self.store.version:
+            self._stored_goal_sets = (self.store.version, {})
+            for example in self.store.examples.values():
+                goals = self.signature(example.expression, parse(example.expression))
+                self._stored_goal_sets[1].setdefault(goals, set()).add(example.instruction)
+        return {goals for goals, instructions in self._stored_goal_sets[1].items() if instructions - {task.instruction}}
 
     def validate(self, task: Task, tree, threshold: float, seed: int, stop_on_pass: bool = True, order=None):
         """``cerlla.wvf.evaluate.validate`` with this run's WVF, budget and switches."""

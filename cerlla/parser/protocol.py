@@ -20,14 +20,15 @@ GOAL_WAVE = 8
 """Episodes played at once by goal verification (``verify="goals"``)."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
-LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "finetune_rounds": 4, "precision": "fp32"}
+LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "finetune_rounds": 4, "precision": "fp32",
+                   "pooled_confirm": False}
 """What a run saved before a setting existed ran with, where that is not today's default."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
 """Settings a resumed run must share with the run it continues."""
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell",
-                    "analogy")
+                    "analogy", "pooled_confirm")
 """The ``cerlla`` protocol's on/off switches beyond the paper (all on by default, all off for
 ``paper``; ``analogy``, the analogy T=0 parse, since 2026-12-18); the grammar search (``search``)
 and goal verification (``verify``) are the others, and the grounded T=0 parse (``ground``, off by
@@ -140,6 +141,13 @@ class LearnConfig:
                               "sentences nearest in form were verified (their words tied to symbols as slots; an "
                               "edit costs what its word tells of the readings), the grounded parse where no "
                               "stored form has as many slots (--no-analogy: plain greedy; docs/EVALUATION.md)")
+    pooled_confirm: bool = arg(True, "cerlla, --verify goals: a candidate whose goal set the store already holds "
+                                     "(verified for another instruction) passes its own check with one won "
+                                     f"episode, not {GOAL_CONFIRM}: how well a composed WVF acts is its "
+                                     "expression's, measured when that example was verified; what is this "
+                                     "instruction's own, which goals reward it, its labels settle (off: "
+                                     f"{GOAL_CONFIRM} own episodes for every instruction, the default before "
+                                     "2026-12-23)")
     loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
                                  "oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
