@@ -17,7 +17,7 @@ STUCK_ATTEMPTS = 2
 """Learning episodes an unsolved task may take before its beam also pairs the unused symbols
 with those its words tie to (``atom_pairs``)."""
 GOAL_WAVE = 8
-"""Episodes played at once by goal verification (``verify="goals"``)."""
+"""Episodes played at once by goal verification (``verify="goals"``; ``--goal-wave``)."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
 LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "finetune_rounds": 4, "precision": "fp32",
@@ -84,6 +84,8 @@ class LearnConfig:
                                "most per learning episode) or 'rollouts' (it wins at least --threshold of --rollouts "
                                "episodes; the default before 2026-12-18, and the paper protocol's)",
                       choices=("goals", "rollouts"))
+    goal_wave: int = arg(GOAL_WAVE, "--verify goals: episodes played at once while rivals are left (fewer: the "
+                                    "verdict sooner, in fewer steps; more: fewer, larger batches)")
     beam: int = arg(10, "candidates sampled per learning episode")
     temperature: float = arg(1.0, "sampling temperature while learning (evaluation uses 0)")
     rollouts: int | None = arg(None, "validation episodes per candidate "
