@@ -1,6 +1,6 @@
 """Goal labels: what episodes settled of an instruction's goal set, and where to send the next."""
 
-from cerlla.parser.goals import ALL_GOALS, GoalLabels, destinations
+from cerlla.parser.goals import ALL_GOALS, GoalLabels, destinations, disputed
 
 
 def test_labels_keep_what_each_pick_settled_and_allow_only_goal_sets_that_fit_it():
@@ -17,20 +17,22 @@ def test_labels_keep_what_each_pick_settled_and_allow_only_goal_sets_that_fit_it
     assert labels.right == 1 << 3                          # settled once, for good
 
 
-def test_episodes_go_to_the_goals_that_rule_out_most_rivals_then_play_the_best_then_settle_anything():
+def test_disputed_goals_are_the_unsettled_ones_a_rival_disagrees_on():
+    labels = GoalLabels(right=0b0001, wrong=0b1000)
+    best, rivals = 0b0011, [0b0111, 0b0001]
+    assert disputed(best, rivals, labels) == 0b0110
+    assert disputed(best, [], labels) == 0
+    labels.add(1, True)
+    assert disputed(best, rivals, labels) == 0b0100
+
+
+def test_episodes_go_to_disputed_goals_then_play_the_best_then_settle_anything():
     labels = GoalLabels(right=0b0001)
-    best = 0b0011
-    rivals = [0b0111, 0b0101, 0b1011]                     # goal 2 tells two of them from best, 1 and 3 one each
-    rooms = [0b0110, 0b0110, 0b11000, 0b10001, 0b10000]
-    assert destinations(rooms, best, rivals, labels) == [
-        0b0100,                                            # goal 2 rules out two rivals, goal 1 one
-        0,                                                 # both of those already sent for: play the best there
-        0b01000,                                           # goal 3 rules out the last rival
-        0,                                                 # nothing left to rule out, a goal of the best: play it
-        0b10000]                                           # nor there, and none of the best's: settle goal 4
+    best, dispute = 0b0011, 0b0100
+    rooms = [0b0101, 0b0011, 0b11000, 0b10001, 0b0000]
+    assert destinations(rooms, best, dispute, labels) == [0b0100, 0, 0b11000, 0, 0]
     labels.add(3, False)
-    assert destinations([0b11000, 0b1000], best, [], labels) == [0b10000, 0b1000]
-    assert destinations([0b0110], best, [0b0111], GoalLabels(right=0b0101)) == [0]    # settled: never sent to
+    assert destinations([0b11000, 0b1000], best, dispute, labels) == [0b10000, 0b1000]
 
 
 def test_the_best_candidates_own_check_asks_only_for_the_episodes_it_still_needs():

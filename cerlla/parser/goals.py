@@ -6,13 +6,14 @@ that picks ``g`` settles whether ``g`` is in the instruction's goal set, for eve
 once.  :class:`GoalLabels` keeps what was settled; a candidate expression (its goal signature, read
 off the WVF's values) is still possible only if it rewards every goal seen rewarded and none seen
 unrewarded.  Among the possible candidates, the goals on which they disagree are the ones worth an
-episode, the more of them a goal tells apart the better (:func:`destinations`).
+episode (:func:`disputed`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import reduce
 
 from cerlla.domain.attributes import NUM_OBJECTS
 
@@ -46,28 +47,25 @@ class GoalLabels:
         return not signature & self.wrong and not self.right & ~signature
 
 
-def destinations(reachable: list[int], best: int, rivals: list[int], labels: GoalLabels) -> list[int]:
-    """Where to send each episode of a wave, given the goals reachable in its room (``reachable``,
-    masks): to the unsettled goals it can reach that rule out the most ``rivals`` (signatures that
-    disagree with ``best`` there: settling the goal as ``best`` says rules each of them out), the
-    rivals that the wave's earlier episodes are already sent to rule out not counted again (a
-    greedy cover of the rivals by the wave's goals); failing any goal that rules one out, nowhere
-    (0: it plays the best candidate, whose own success is the rest of its check) if the room holds
-    one of the best candidate's goals; failing that, to the unsettled goals it can reach, or to any
-    it can reach (an episode always settles something)."""
-    left = list(rivals)
-    sent = []
-    for room in reachable:
-        ruled_out = {goal: sum((rival ^ best) >> goal & 1 for rival in left)
-                     for goal in range(NUM_OBJECTS) if (room & labels.unlabelled) >> goal & 1}
-        most = max(ruled_out.values(), default=0)
-        if most:
-            chosen = sum(1 << goal for goal, count in ruled_out.items() if count == most)
-            sent.append(chosen)                           # it picks the nearest of them: rule out what all rule out
-            left = [rival for rival in left if ~(rival ^ best) & chosen]
-        else:
-            sent.append(0 if room & best else room & labels.unlabelled or room)
-    return sent
+def disputed(best: int, rivals: list[int], labels: GoalLabels) -> int:
+    """The unsettled goals on which some rival signature disagrees with ``best``: the goals whose
+    outcome would rule a candidate out."""
+    return reduce(lambda mask, rival: mask | (rival ^ best), rivals, 0) & labels.unlabelled
+
+
+def destinations(reachable: list[int], best: int, disputed_goals: int, labels: GoalLabels) -> list[int]:
+    """Where to send each episode, given the goals reachable in its room (``reachable``, masks):
+    to the disputed goals it can reach; failing those, nowhere (0: it plays the best candidate,
+    whose own success is the rest of its check) if the room holds one of the best candidate's goals;
+    failing that, to the unsettled goals it can reach, or to any it can reach (an episode always
+    settles something)."""
+    def where(room: int) -> int:
+        if room & disputed_goals:
+            return room & disputed_goals
+        if room & best:
+            return 0
+        return room & labels.unlabelled or room
+    return [where(room) for room in reachable]
 
 
 def own_episodes_needed(wins: int, played: int, threshold: float, least: int, most: int) -> int:

@@ -32,8 +32,8 @@ Protocols:
 
 Verification (``verify``): by default (``goals``, since 2026-12-18) an instruction's goal set is
 settled goal by goal: rewards are deterministic, so each episode's picked goal (a WVF goal output,
-by index) and reward rule candidates in or out for good, episodes are sent to the goals that rule
-out the most of the candidates still possible, and the one left (shortest) is kept once it also wins its
+by index) and reward rule candidates in or out for good, episodes are sent to the goals still
+disputed among the possible candidates, and the one left (shortest) is kept once it also wins its
 own episodes (:meth:`Learner.verified_by_goals`).  ``rollouts`` is the success-rate test above,
 with the additions below that act on it (``dedupe``, ``sequential``, ``challenge``).
 
@@ -65,7 +65,7 @@ from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
 from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
-from cerlla.parser.goals import GoalLabels, destinations, own_episodes_needed
+from cerlla.parser.goals import GoalLabels, destinations, disputed, own_episodes_needed
 from cerlla.parser.grounding import GroundedParser
 from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.protocol import (
@@ -465,7 +465,7 @@ class Learner:
         ``goal_wave`` episodes (once no rival is left, just the episodes its own check still needs:
         :func:`~cerlla.parser.goals.own_episodes_needed`), ``rollouts`` at most: the best candidate
         is the shortest the task's labels (:class:`~cerlla.parser.goals.GoalLabels`) still allow;
-        each wave's episodes go to the goals that rule out the most of the other allowed candidates
+        each wave's episodes go to the goals on which it and the other allowed candidates disagree
         (where their rooms hold one: :func:`~cerlla.parser.goals.destinations`), or else play it.
         Once no rival is left and it has won at least ``threshold`` of its own episodes,
         ``GOAL_CONFIRM`` or more (one, with ``pooled_confirm``, for a goal set the store holds for
@@ -489,11 +489,12 @@ class Learner:
             if not rivals and own_played >= least and own_wins >= self.threshold * own_played:
                 return Example(task.instruction, self.spelled(task, spellings), own_wins / own_played,
                                self.counter["validate"])
+            dispute = disputed(goals, rivals, labels)
             wave = c.goal_wave if rivals else max(own_episodes_needed(own_wins, own_played, self.threshold,
                                                                       least, c.goal_wave), 1)
             with self.timed("rollouts"):
                 seen = goal_episodes(self.wvf.q_values, task, tree,
-                                     partial(destinations, best=goals, rivals=rivals, labels=labels),
+                                     partial(destinations, best=goals, disputed_goals=dispute, labels=labels),
                                      wave, int(self.rng.integers(2**31)), self.counter, symbols=self.wvf.basis,
                                      loop_guard=self.cfg.loop_guard)
             failpoint("rollouts")
