@@ -16,12 +16,16 @@ CHALLENGERS = 16
 STUCK_ATTEMPTS = 2
 """Learning episodes an unsolved task may take before its beam also pairs the unused symbols
 with those its words tie to (``atom_pairs``)."""
-GOAL_WAVE = 8
-"""Episodes played at once by goal verification (``verify="goals"``; ``--goal-wave``)."""
+GOAL_WAVE = 2
+"""Episodes played at once by goal verification while rivals are left (``verify="goals"``;
+``--goal-wave``): the verdict is looked at after every wave, so the smaller the fewer steps past it.
+On development data (the words split's 505 held-out sentences online from the seed-103 store,
+seed 0, 20k steps, 2026-12-23) waves of 8 / 4 / 2 verified 266 / 309 / 342; on the 162 (seed 0)
+all in 16,456 / 15,302 / 14,616 steps."""
 GOAL_CONFIRM = 8
 """Least episodes the best candidate plays itself, once no rival is left, before goal verification keeps it."""
 LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "finetune_rounds": 4, "precision": "fp32",
-                   "pooled_confirm": False}
+                   "pooled_confirm": False, "goal_wave": 8}
 """What a run saved before a setting existed ran with, where that is not today's default."""
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
