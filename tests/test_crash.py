@@ -38,7 +38,7 @@ def test_a_killed_trainer_resumes_to_the_uninterrupted_result(tmp_path, straight
 
 
 def test_a_killed_learning_run_keeps_every_verified_example_and_its_steps(tmp_path):
-    kills = ["rollouts:2", "append:2", "fine-tuning:1", "parser-save:1", "atomic-write:3"]   # rollouts first: goal
+    kills = ["rollouts:2", "append:2", "fine-tuning:1", "parser-save:1", "atomic-write:2"]   # rollouts first: goal
     lives, problems = campaign("learn", tmp_path, kills)                                   # verification ends soon
     assert problems == []
     assert "a torn last line (an append cut short) was dropped" in lives[2].output

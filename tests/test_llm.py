@@ -368,7 +368,7 @@ def test_a_run_killed_before_an_evaluation_it_owed_makes_it_on_resume(tmp_path, 
         if "fine-tuned on" in line:
             raise KeyboardInterrupt
 
-    cfg = LearnConfig(task_ids="150,144", steps=30_000, seed=1, out=str(tmp_path), eval_every=100,
+    cfg = LearnConfig(task_ids="150,144", steps=30_000, seed=1, out=str(tmp_path), eval_every=50,
                       eval_episodes=10, greedy_first=False)
     first = Learner(cfg, progress=interrupt_while_fine_tuning, llm=local)
     with pytest.raises(KeyboardInterrupt):
