@@ -164,7 +164,7 @@ class Learner:
         self.attempts: dict[str, int] = {}
         """Learning episodes spent on each instruction (curriculum)."""
         self._stored_goal_sets: tuple[int, dict[int, set[str]]] = (-1, {})
-        """``(store version, {goal signature: instructions})`` of the store's examples (:meth:`stored_goal_sets`)."""
+        """``(store version, {goal signature: instructions})`` of the store's examples (:meth:`held_for_another`)."""
         self.labels: dict[str, GoalLabels] = {}
         """What goal verification's episodes settled of each instruction's goal set (``verify="goals"``)."""
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
@@ -469,7 +469,7 @@ class Learner:
         (where their rooms hold one: :func:`~cerlla.parser.goals.destinations`), or else play it.
         Once no rival is left and it has won at least ``threshold`` of its own episodes,
         ``GOAL_CONFIRM`` or more (one, with ``pooled_confirm``, for a goal set the store holds for
-        another instruction: :meth:`stored_goal_sets`), it is the example returned
+        another instruction: :meth:`held_for_another`), it is the example returned
         (:meth:`spelled`).  The labels persist: a later learning episode of the task goes on from
         them."""
         from cerlla.wvf.evaluate import goal_episodes
@@ -485,7 +485,7 @@ class Learner:
             if goals != best_goals:                         # a new best candidate: its own check starts
                 best_goals, own_wins, own_played = goals, 0, 0
             rivals = [candidate[2] for candidate in live[1:]]
-            least = 1 if c.pooled_confirm and goals in self.stored_goal_sets(task) else GOAL_CONFIRM
+            least = 1 if c.pooled_confirm and self.held_for_another(task, goals) else GOAL_CONFIRM
             if not rivals and own_played >= least and own_wins >= self.threshold * own_played:
                 return Example(task.instruction, self.spelled(task, spellings), own_wins / own_played,
                                self.counter["validate"])
@@ -505,15 +505,17 @@ class Learner:
             own_played, own_wins = own_played + int(own.sum()), own_wins + int(seen.success[own].sum())
         return None
 
-    def stored_goal_sets(self, task: Task) -> set[int]:
-        """The goal signatures of the store's examples of instructions other than ``task``'s:
-        goal sets whose composed WVFs have already passed an own check (``pooled_confirm``)."""
+    def held_for_another(self, task: Task, goals: int) -> bool:
+        """Does the store hold an example with goal signature ``goals`` for an instruction other
+        than ``task``'s: a goal set whose composed WVF has already passed an own check
+        (``pooled_confirm``)?  The store's examples by signature are worked out once per store version."""
         if self._stored_goal_sets[0] != self.store.version:
-            self._stored_goal_sets = (self.store.version, {})
+            by_goals: dict[int, set[str]] = {}
             for example in self.store.examples.values():
-                goals = self.signature(example.expression, parse(example.expression))
-                self._stored_goal_sets[1].setdefault(goals, set()).add(example.instruction)
-        return {goals for goals, instructions in self._stored_goal_sets[1].items() if instructions - {task.instruction}}
+                signature = self.signature(example.expression, parse(example.expression))
+                by_goals.setdefault(signature, set()).add(example.instruction)
+            self._stored_goal_sets = (self.store.version, by_goals)
+        return bool(self._stored_goal_sets[1].get(goals, set()) - {task.instruction})
 
     def validate(self, task: Task, tree, threshold: float, seed: int, stop_on_pass: bool = True, order=None):
         """``cerlla.wvf.evaluate.validate`` with this run's WVF, budget and switches."""
