@@ -301,6 +301,7 @@ class BenchParseConfig:
 
     beam: int = arg(10, "candidates per beam")
     repeats: int = arg(10, "instructions timed (each a different task)")
+    finetune_repeats: int = arg(5, "times each fine-tuning cost is measured (the median is reported)")
     run: str | None = arg(None, "a `cerlla learn` run whose fine-tuned parser to time (default: the untouched model)")
     json: bool = arg(False, "print the result as JSON")
 
@@ -308,7 +309,8 @@ class BenchParseConfig:
 def run_bench_parse(cfg: BenchParseConfig) -> None:
     from cerlla.parser.bench import bench_parse
 
-    result = bench_parse(cfg.beam, cfg.repeats, cfg.run, progress=lambda m: print(m, file=sys.stderr))
+    result = bench_parse(cfg.beam, cfg.repeats, cfg.run, cfg.finetune_repeats,
+                         progress=lambda m: print(m, file=sys.stderr))
     print(json.dumps(result) if cfg.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
 
 

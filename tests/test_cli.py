@@ -95,7 +95,8 @@ def test_bench_baseline_times_an_update_at_each_width():
 def test_bench_parse_times_the_beam_and_both_ways_of_fine_tuning():
     """The local model's latency and its fine-tuning costs, each a positive time (the speed itself
     is the benchmark's to report, not a test's to assert)."""
-    out = json.loads(cerlla("bench", "parse", "--json", "--beam", "2", "--repeats", "2").stdout)
+    out = json.loads(cerlla("bench", "parse", "--json", "--beam", "2", "--repeats", "2",
+                            "--finetune-repeats", "1").stdout)
     for key in ("beam_median_s", "greedy_median_s", "finetune_step_cached_s", "finetune_step_whole_model_s",
                 "check_16_teacher_forced_s", "check_16_greedy_decoding_s"):
         assert out[key] > 0, key

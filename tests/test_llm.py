@@ -384,25 +384,32 @@ def test_a_run_killed_before_an_evaluation_it_owed_makes_it_on_resume(tmp_path, 
     assert rows[:2] == [0, steps_then] and rows == sorted(rows)
 
 
+THREE_PAIRS = [("pick up a red ball", "Symbol_3 & Symbol_7"), ("pick up a key", "Symbol_1"),
+               ("pick up a box that is not yellow", "~Symbol_5 & Symbol_0")]
+
+
+def three_pair_store(tmp_path):
+    """A store of :data:`THREE_PAIRS`, each verified."""
+    from cerlla.parser.store import Example, ExampleStore
+
+    store = ExampleStore(tmp_path / "examples.jsonl")
+    for instruction, expression in THREE_PAIRS:
+        store.add(Example(instruction, expression, 1.0, 0))
+    return store
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("layers", [6, 0])
 def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, layers):
     """The cached path (frozen blocks run once per pair, the trained ones and the vocabulary
     projection only where the loss is) gives the loss transformers computes for the whole
-    model, on a padded batch (over the grammar's tokens, the same logits at those columns);
-    after fine-tuning, the one-pass ``reproduces`` check agrees with real greedy decoding, and
-    so does ``greedy``, which takes a stored expression the model reproduces as its parse."""
+    model, on a padded batch (over the grammar's tokens, the same logits at those columns),
+    with some blocks frozen and with none."""
     import torch
 
     from cerlla.parser.parsers import FinetunedParser
-    from cerlla.parser.store import Example, ExampleStore
 
-    model = LocalModel(progress=lambda m: None)            # trained in place: not the shared one
-    store = ExampleStore(tmp_path / "examples.jsonl")
-    pairs = [("pick up a red ball", "Symbol_3 & Symbol_7"), ("pick up a key", "Symbol_1"),
-             ("pick up a box that is not yellow", "~Symbol_5 & Symbol_0")]
-    for instruction, expression in pairs:
-        store.add(Example(instruction, expression, 1.0, 0))
+    model, store, pairs = LocalModel(progress=lambda m: None), three_pair_store(tmp_path), THREE_PAIRS
     parser = FinetunedParser(model, store, layers=layers, constrained=False)   # scored over every token
     rows = [parser.pair_tokens(p) for p in pairs]
     width = max(len(ids) for ids, _ in rows)
@@ -421,6 +428,17 @@ def test_fine_tuning_on_cached_frozen_blocks_is_the_full_models_loss(tmp_path, l
         grammar_logits, grammar_targets, _ = parser.target_logits(pairs)
     assert torch.allclose(grammar_logits, logits[:, parser.vocabulary], atol=1e-4)
     assert (parser.vocabulary[grammar_targets] == targets).all()
+
+
+@pytest.mark.slow
+def test_after_fine_tuning_the_one_pass_check_and_greedy_agree_with_real_greedy_decoding(tmp_path):
+    """After fine-tuning on cached frozen blocks, the one-pass ``reproduces`` check agrees with
+    real greedy decoding, and so does ``greedy``, which takes a stored expression the model
+    reproduces as its parse."""
+    from cerlla.parser.parsers import FinetunedParser
+
+    model, pairs = LocalModel(progress=lambda m: None), THREE_PAIRS    # trained in place: not the shared one
+    parser = FinetunedParser(model, three_pair_store(tmp_path), layers=6)
     assert not parser.reproduces(pairs)                   # the untrained model writes none of them
     for _ in range(6):
         parser.fit()
@@ -440,13 +458,8 @@ def test_a_bf16_trunk_keeps_the_parses_and_fine_tunes_to_reproduce_the_store(tmp
     import torch
 
     from cerlla.parser.parsers import FinetunedParser
-    from cerlla.parser.store import Example, ExampleStore
 
-    store = ExampleStore(tmp_path / "examples.jsonl")
-    pairs = [("pick up a red ball", "Symbol_3 & Symbol_7"), ("pick up a key", "Symbol_1"),
-             ("pick up a box that is not yellow", "~Symbol_5 & Symbol_0")]
-    for instruction, expression in pairs:
-        store.add(Example(instruction, expression, 1.0, 0))
+    store, pairs = three_pair_store(tmp_path), THREE_PAIRS
     fp32 = FinetunedParser(float32, store, layers=6)
     model = LocalModel(progress=lambda m: None)            # trained in place: not the shared one
     bf16 = FinetunedParser(model, store, layers=6, bf16=True)

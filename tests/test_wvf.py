@@ -182,14 +182,14 @@ def test_short_pretraining_learns_measurably(tmp_path):
     arrays = trainer.replay.arrays
     picks = np.flatnonzero(arrays["picked"][: trainer.replay.size] >= 0)
     assert len(picks) >= 5
-    frames = torch.from_numpy(trainer.codec.decode(arrays["obs"][picks]))
+    codes = torch.from_numpy(arrays["obs"][picks])                   # the states, as the replay holds them
     picked = torch.from_numpy(arrays["picked"][picks])
 
-    exact = td_targets(trainer.online, trainer.target, frames, picked, cfg.gamma, cfg.penalty)  # no bootstrap
+    exact = td_targets(trainer.online, trainer.target, codes, picked, cfg.gamma, cfg.penalty)  # no bootstrap
 
     def pickup_error():
         with torch.no_grad():
-            return (trainer.online(frames)[..., 3] - exact).abs().mean().item()
+            return (trainer.online(codes)[..., 3] - exact).abs().mean().item()
 
     before = pickup_error()
     trainer.run(progress=lambda _: None)
@@ -250,7 +250,7 @@ def test_k_step_return_lower_bounds_every_goal():
     frames = torch.randint(0, 255, (2, 56, 56, 3), dtype=torch.uint8)
     ahead = torch.randint(0, 255, (2, 56, 56, 3), dtype=torch.uint8)
     bounded = td_targets(net, net, frames, torch.tensor([-1, -1]), gamma=0.9, penalty=-7.0,
-                         ahead_frames=ahead, ahead_valid=torch.tensor([True, False]), lookahead=3)
+                         ahead_obs=ahead, ahead_valid=torch.tensor([True, False]), lookahead=3)
     with torch.no_grad():
         plain_now = td_targets(net, net, frames, torch.tensor([-1, -1]), gamma=0.9, penalty=-7.0)
         far = net(ahead[:1]).amax(dim=-1)[0]
@@ -404,6 +404,34 @@ def test_the_agent_frame_is_the_shift_from_the_agents_cell_rotated_to_its_direct
         ahead, right = dy, -dx                            # facing down: ahead is +y, its right is -x
         assert offset[0, c].argmax() == (ahead + SIDE - 1) * span + right + SIDE - 1 and offset[0, c].sum() == 1
     assert offset.shape == (1, NUM_CELLS, OFFSETS)
+
+
+def test_cell_codes_give_the_values_and_gradients_of_the_frames_they_render():
+    """The network reads a batch of cell codes (the replay's form) as it reads the frames they
+    render: on the shipped WVFs and 1,024 rooms of random play, the same Q, identity logits and
+    parameter gradients (up to float rounding)."""
+    from cerlla.env.render import FrameCodec
+    from cerlla.env.vector import PickUpVectorEnv
+
+    net = load_wvf().network
+    env, rng, codes = PickUpVectorEnv(256, obs_mode="symbolic"), np.random.default_rng(2), []
+    obs, _ = env.reset(seed=3)
+    for _ in range(4):
+        codes.append(obs["codes"].copy())
+        obs, *_ = env.step(rng.integers(0, 7, 256))
+    code_batch = torch.from_numpy(np.concatenate(codes))                         # (1024, 7, 7)
+    frames = torch.from_numpy(FrameCodec().decode(code_batch.numpy()))           # (1024, 56, 56, 3)
+    outputs, grads = [], []
+    for observations in (frames, code_batch):
+        net.zero_grad()
+        q, identity = net.forward_with_identity(observations)
+        (q.square().mean() + identity.square().mean()).backward()
+        outputs.append((q.detach(), identity.detach()))
+        grads.append({name: p.grad.clone() for name, p in net.named_parameters()})
+    assert torch.allclose(outputs[0][0], outputs[1][0], atol=1e-5)
+    assert torch.allclose(outputs[0][1], outputs[1][1], atol=1e-4)
+    for name, grad in grads[0].items():
+        assert torch.allclose(grad, grads[1][name], rtol=1e-3, atol=1e-6), name
 
 
 def test_cell_values_computed_at_object_cells_only_are_the_dense_networks_values_and_gradients():

@@ -22,9 +22,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from cerlla.env.layout import GRID_SIZE
-from cerlla.env.render import AGENT_CODE, WALL, tile_table
+from cerlla.env.render import AGENT_CODE, WALL
 from cerlla.env.vector import DIR_TO_VEC
-from cerlla.wvf.network import NUM_ACTIONS
+from cerlla.wvf.network import NUM_ACTIONS, code_tiles, tile_layer_at_cells
 
 IMAGE_DIM = 128
 """BabyAI's ``image_dim``: the channels of every convolution (``res`` needs them equal)."""
@@ -102,6 +102,9 @@ class BabyAIQNetwork(nn.Module):
         film_blocks: FiLM blocks (BabyAI's ``num_module``, 2).
     """
 
+    tiles: torch.Tensor
+    """``(NUM_CODES, 3, 8, 8)`` float: the tile of every cell code (:func:`~cerlla.wvf.network.code_tiles`; a buffer, not saved)."""
+
     def __init__(self, encoder: nn.Module, channels: int = IMAGE_DIM, film_blocks: int = 2):
         super().__init__()
         self.encoder = encoder
@@ -115,8 +118,7 @@ class BabyAIQNetwork(nn.Module):
         self.film.apply(initialize_linear)
         self.head.apply(initialize_linear)
 
-        self.register_buffer("tiles", torch.tensor(tile_table()).permute(0, 3, 1, 2).float() / 255.0,
-                             persistent=False)                                  # (NUM_CODES, 3, 8, 8)
+        self.register_buffer("tiles", code_tiles(), persistent=False)
 
     def forward(self, frames: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """``(B, 56, 56, 3) uint8`` frames and ``(B,) int64`` task indices -> ``(B, 7)`` action values."""
@@ -129,11 +131,10 @@ class BabyAIQNetwork(nn.Module):
         instruction embeddings (``self.encoder(task)``) -> ``(B, 7)``.
 
         The ``pixels`` convolution (kernel = stride = one tile) sees one tile at a time, so it is
-        applied to the :data:`NUM_CODES` tiles once and gathered: the same values as
-        :meth:`forward` on the rendered frames, without rendering them (the learner's replay
-        holds codes)."""
-        per_code = self.image_conv[0](self.tiles).flatten(1)                   # (NUM_CODES, C)
-        return self.values(per_code[codes.long()].permute(0, 3, 1, 2), instruction)
+        applied to the :data:`NUM_CODES` tiles once (:func:`~cerlla.wvf.network.tile_layer_at_cells`):
+        the same values as :meth:`forward` on the rendered frames, without rendering them (the
+        learner's replay holds codes)."""
+        return self.values(tile_layer_at_cells(self.image_conv[0], self.tiles, codes), instruction)
 
     def values(self, pixels: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
         """The network after the ``pixels`` convolution: ``(B, C, 7, 7)``, ``(B, dim)`` -> ``(B, 7)``."""

@@ -19,11 +19,12 @@ from cerlla.parser.store import ExampleStore
 from cerlla.timing import median_seconds
 
 
-def bench_parse(beam: int = 10, repeats: int = 10, run: str | None = None,
+def bench_parse(beam: int = 10, repeats: int = 10, run: str | None = None, finetune_repeats: int = 5,
                 progress: Callable[[str], None] = print) -> dict:
     """Median and largest seconds of a beam of ``beam`` candidates (constrained sampling) and median
     seconds of a greedy parse, over ``repeats`` paper tasks, with :func:`bench_finetune` of the same
-    model: the untouched one, or the fine-tuned parser of the ``cerlla learn`` run ``run``."""
+    model (each cost measured ``finetune_repeats`` times): the untouched one, or the fine-tuned
+    parser of the ``cerlla learn`` run ``run``."""
     llm = LocalModel(progress=progress, path=Path(run) / "parser" if run else None)
     parser = FinetunedParser(llm, ExampleStore())
     instructions = [TASKS[i].instruction for i in range(0, len(TASKS), max(1, len(TASKS) // repeats))][:repeats]
@@ -39,11 +40,11 @@ def bench_parse(beam: int = 10, repeats: int = 10, run: str | None = None,
     result = {"beam": beam, "beam_median_s": round(float(np.median(beams)), 3),
               "beam_max_s": round(max(beams), 3), "greedy_median_s": round(float(np.median(greedy)), 3),
               "instructions": len(instructions), "threads": torch.get_num_threads()}
-    result.update(bench_finetune(llm))
+    result.update(bench_finetune(llm, repeats=finetune_repeats))
     return result
 
 
-def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
+def bench_finetune(llm, layers: int = 6, repeats: int = 5) -> dict:
     """Median seconds of one fine-tuning step (batch of 8 task pairs, the top ``layers`` blocks
     trained) the cached way and through transformers' whole model, and of the reproduce check on
     16 pairs as one teacher-forced pass and as greedy decoding.  The weights are restored after."""
@@ -56,7 +57,7 @@ def bench_finetune(llm, layers: int = 6, steps: int = 5) -> dict:
     batch = pairs[:8]
 
     def timed(step) -> float:                                      # the warm-up fills the trunk cache
-        return round(median_seconds(step, steps), 3)
+        return round(median_seconds(step, repeats), 3)
 
     def cached_step():
         logits, targets, _ = parser.target_logits(batch)

@@ -7,10 +7,11 @@ from typing import cast
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from cerlla.domain.attributes import NUM_OBJECTS
 from cerlla.env.layout import GRID_SIZE
-from cerlla.env.render import TILE_SIZE
+from cerlla.env.render import TILE_SIZE, tile_table
 
 NUM_ACTIONS = 7
 MIN_TASK, MAX_TASK = 0, 1
@@ -73,6 +74,24 @@ def agent_frame(agent: torch.Tensor, occupied: torch.Tensor) -> tuple[torch.Tens
     return offset, (occupied[:, :, None] * offset).sum(dim=1)
 
 
+def code_tiles() -> torch.Tensor:
+    """``(NUM_CODES, 3, 8, 8) float`` in [0, 1]: the tile each cell code renders, as a network's
+    pixel layer reads it (the ``tiles`` buffer of :func:`tile_layer_at_cells`)."""
+    return torch.tensor(tile_table(TILE_SIZE)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def tile_layer_at_cells(layer, tiles: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+    """``layer`` (a module whose kernel is one tile, and anything per cell after it) at every cell
+    of ``(B, H, W)`` cell codes, without rendering them: run once on the ``(NUM_CODES, 3, 8, 8)``
+    ``tiles`` a code can show and read off each cell's code by a one-hot product (the same values
+    as indexing, and a backward that is a product too, not a slow scatter).
+
+    Returns ``(B, C, H, W)``: what ``layer`` gives on the frames the codes render."""
+    per_code = layer(tiles).flatten(1)                                          # (NUM_CODES, C)
+    cells = F.one_hot(codes.long(), len(per_code)).to(per_code.dtype)           # (B, H, W, NUM_CODES)
+    return (cells @ per_code).permute(0, 3, 1, 2)
+
+
 class WVFNetwork(nn.Module):
     """``Q(s, task, g, a)`` for the min and max tasks over 18 goals and 7 actions.
 
@@ -107,9 +126,14 @@ class WVFNetwork(nn.Module):
     it faces, and one cell-value map serves all 18 goals: a hit on any object
     teaches the value of reaching any object at that offset.
 
-    Input ``(B, 56, 56, 3) uint8`` frames; output ``(B, 2, 18, 7) float32``
-    (task axis: :data:`MIN_TASK`, :data:`MAX_TASK`).
+    Input ``(B, 56, 56, 3) uint8`` frames, or the same frames as ``(B, 7, 7)`` cell codes
+    (:class:`~cerlla.env.render.FrameCodec`, the replay's lossless form: the same function,
+    faster, see :meth:`identity_logits`); output ``(B, 2, 18, 7) float32`` (task axis:
+    :data:`MIN_TASK`, :data:`MAX_TASK`).
     """
+
+    tiles: torch.Tensor
+    """``(24, 3, 8, 8)`` float: the tile of every cell code (:func:`code_tiles`; a buffer, not saved)."""
 
     def __init__(self, channels: int = 32, hidden: int = 256):
         super().__init__()
@@ -121,6 +145,7 @@ class WVFNetwork(nn.Module):
                                          nn.Linear(hidden, 2 * NUM_ACTIONS))
         self.absent_values = nn.Sequential(nn.Linear(OFFSETS, hidden), nn.ReLU(),
                                            nn.Linear(hidden, 2 * NUM_ACTIONS))
+        self.register_buffer("tiles", code_tiles(), persistent=False)
 
     def init_values(self, value: float) -> None:
         """Start every output at ``value`` (e.g. the return of never finishing)."""
@@ -138,18 +163,29 @@ class WVFNetwork(nn.Module):
         q = torch.cat([self(part) for part in batch.split(chunk)]) if len(batch) else self(batch)
         return q[:, MIN_TASK], q[:, MAX_TASK]
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.forward_with_identity(frames)[0]
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.forward_with_identity(observations)[0]
 
-    def identity_logits(self, frames: torch.Tensor) -> torch.Tensor:
-        """``(B, 56, 56, 3) uint8`` -> the identity logits ``(B, 23, 5, 5)`` of the cells inside the walls."""
+    def identity_logits(self, observations: torch.Tensor) -> torch.Tensor:
+        """The identity logits ``(B, 23, 5, 5)`` of the cells inside the walls, from
+        ``(B, 56, 56, 3) uint8`` frames or their ``(B, 7, 7)`` cell codes.
+
+        The pixel layer's kernel is one tile, so a cell's logits depend on its tile alone: for
+        codes they are computed once for the 24 tiles a code can show (:func:`tile_layer_at_cells`;
+        equal to the frames' logits up to float rounding, and so are the gradients)."""
+        if observations.dim() == 3:
+            return tile_layer_at_cells(self.tile_logits, self.tiles, observations[:, INNER, INNER])
         inner = slice(INNER.start * TILE_SIZE, INNER.stop * TILE_SIZE)       # the pixels of the cells inside the walls
-        image = frames[:, inner, inner].permute(0, 3, 1, 2).float().div_(255.0)
-        return self.identity(torch.relu(self.pixels(image)))
+        return self.tile_logits(observations[:, inner, inner].permute(0, 3, 1, 2).float().div_(255.0))
 
-    def forward_with_identity(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q ``(B, 2, 18, 7)`` and the identity logits ``(B, 23, 5, 5)``."""
-        identity = self.identity_logits(frames)
+    def tile_logits(self, images: torch.Tensor) -> torch.Tensor:
+        """The pixel layer and the identity head: ``(B, 3, 8h, 8w)`` float images in [0, 1] ->
+        ``(B, 23, h, w)`` logits, one cell per 8x8 tile."""
+        return self.identity(torch.relu(self.pixels(images)))
+
+    def forward_with_identity(self, observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q ``(B, 2, 18, 7)`` and the identity logits ``(B, 23, 5, 5)`` of frames or cell codes."""
+        identity = self.identity_logits(observations)
         kinds = identity.softmax(dim=1).flatten(2)                                        # (B, 23, 25)
         cover = kinds[:, :NUM_OBJECTS].sum(dim=2).clamp(max=1.0)[:, None, :, None]      # (B, 1, 18, 1)
         occupied = kinds[:, :NUM_OBJECTS].sum(dim=1)                                      # (B, 25)
@@ -160,7 +196,7 @@ class WVFNetwork(nn.Module):
         v_cells = self.cell_values(inputs)                                      # (n, 14)
         v_absent = self.absent_values(scene).view(-1, 2, NUM_ACTIONS)           # (B, 2, 7)
         slot = (frame * NUM_OBJECTS + kind[frame, cell])[:, None].expand(-1, 2 * NUM_ACTIONS)
-        best = torch.full((len(frames) * NUM_OBJECTS, 2 * NUM_ACTIONS), -torch.inf).scatter_reduce(
+        best = torch.full((len(observations) * NUM_OBJECTS, 2 * NUM_ACTIONS), -torch.inf).scatter_reduce(
             0, slot, v_cells, reduce="amax")                                              # (B * 18, 14)
         best = best.view(-1, NUM_OBJECTS, 2, NUM_ACTIONS).transpose(1, 2)                 # (B, 2, 18, 7)
         selected = torch.where(best.isinf(), v_absent[:, :, None], best)

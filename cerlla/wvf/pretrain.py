@@ -23,8 +23,9 @@ after 300k steps).  Outputs start at the value of never finishing,
 
 Experience comes from the batched twin; each env slot acts epsilon-greedily
 on the composed basis WVF of an attribute drawn per episode.  The replay stores frames losslessly as
-cell codes (:class:`~cerlla.env.render.FrameCodec`) and oversamples pickups,
-whose hit targets are the sparse signal.
+cell codes (:class:`~cerlla.env.render.FrameCodec`), which the network reads as
+it reads the frames they render (:meth:`~cerlla.wvf.network.WVFNetwork.identity_logits`),
+and oversamples pickups, whose hit targets are the sparse signal.
 """
 
 from __future__ import annotations
@@ -41,7 +42,6 @@ import torch.nn.functional as F
 from cerlla.config import arg
 from cerlla.domain.attributes import ATTRIBUTES, NUM_OBJECTS, attribute_mask
 from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
-from cerlla.env.render import FrameCodec
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
 from cerlla.env.vector import LEFT, RIGHT, PickUpVectorEnv
 from cerlla.io import check_run_dir, read_safetensors
@@ -70,8 +70,8 @@ class PretrainConfig(LoopConfig):
     seed: int = arg(0, "random seed (also draws the hidden symbol-to-attribute map)")
     out: str = arg("runs/wvf", "run directory: checkpoints, log.csv, curve.png")
     num_envs: int = arg(64, "rooms stepped together")
-    steps_per_update: int = arg(16, "environment steps per gradient update")
-    batch_size: int = arg(512, "transitions per gradient update")
+    steps_per_update: int = arg(8, "environment steps per gradient update")
+    batch_size: int = arg(256, "transitions per gradient update")
     lr: float = arg(5e-4, "Adam learning rate")
     gamma: float = arg(0.9, "discount")
     penalty: float = arg(-2.0, "r-bar_MIN: reward for ending at a goal other than the intended one; "
@@ -85,7 +85,7 @@ class PretrainConfig(LoopConfig):
     channels: int = arg(32, "convolution channels")
     hidden: int = arg(256, "hidden units of the value MLPs")
     epsilon_decay_steps: int = arg(50_000, "environment steps over which epsilon decays linearly")
-    eval_every: int = arg(12_500, "environment steps between evaluations (their steps are counted apart)")
+    eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
     eval_episodes: int = arg(1000, "episodes per basis task at each evaluation (1,000: the target's measure, ~5 s)")
     checkpoint_every: int = arg(12_500, "environment steps between checkpoints")
 
@@ -205,29 +205,30 @@ def identity_labels(obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, p
     return np.where(labelled, before, -100).astype(np.int64), np.where(labelled, after, -100).astype(np.int64)
 
 
-def td_targets(online: WVFNetwork, target: WVFNetwork, next_frames: torch.Tensor, picked: torch.Tensor,
+def td_targets(online: WVFNetwork, target: WVFNetwork, next_obs: torch.Tensor, picked: torch.Tensor,
                gamma: float, penalty: float, end_goal: torch.Tensor | None = None,
-               steps_to_end: torch.Tensor | None = None, ahead_frames: torch.Tensor | None = None,
+               steps_to_end: torch.Tensor | None = None, ahead_obs: torch.Tensor | None = None,
                ahead_valid: torch.Tensor | None = None, lookahead: int = 0) -> torch.Tensor:
-    """All-goal targets ``(B, 2, 18)`` of both tasks for a batch of transitions.
+    """All-goal targets ``(B, 2, 18)`` of both tasks for a batch of transitions, whose next
+    states ``next_obs`` (and ``ahead_obs``) are frames or cell codes (:class:`WVFNetwork`'s input).
 
     With ``end_goal`` (the object the episode ended by picking, -1 if unknown) and
     ``steps_to_end``, the achieved return lower-bounds the target of that goal.
-    With ``ahead_frames``, the states ``lookahead`` steps on (where ``ahead_valid``),
+    With ``ahead_obs``, the states ``lookahead`` steps on (where ``ahead_valid``),
     the k-step return ``-0.1 (1 - gamma^k) / (1 - gamma) + gamma^k max_a Q(s_k, g, a)``
     lower-bounds every goal's target: in a deterministic room those steps and
     then the best continuation are achievable (He et al.'s optimality tightening).
     """
     lower, upper = value_range(gamma, penalty)
     with torch.no_grad():
-        best = online(next_frames).argmax(dim=-1, keepdim=True)            # (B, 2, 18, 1)
-        bootstrap = target(next_frames).gather(-1, best).squeeze(-1)        # (B, 2, 18)
+        best = online(next_obs).argmax(dim=-1, keepdim=True)               # (B, 2, 18, 1)
+        bootstrap = target(next_obs).gather(-1, best).squeeze(-1)           # (B, 2, 18)
         y = STEP_REWARD + gamma * bootstrap
-        if ahead_frames is not None:
-            assert ahead_valid is not None                                    # given with ahead_frames
+        if ahead_obs is not None:
+            assert ahead_valid is not None                                    # given with ahead_obs
             if ahead_valid.any():
                 rows = torch.nonzero(ahead_valid).squeeze(-1)
-                far = target(ahead_frames[rows]).amax(dim=-1)                 # (n, 2, 18)
+                far = target(ahead_obs[rows]).amax(dim=-1)                 # (n, 2, 18)
                 discount = gamma ** lookahead
                 k_step = STEP_REWARD * (1 - discount) / (1 - gamma) + discount * far
                 y[rows] = torch.maximum(y[rows], k_step)
@@ -274,8 +275,7 @@ class Pretrainer(OffPolicyTrainer):
         self.target.load_state_dict(self.online.state_dict())
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
         self.replay = Replay(cfg.buffer_size, cfg.num_envs)
-        self.codec = FrameCodec()
-        self.env = PickUpVectorEnv(cfg.num_envs, obs_mode="symbolic")   # frames drawn only to act on
+        self.env = PickUpVectorEnv(cfg.num_envs, obs_mode="symbolic")   # cell codes: the network reads them as frames
         obs, _ = self.env.reset(seed=cfg.seed)
         self.direction = obs["direction"]
         self.behaviour_task = self.rng.integers(0, len(ATTRIBUTES), cfg.num_envs)
@@ -292,7 +292,7 @@ class Pretrainer(OffPolicyTrainer):
 
     def act(self) -> np.ndarray:
         with torch.no_grad():
-            q = self.online(torch.from_numpy(self.codec.decode(self.env.codes)))    # (B, 2, 18, 7)
+            q = self.online(torch.from_numpy(self.env.codes))                        # (B, 2, 18, 7)
         goals = BASIS_GOALS[torch.from_numpy(self.behaviour_task)]                # (B, 18)
         greedy = greedy_actions(select(q[:, MIN_TASK], q[:, MAX_TASK], goals)).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon()
@@ -321,17 +321,16 @@ class Pretrainer(OffPolicyTrainer):
     def update(self) -> float:
         c = self.cfg
         batch = self.replay.sample(self.rng, c.batch_size, c.pickup_fraction, c.augment, c.lookahead)
-        frames = torch.from_numpy(self.codec.decode(batch["obs"]))
-        next_frames = torch.from_numpy(self.codec.decode(batch["next_obs"]))
+        obs, next_obs = torch.from_numpy(batch["obs"]), torch.from_numpy(batch["next_obs"])    # (B, 7, 7) codes
         picked = torch.from_numpy(batch["picked"])
         ahead: dict[str, Any] = {}
         if c.lookahead:
-            ahead = {"ahead_frames": torch.from_numpy(self.codec.decode(batch["obs_ahead"])),
+            ahead = {"ahead_obs": torch.from_numpy(batch["obs_ahead"]),
                      "ahead_valid": torch.from_numpy(batch["ahead_valid"]), "lookahead": c.lookahead}
-        y = td_targets(self.online, self.target, next_frames, picked, c.gamma, c.penalty,
+        y = td_targets(self.online, self.target, next_obs, picked, c.gamma, c.penalty,
                        torch.from_numpy(batch["end_goal"]), torch.from_numpy(batch["steps_to_end"]), **ahead)
         action = torch.from_numpy(batch["action"])
-        q, identity = self.online.forward_with_identity(frames)             # (B, 2, 18, 7), (B, 23, 5, 5)
+        q, identity = self.online.forward_with_identity(obs)                # (B, 2, 18, 7), (B, 23, 5, 5)
         q_taken = q.gather(-1, action.view(-1, 1, 1, 1).expand(-1, 2, NUM_OBJECTS, 1)).squeeze(-1)
         weight = torch.ones_like(y)
         ended = picked >= 0
@@ -340,7 +339,7 @@ class Pretrainer(OffPolicyTrainer):
         before, after = identity_labels(batch["obs"], batch["next_obs"], batch["action"], batch["picked"],
                                         batch["direction"], batch["next_direction"])
         if (before >= 0).any():
-            logits = torch.cat([identity, self.online.identity_logits(next_frames)])
+            logits = torch.cat([identity, self.online.identity_logits(next_obs)])
             labels = torch.from_numpy(np.concatenate([before, after]))
             loss = loss + c.identity_weight * F.cross_entropy(logits, labels, ignore_index=-100)
         return self.apply_gradient(loss)
