@@ -166,11 +166,13 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
     if cfg.exact:
         from functools import partial
 
+        from cerlla.env.layout import WRONG_REWARD
         from cerlla.wvf.exact import optimal_q
         from cerlla.wvf.pretrain import PretrainConfig
 
-        train = {"gamma": PretrainConfig.gamma, "penalty": PretrainConfig.penalty, **wvf.pretrain_config}
-        q_values = partial(optimal_q, gamma=train["gamma"], penalty=train["penalty"])
+        train = {"gamma": PretrainConfig.gamma, "penalty": PretrainConfig.penalty,
+                 "min_reward": WRONG_REWARD, **wvf.pretrain_config}        # (checkpoints before --min-reward: 0)
+        q_values = partial(optimal_q, gamma=train["gamma"], penalty=train["penalty"], min_reward=train["min_reward"])
     family = family_tasks(cfg.family or "paper") if cfg.oracle else []      # a bad task file: said before the work
     counter, start = StepCounter(), time.perf_counter()
     basis = basis_success(q_values, cfg.episodes, cfg.seed, counter, loop_guard=cfg.loop_guard)

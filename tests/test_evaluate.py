@@ -1,5 +1,7 @@
 """Batched evaluation of composed policies, checked with exact WVFs."""
 
+import numpy as np
+
 from cerlla.domain.expression import parse
 from cerlla.domain.tasks import task_by_instruction
 from cerlla.steps import StepCounter
@@ -158,3 +160,25 @@ def test_goal_episodes_go_where_they_are_sent_and_otherwise_play_the_expression(
     assert not seen.success[probes & (seen.picked != red_key)].any()     # the task rewards the red key alone
     assert seen.success[~probes].mean() >= 0.9 and set(seen.picked[~probes & seen.success].tolist()) == {red_key}
     assert set(sent_to) <= set(far) and 0 < counter["validate"] < 40 * 30
+
+
+def test_a_low_min_reward_keeps_composed_tasks_from_a_near_wrong_object():
+    """The agent faces a wrong object; the one right object is 13 actions away (a column of wrong
+    objects between).  Under the environment's r_MIN (0) the exact composed WVF at discount 0.9
+    picks up the wrong object (-0.1 now beats about -0.18 later); with r_MIN = -1 it sets off."""
+    from cerlla.domain.attributes import OBJECTS
+    from cerlla.env.render import AGENT_CODE, OBJECT_CODE, WALL, render_codes
+    from cerlla.env.vector import PICKUP
+    from cerlla.wvf.compose import action_values, compose
+
+    codes = np.full((1, 7, 7), WALL)
+    codes[0, 1:6, 1:6] = 0
+    codes[0, 1, 1] = AGENT_CODE + 0                                           # facing right, at (y 1, x 1)
+    codes[0, 1:5, 2] = OBJECT_CODE + OBJECTS.index(("blue", "ball"))         # wrong objects, x = 2
+    codes[0, 1, 3] = OBJECT_CODE + OBJECTS.index(("red", "key"))             # the goal
+    frames = render_codes(codes)
+    tree = parse("red & key")
+    for min_reward, picks_the_wrong_one in ((0.0, True), (-1.0, False)):
+        q_min, q_max = optimal_q(frames, gamma=0.9, penalty=-2.0, min_reward=min_reward)
+        best = int(action_values(compose(tree, q_min, q_max)).argmax())
+        assert (best == PICKUP) == picks_the_wrong_one, min_reward

@@ -78,19 +78,22 @@ def test_symbol_map_is_a_seeded_permutation():
     assert sorted(random_symbol_map(5).values()) == sorted(ATTRIBUTES)
 
 
-def test_td_targets_give_hit_and_penalty_at_pickups():
+@pytest.mark.parametrize("min_reward", [0.0, -1.0])
+def test_td_targets_give_hit_and_penalty_at_pickups(min_reward):
     net = WVFNetwork(channels=4, hidden=8)
+    net.init_values(0.5)                           # above every min-task value: the clip shows
     frames = torch.zeros(2, 56, 56, 3, dtype=torch.uint8)
-    y = td_targets(net, net, frames, torch.tensor([5, -1]), gamma=0.9, penalty=-7.0)
+    y = td_targets(net, net, frames, torch.tensor([5, -1]), gamma=0.9, penalty=-7.0, min_reward=min_reward)
     assert y.shape == (2, 2, 18)
-    assert y[0, 1, 5] == pytest.approx(1.9) and y[0, 0, 5] == pytest.approx(-0.1)
+    assert y[0, 1, 5] == pytest.approx(1.9) and y[0, 0, 5] == pytest.approx(-0.1 + min_reward)
     others = [g for g in range(18) if g != 5]
     assert torch.all(y[0, :, others] == -7.0)
     with torch.no_grad():
         q = net(frames[1:])
     expected = -0.1 + 0.9 * q[0].max(dim=-1).values
-    expected[0] = expected[0].clamp(-7.0, -0.1)   # no min-task value exceeds -0.1 ...
-    expected[1] = expected[1].clamp(-7.0, 1.9)    # ... nor a max-task value 1.9
+    min_task_best = max(-0.1 + min_reward, -1.0)  # picking the goal now, or never ending (-0.1 / (1 - 0.9))
+    expected[0] = expected[0].clamp(-7.0, min_task_best)   # no min-task value exceeds that ...
+    expected[1] = expected[1].clamp(-7.0, 1.9)             # ... nor a max-task value 1.9
     assert torch.allclose(y[1], expected)
 
 
@@ -105,6 +108,11 @@ def test_achieved_return_lower_bounds_the_picked_goal_only():
     assert bounded[0, 0, 3] == pytest.approx(max(plain[0, 0, 3].item(), path + 0.81 * -0.1), abs=1e-6)
     others = [g for g in range(18) if g != 3]
     assert torch.equal(bounded[0, :, others], plain[0, :, others])
+    plain_low = td_targets(net, net, frames, torch.tensor([-1]), gamma=0.9, penalty=-7.0, min_reward=-1.0)
+    low = td_targets(net, net, frames, torch.tensor([-1]), gamma=0.9, penalty=-7.0, min_reward=-1.0,
+                     end_goal=torch.tensor([3]), steps_to_end=torch.tensor([0]))   # the pickup comes next
+    assert low[0, 0, 3] == pytest.approx(max(plain_low[0, 0, 3].item(), -1.1), abs=1e-6)
+    assert low[0, 1, 3] == pytest.approx(1.9, abs=1e-6)
 
 
 def test_checkpoint_round_trip(tmp_path):

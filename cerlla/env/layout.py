@@ -27,6 +27,8 @@ STEP_REWARD = -0.1
 """r_0: the reward of every step."""
 GOAL_REWARD = 2.0
 """r_tau: added when the picked object satisfies the task."""
+WRONG_REWARD = 0.0
+"""Added when the picked object does not satisfy it (none): the environment's lower bound r_MIN."""
 
 
 @dataclass

@@ -12,16 +12,18 @@ import numpy as np
 import torch
 
 from cerlla.domain.attributes import NUM_OBJECTS
-from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
+from cerlla.env.layout import GOAL_REWARD, STEP_REWARD, WRONG_REWARD
 from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE, FrameCodec
 from cerlla.env.vector import DIR_TO_VEC
 
 CODEC = FrameCodec()
 
 
-def optimal_q(frames: np.ndarray, gamma: float = 0.95, penalty: float = -10.0, sweeps: int = 60):
+def optimal_q(frames: np.ndarray, gamma: float = 0.95, penalty: float = -10.0, sweeps: int = 60,
+              min_reward: float = WRONG_REWARD):
     """``(B, 56, 56, 3) uint8`` -> ``(Q_min, Q_max)``, each ``(B, 18, 7)``: the exact WVFs of the
-    min and max tasks at discount ``gamma``, ``penalty`` (r-bar_MIN) for a wrong goal."""
+    min and max tasks at discount ``gamma``, ``penalty`` (r-bar_MIN) for a wrong goal and
+    ``min_reward`` (r_MIN) for the min task's pickups."""
     out_min, out_max = [], []
     for codes in CODEC.encode(frames).astype(np.int64):
         agent = np.argwhere(codes >= AGENT_CODE)[0]
@@ -43,7 +45,7 @@ def optimal_q(frames: np.ndarray, gamma: float = 0.95, penalty: float = -10.0, s
                         nxt[s, 2] = index[(fy, fx)] * 4 + d
                     elif OBJECT_CODE <= grid[fy, fx] < AGENT_CODE:
                         picked[s, 3] = grid[fy, fx] - OBJECT_CODE
-        goal_reward = np.array([STEP_REWARD, STEP_REWARD + GOAL_REWARD])[:, None, None, None]
+        goal_reward = np.array([STEP_REWARD + min_reward, STEP_REWARD + GOAL_REWARD])[:, None, None, None]
         hit = picked[None] == np.arange(NUM_OBJECTS)[:, None, None]          # (18, n, 7)
         terminal = np.where(hit[None], goal_reward, penalty)                   # (2, 18, n, 7)
         ends = picked >= 0

@@ -5,8 +5,18 @@ tasks (the extended reward of the paper's equation 1):
 
 - ``s'`` is not terminal: ``r = -0.1`` for every goal, bootstrapped (double DQN);
 - the agent picked up object ``x``: for goal ``x`` the max task gets
-  ``-0.1 + 2 = 1.9`` and the min task ``-0.1``; every other goal gets the
+  ``-0.1 + r_MAX = 1.9`` and the min task ``-0.1 + r_MIN``; every other goal gets the
   penalty ``r̄_MIN``; no bootstrap.
+
+``r_MAX`` is the environment's reward for a right object (2); ``r_MIN``, the min task's
+reward for any pickup, is the environment's for a wrong one (0) under ``--min-reward 0``.
+By default it is lower, -1: at discount 0.9 the environment's 0 makes ending at
+a wrong object next to the agent worth more than walking to a right one 12 or
+more steps away, so every composed task would prefer that wrong pickup (all the
+failures of the exact WVFs under the environment's rewards, 0.8% of episodes,
+are such pickups); at -1 a pickup's ``-1.1`` is below every return of reaching a goal
+and below never ending (``-1``), and composition is unchanged (it selects
+entry by entry between the min and max values).
 
 Episodes that end in a pickup also give, for the picked goal, the return the
 agent actually got from each of their steps: in a deterministic room that
@@ -41,7 +51,7 @@ import torch.nn.functional as F
 
 from cerlla.config import arg
 from cerlla.domain.attributes import ATTRIBUTES, NUM_OBJECTS, attribute_mask
-from cerlla.env.layout import GOAL_REWARD, STEP_REWARD
+from cerlla.env.layout import GOAL_REWARD, STEP_REWARD, WRONG_REWARD
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
 from cerlla.env.vector import LEFT, RIGHT, PickUpVectorEnv
 from cerlla.io import check_run_dir, read_safetensors
@@ -76,6 +86,8 @@ class PretrainConfig(LoopConfig):
     gamma: float = arg(0.9, "discount")
     penalty: float = arg(-2.0, "r-bar_MIN: reward for ending at a goal other than the intended one; "
                                "safe below the never-ending return -0.1/(1-gamma) (-1 at gamma 0.9)")
+    min_reward: float = arg(-1.0, "r_MIN: the min task's reward for a pickup (0: the environment's for a wrong "
+                                  "object; lower: no composed task prefers a near wrong object to a far right one)")
     buffer_size: int = arg(200_000, "replay capacity, transitions")
     pickup_fraction: float = arg(0.25, "share of each batch drawn from pickup transitions")
     hit_weight: float = arg(8.0, "loss weight of the picked goal's entries, against the 17 penalty entries beside them")
@@ -162,10 +174,17 @@ class Replay:
         return out
 
 
-def value_range(gamma: float, penalty: float) -> tuple[float, torch.Tensor]:
-    """Bounds every true WVF value lies in: from ending at a wrong goal or never
-    ending, up to picking the intended goal now (``(2, 1)`` upper bounds: min, max task)."""
-    upper = torch.tensor([[STEP_REWARD], [STEP_REWARD + GOAL_REWARD]])
+def end_values(min_reward: float = WRONG_REWARD) -> torch.Tensor:
+    """``(2,) float64``: the return of picking the intended goal now, in the min task (the step and
+    ``min_reward``, r_MIN) and in the max task (the step and the environment's ``GOAL_REWARD``)."""
+    return torch.tensor([STEP_REWARD + min_reward, STEP_REWARD + GOAL_REWARD], dtype=torch.float64)
+
+
+def value_range(gamma: float, penalty: float, min_reward: float = WRONG_REWARD) -> tuple[float, torch.Tensor]:
+    """Bounds every true WVF value lies in: from ending at a wrong goal or never ending, up to
+    the better of picking the intended goal now and never ending (``(2, 1)`` upper bounds: min,
+    max task)."""
+    upper = end_values(min_reward).clamp(min=never_ending_value(gamma)).float()[:, None]
     return min(penalty, never_ending_value(gamma)), upper
 
 
@@ -174,12 +193,11 @@ def never_ending_value(gamma: float) -> float:
     return STEP_REWARD / (1 - gamma)
 
 
-def achieved_returns(steps_to_end: torch.Tensor, gamma: float) -> torch.Tensor:
+def achieved_returns(steps_to_end: torch.Tensor, gamma: float, min_reward: float = WRONG_REWARD) -> torch.Tensor:
     """``(B, 2)``: return of a path that picks its goal after ``steps_to_end`` more steps (min, max task)."""
     discount = gamma ** steps_to_end.double()
     path = STEP_REWARD * (1 - discount) / (1 - gamma)
-    end = torch.tensor([STEP_REWARD, STEP_REWARD + GOAL_REWARD], dtype=torch.float64)
-    return (path[:, None] + discount[:, None] * end).float()
+    return (path[:, None] + discount[:, None] * end_values(min_reward)).float()
 
 
 def identity_labels(obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, picked: np.ndarray,
@@ -208,7 +226,8 @@ def identity_labels(obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray, p
 def td_targets(online: WVFNetwork, target: WVFNetwork, next_obs: torch.Tensor, picked: torch.Tensor,
                gamma: float, penalty: float, end_goal: torch.Tensor | None = None,
                steps_to_end: torch.Tensor | None = None, ahead_obs: torch.Tensor | None = None,
-               ahead_valid: torch.Tensor | None = None, lookahead: int = 0) -> torch.Tensor:
+               ahead_valid: torch.Tensor | None = None, lookahead: int = 0,
+               min_reward: float = WRONG_REWARD) -> torch.Tensor:
     """All-goal targets ``(B, 2, 18)`` of both tasks for a batch of transitions, whose next
     states ``next_obs`` (and ``ahead_obs``) are frames or cell codes (:class:`WVFNetwork`'s input).
 
@@ -219,7 +238,8 @@ def td_targets(online: WVFNetwork, target: WVFNetwork, next_obs: torch.Tensor, p
     lower-bounds every goal's target: in a deterministic room those steps and
     then the best continuation are achievable (He et al.'s optimality tightening).
     """
-    lower, upper = value_range(gamma, penalty)
+    lower, upper = value_range(gamma, penalty, min_reward)
+    hit_value = end_values(min_reward).tolist()
     with torch.no_grad():
         best = online(next_obs).argmax(dim=-1, keepdim=True)               # (B, 2, 18, 1)
         bootstrap = target(next_obs).gather(-1, best).squeeze(-1)           # (B, 2, 18)
@@ -236,14 +256,14 @@ def td_targets(online: WVFNetwork, target: WVFNetwork, next_obs: torch.Tensor, p
         ended = picked >= 0
         hit = F.one_hot(picked.clamp(min=0), NUM_OBJECTS).bool()             # (B, 18)
         y_end = torch.full_like(y, penalty)
-        y_end[:, MAX_TASK] = torch.where(hit, STEP_REWARD + GOAL_REWARD, penalty)
-        y_end[:, MIN_TASK] = torch.where(hit, STEP_REWARD, penalty)
+        y_end[:, MAX_TASK] = torch.where(hit, hit_value[MAX_TASK], penalty)
+        y_end[:, MIN_TASK] = torch.where(hit, hit_value[MIN_TASK], penalty)
         y = torch.where(ended[:, None, None], y_end, y)
         if end_goal is not None:
             assert steps_to_end is not None                                   # given with end_goal
             rows = torch.nonzero(end_goal >= 0).squeeze(-1)
             goals = end_goal[rows]
-            bound = achieved_returns(steps_to_end[rows], gamma)               # (n, 2)
+            bound = achieved_returns(steps_to_end[rows], gamma, min_reward)   # (n, 2)
             y[rows, :, goals] = torch.maximum(y[rows, :, goals], bound)
         return y
 
@@ -328,7 +348,8 @@ class Pretrainer(OffPolicyTrainer):
             ahead = {"ahead_obs": torch.from_numpy(batch["obs_ahead"]),
                      "ahead_valid": torch.from_numpy(batch["ahead_valid"]), "lookahead": c.lookahead}
         y = td_targets(self.online, self.target, next_obs, picked, c.gamma, c.penalty,
-                       torch.from_numpy(batch["end_goal"]), torch.from_numpy(batch["steps_to_end"]), **ahead)
+                       torch.from_numpy(batch["end_goal"]), torch.from_numpy(batch["steps_to_end"]),
+                       min_reward=c.min_reward, **ahead)
         action = torch.from_numpy(batch["action"])
         q, identity = self.online.forward_with_identity(obs)                # (B, 2, 18, 7), (B, 23, 5, 5)
         q_taken = q.gather(-1, action.view(-1, 1, 1, 1).expand(-1, 2, NUM_OBJECTS, 1)).squeeze(-1)
