@@ -9,14 +9,15 @@ tasks (the extended reward of the paper's equation 1):
   penalty ``r̄_MIN``; no bootstrap.
 
 ``r_MAX`` is the environment's reward for a right object (2); ``r_MIN``, the min task's
-reward for any pickup, is the environment's for a wrong one (0) under ``--min-reward 0``.
-By default it is lower, -1: at discount 0.9 the environment's 0 makes ending at
-a wrong object next to the agent worth more than walking to a right one 12 or
-more steps away, so every composed task would prefer that wrong pickup (all the
-failures of the exact WVFs under the environment's rewards, 0.8% of episodes,
-are such pickups); at -1 a pickup's ``-1.1`` is below every return of reaching a goal
-and below never ending (``-1``), and composition is unchanged (it selects
-entry by entry between the min and max values).
+reward for any pickup, is by default the environment's for a wrong one (0).  At
+discount 0.9 that makes ending at a wrong object next to the agent worth more
+than walking to a right one 12 or more steps away, so every composed task
+prefers that pickup: all the failures of the exact WVFs, 0.8% of basis episodes.
+``--min-reward -1`` puts a pickup's ``-1.1`` below every return of reaching a goal
+and below never ending (``-1``), which removes those failures from the exact
+WVFs (composition is unchanged: it selects entry by entry between the min and
+max values), but not measurably from learned ones at 50k steps (six seeds,
+``docs/HISTORY.md``): their own errors are larger.
 
 Episodes that end in a pickup also give, for the picked goal, the return the
 agent actually got from each of their steps: in a deterministic room that
@@ -86,8 +87,8 @@ class PretrainConfig(LoopConfig):
     gamma: float = arg(0.9, "discount")
     penalty: float = arg(-2.0, "r-bar_MIN: reward for ending at a goal other than the intended one; "
                                "safe below the never-ending return -0.1/(1-gamma) (-1 at gamma 0.9)")
-    min_reward: float = arg(-1.0, "r_MIN: the min task's reward for a pickup (0: the environment's for a wrong "
-                                  "object; lower: no composed task prefers a near wrong object to a far right one)")
+    min_reward: float = arg(WRONG_REWARD, "r_MIN: the min task's reward for a pickup (0: the environment's for a "
+                                          "wrong object; -1: no composed task prefers a near wrong object to a far right one)")
     buffer_size: int = arg(200_000, "replay capacity, transitions")
     pickup_fraction: float = arg(0.25, "share of each batch drawn from pickup transitions")
     hit_weight: float = arg(8.0, "loss weight of the picked goal's entries, against the 17 penalty entries beside them")
