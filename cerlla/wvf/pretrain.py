@@ -12,7 +12,7 @@ tasks (the extended reward of the paper's equation 1):
 reward for any pickup, is by default the environment's for a wrong one (0).  At
 discount 0.9 that makes ending at a wrong object next to the agent worth more
 than walking to a right one 12 or more steps away, so every composed task
-prefers that pickup: all the failures of the exact WVFs, 0.8% of basis episodes.
+prefers that pickup (the most common failure of the exact WVFs).
 ``--min-reward -1`` puts a pickup's ``-1.1`` below every return of reaching a goal
 and below never ending (``-1``), which removes those failures from the exact
 WVFs (composition is unchanged: it selects entry by entry between the min and
