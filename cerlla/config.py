@@ -38,7 +38,7 @@ BOUNDS: dict[str, tuple[float | None, float | None]] = {
     "seed": (0, None), "finetune_layers": (0, None), "finetune_every": (0, None), "learning_starts": (0, None), "lookahead": (0, None),
     "hit_weight": (0, None), "identity_weight": (0, None), "temperature": (0, None), "progress_every": (0, None),
     "epsilon_start": (0, 1), "epsilon_end": (0, 1), "gamma": (0, 1), "pickup_fraction": (0, 1),
-    "threshold": (0, 1), "target_tau": (0, 1), "penalty": (None, None),
+    "threshold": (0, 1), "target_tau": (0, 1), "penalty": (None, None), "min_reward": (None, 0),
 }
 """Inclusive ``(low, high)`` of the numeric flags that are not counts; every other integer flag
 (steps, intervals, episodes, sizes) must be at least 1 and every other float above 0."""
@@ -60,7 +60,7 @@ def bounded(kind: type, name: str):
         if name not in BOUNDS and kind is float and value <= 0:
             raise argparse.ArgumentTypeError(f"must be above 0, got {text}")
         if low is not None and value < low or high is not None and value > high:
-            span = f"at least {low}" if high is None else f"between {low} and {high}"
+            span = f"at least {low}" if high is None else f"at most {high}" if low is None else f"between {low} and {high}"
             raise argparse.ArgumentTypeError(f"must be {span}, got {text}")
         return value
 

@@ -155,6 +155,7 @@ def test_cerlla_debug_shows_the_traceback_behind_the_one_line_error(tmp_path, ca
     (("pretrain", "--checkpoint-every", "0"), "argument --checkpoint-every: must be at least 1"),
     (("evaluate", "--seed", "-1"), "argument --seed: must be at least 0, got -1"),
     (("learn", "--threshold", "1.5"), "argument --threshold: must be between 0 and 1"),
+    (("pretrain", "--min-reward", "1"), "argument --min-reward: must be at most 0, got 1"),
     (("learn", "--temperature", "nan"), "argument --temperature: nan is not a number"),
     (("learn", "--steps", "ten"), "argument --steps: 'ten' is not an integer"),
 ])
@@ -165,6 +166,13 @@ def test_bad_numbers_are_refused_as_flags_are_parsed(args, message, capsys):
         main(list(args))
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and message in err and "Traceback" not in err
+
+
+def test_min_reward_takes_values_at_or_below_the_environments():
+    from cerlla.cli import build_parser
+
+    assert build_parser().parse_args(["pretrain", "--min-reward", "-1"]).min_reward == -1.0
+    assert build_parser().parse_args(["pretrain"]).min_reward == 0.0
 
 
 @pytest.mark.slow
