@@ -167,12 +167,12 @@ def test_a_low_min_reward_keeps_composed_tasks_from_a_near_wrong_object():
     objects between).  Under the environment's r_MIN (0) the exact composed WVF at discount 0.9
     picks up the wrong object (-0.1 now beats about -0.18 later); with r_MIN = -1 it sets off."""
     from cerlla.domain.attributes import OBJECTS
-    from cerlla.env.render import AGENT_CODE, OBJECT_CODE, WALL, render_codes
+    from cerlla.env.render import AGENT_CODE, EMPTY, OBJECT_CODE, WALL, render_codes
     from cerlla.env.vector import PICKUP
     from cerlla.wvf.compose import action_values, compose
 
     codes = np.full((1, 7, 7), WALL)
-    codes[0, 1:6, 1:6] = 0
+    codes[0, 1:6, 1:6] = EMPTY
     codes[0, 1, 1] = AGENT_CODE + 0                                           # facing right, at (y 1, x 1)
     codes[0, 1:5, 2] = OBJECT_CODE + OBJECTS.index(("blue", "ball"))         # wrong objects, x = 2
     codes[0, 1, 3] = OBJECT_CODE + OBJECTS.index(("red", "key"))             # the goal
