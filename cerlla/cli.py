@@ -49,7 +49,7 @@ def run_tasks(cfg: TasksConfig) -> None:
     column = max(len(e) for e in shown)
     print(f"{'#':>4}  {'instruction':<{width}}  {'expression':<{column}}  goals")
     for i, (t, expression) in enumerate(zip(tasks, shown)):
-        print(f"{i:>4}  {t.instruction:<{width}}  {expression:<{column}}  {len(t.goals):>2} object{"s" if len(t.goals) > 1 else ""}")
+        print(f"{i:>4}  {t.instruction:<{width}}  {expression:<{column}}  {len(t.goals):>2} object{'s' if len(t.goals) > 1 else ''}")
 
 
 # ---------------------------------------------------------------- episode
