@@ -175,6 +175,18 @@ def test_min_reward_takes_values_at_or_below_the_environments():
     assert build_parser().parse_args(["pretrain"]).min_reward == 0.0
 
 
+def test_the_tasks_listing_counts_each_goal_set(tmp_path, capsys):
+    from cerlla.cli import main
+
+    path = tmp_path / "mine.jsonl"
+    path.write_text(json.dumps({"instruction": "the grey box", "expression": "grey & box"}) + "\n"
+                    + json.dumps({"instruction": "any ball", "goals": [[c, "ball"] for c in ("red", "blue")]}) + "\n")
+    assert main(["tasks", "--family", str(path)]) == 0
+    rows = capsys.readouterr().out.splitlines()[1:]
+    assert [row.split()[-2:] for row in rows] == [["1", "object"], ["2", "objects"]]
+    assert "grey & box" in rows[0] and "(goals)" in rows[1]
+
+
 @pytest.mark.slow
 def test_tasks_of_a_file_and_the_oracle_on_them(wvf_dir, tmp_path):
     path = tmp_path / "mine.jsonl"
