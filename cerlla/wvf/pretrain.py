@@ -240,7 +240,6 @@ def td_targets(online: WVFNetwork, target: WVFNetwork, next_obs: torch.Tensor, p
     then the best continuation are achievable (He et al.'s optimality tightening).
     """
     lower, upper = value_range(gamma, penalty, min_reward)
-    hit_value = end_values(min_reward).tolist()
     with torch.no_grad():
         best = online(next_obs).argmax(dim=-1, keepdim=True)               # (B, 2, 18, 1)
         bootstrap = target(next_obs).gather(-1, best).squeeze(-1)           # (B, 2, 18)
@@ -256,9 +255,7 @@ def td_targets(online: WVFNetwork, target: WVFNetwork, next_obs: torch.Tensor, p
         y = torch.minimum(y.clamp(min=lower), upper)
         ended = picked >= 0
         hit = F.one_hot(picked.clamp(min=0), NUM_OBJECTS).bool()             # (B, 18)
-        y_end = torch.full_like(y, penalty)
-        y_end[:, MAX_TASK] = torch.where(hit, hit_value[MAX_TASK], penalty)
-        y_end[:, MIN_TASK] = torch.where(hit, hit_value[MIN_TASK], penalty)
+        y_end = torch.where(hit[:, None], end_values(min_reward).to(y.dtype)[None, :, None], penalty)   # (B, 2, 18)
         y = torch.where(ended[:, None, None], y_end, y)
         if end_goal is not None:
             assert steps_to_end is not None                                   # given with end_goal
