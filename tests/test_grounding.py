@@ -139,7 +139,9 @@ def test_cerlla_parse_with_a_beam_answers_the_grounded_parse(grounded):
 def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_grounded(grounded):
     """With ``analogy``: a verified goal set stands; a sentence with a new verb reads as the stored
     sentence of its form ("pick up a red key or a ball"), whatever the greedy parse; a sentence
-    with more slots than any stored form gets the grounded parse; the analogies follow the store."""
+    with more slots than any stored form reads through a constituent ("green ball" a type, as "a
+    green ball" and "a ball" show); one that no stored form nor constituent reads gets the
+    grounded parse; the analogies follow the store."""
     from cerlla.parser.grounding import GroundedParser
     from cerlla.parser.parsers import FinetunedParser
     from cerlla.parser.store import Example, ExampleStore
@@ -153,7 +155,10 @@ def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_
     assert analogy.t0("fetch a green key or a ball", "Symbol_2", ties) == "Symbol_8 & Symbol_3 | Symbol_6"
     assert analogy.t0("pick up a red key", "Symbol_2", ties) == "Symbol_7 & Symbol_3"      # its own reading
     four = "grab a red key or a green ball"
-    assert analogy.t0(four, "Symbol_7", ties) == grounded.t0(four, "Symbol_7", ties)
+    assert grounded.signature(parse(analogy.t0(four, "Symbol_7", ties))) == \
+        grounded.signature(parse("Symbol_7 & Symbol_3 | Symbol_8 & Symbol_6"))
+    none = "grab whatever you like"                               # no word tied to a symbol: no stored form of 0 slots
+    assert analogy.by_analogy(none) is None and analogy.t0(none, "Symbol_7", ties) == grounded.t0(none, "Symbol_7", ties)
     instructions = ["fetch a green key or a ball", "grab a red item"]
     plain = grounded.parser.greedy(instructions)
     assert analogy.greedy(instructions) == [analogy.t0(i, p, ties) for i, p in zip(instructions, plain)]

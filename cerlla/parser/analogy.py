@@ -10,26 +10,44 @@ sentence takes the stored forms with as many slots as its own that are fewest wo
 order, on a tie), and fills the slots with the sentence's own symbols.
 
 An edit costs what the word tells of the reading: its information gain about the stored forms'
-readings, over the largest (:func:`information_gains`; at least ``WEIGHT_FLOOR``; a slot 1).  So
-"or", "not", "neither" cost nearly a whole edit and a verb, a noun for any object, a frame ("I
-want you to ...") or a word never stored almost nothing: a sentence with a new verb or noun
-("lift an item that is not red") lands on the forms that differ from it only in such words, and
-their reading carries over where a fine-tuned model meeting the new word may write something
-else.  A stored expression that names a symbol no word of its sentence ties to (the room's
-complement of a type: "a red ball or a red box" verified as ``red & ~key``) is first written over
-its sentence's own symbols with the same goals (``red & (ball | box)``; :func:`over_slots`).
-Learnt from verified examples and the WVF values alone: the symbol map stays hidden.  What it
-cannot do: read a Boolean form unlike every stored one, or a word for an attribute that ties to
-no symbol ("crimson"), which then counts as a plain word.
+readings, over the largest (:func:`information_gains`; a slot 1).  So "or", "not", "neither"
+cost nearly a whole edit, a noun for any object or an article a fifth of one, and a word that
+tells nothing (``WEIGHT_FLOOR`` or less: a verb, "please", a frame's "I want you to", a word never
+stored) is not read at all: a sentence with a new verb ("lift an item that is not red") lands on
+the forms that differ from it only in such words, and their reading carries over where a
+fine-tuned model meeting the new word may write something else.  A stored expression that names a
+symbol no word of its sentence ties to (the room's complement of a type: "a red ball or a red
+box" verified as ``red & ~key``) is first written over its sentence's own symbols with the same
+goals (``red & (ball | box)``; :func:`over_slots`).
+
+A sentence of a Boolean form no stored one has is read through its *constituents*
+(:class:`Constituent`): spans that the stored pairs show to be read as one attribute of a kind.
+"a red key" is stored as ``red & key`` and "a key" as ``key``, so the span "red key" reads as a
+type whose goals are ``red & key``; "a red or blue thing" and "a red thing" make "red or blue" a
+colour, ``red | blue``.  Kinds come from the WVF values alone: symbols whose goal sets are
+pairwise disjoint are of one kind (the colours; the types).  A constituent is kept only where it
+reads the stored pairs it occurs in right (``MIN_PRECISION`` of those whose rest reads within
+``CHECK_DISTANCE`` edits): "key or a red" reads as a colour in "a key or a red thing" but
+misreads "a red box or a blue ball", so it is no constituent.  A new sentence is read as the
+cheapest of its direct reading and the readings of its forms with up to ``MAX_COLLAPSES`` spans
+collapsed into constituents (each collapse ``COLLAPSE_COST``; of equally cheap ones, those
+checked on the most stored pairs): "anything but a red key" is "anything but a X" with X = ``red
+& key``, so ``~(red & key)``; "a red or green key" is "a X key" with X = ``red | green``; "a ball
+or a red box" is "a ball or a X" with X = ``red & box``.  Learnt from verified examples and the
+WVF values alone: the symbol map stays hidden.  What it cannot do: read a form that neither a
+stored one nor stored constituents make, or a word for an attribute that ties to no symbol
+("crimson"), which then counts as a plain word.
 """
 
 from __future__ import annotations
 
-from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 
+from cerlla.domain.attributes import ALL_GOALS
 from cerlla.domain.expression import And, Expr, Not, Or, Var, fold, length, operands_of, parse, to_string
-from cerlla.parser.search import MAX_LEAVES, grammar_search
+from cerlla.parser.search import MAX_LEAVES, grammar_search, parse_or_none
 
 
 def form(instruction: str, ties: Mapping[str, str]) -> tuple[tuple[str, ...], dict[str, str]]:
@@ -52,9 +70,12 @@ def renamed(tree: Expr, names: Mapping[str, str]) -> Expr:
     return fold(tree, leaf, Not, And, Or)
 
 
-def word_edits(a: Sequence[str], b: Sequence[str], cost: Callable[[str], float] = lambda word: 1.0) -> float:
+def word_edits(a: Sequence[str], b: Sequence[str], cost: Callable[[str], float] = lambda word: 1.0,
+               substitution: Callable[[str, str], float] | None = None) -> float:
     """Levenshtein distance between two word sequences: inserting or deleting a word costs
-    ``cost(word)``, substituting one for another the larger of their costs (1 each by default)."""
+    ``cost(word)``, substituting one for another ``substitution(x, y)`` (by default the larger of
+    their costs; 1 each by default)."""
+    swap = substitution or (lambda x, y: max(cost(x), cost(y)))
     previous = [0.0]
     for y in b:
         previous.append(previous[-1] + cost(y))
@@ -62,7 +83,7 @@ def word_edits(a: Sequence[str], b: Sequence[str], cost: Callable[[str], float] 
         current = [previous[0] + cost(x)]
         for j, y in enumerate(b, 1):
             current.append(min(previous[j] + cost(x), current[j - 1] + cost(y),
-                               previous[j - 1] + (max(cost(x), cost(y)) if x != y else 0.0)))
+                               previous[j - 1] + (swap(x, y) if x != y else 0.0)))
         previous = current
     return previous[-1]
 
@@ -104,11 +125,78 @@ def over_slots(tree: Expr, symbols: list[str], signature: Callable[[Expr], int])
     return None
 
 
+def substitute(tree: Expr, meanings: Mapping[str, Expr]) -> Expr:
+    """``tree`` with each operand in ``meanings`` replaced by the tree given for it (the others kept)."""
+    return fold(tree, lambda name: meanings.get(name, Var(name)), Not, And, Or)
+
+
+def goals_over(tree: Expr, masks: Mapping[str, int]) -> int:
+    """The goal mask of ``tree`` from its operands' goal masks (``masks``), combined as
+    composition combines WVFs: ``&`` intersects, ``|`` unites, ``~`` complements."""
+    return fold(tree, masks.__getitem__, lambda m: ALL_GOALS & ~m, int.__and__, int.__or__)
+
+
+def kinds_of(masks: Mapping[str, int]) -> dict[str, str]:
+    """``{symbol: kind}``: symbols whose goal sets (``masks``) are pairwise disjoint, joined
+    transitively, are of one kind (``kind_0``, ``kind_1``...): the colours, the types."""
+    root = {symbol: symbol for symbol in masks}
+
+    def find(symbol: str) -> str:
+        while root[symbol] != symbol:
+            symbol = root[symbol]
+        return symbol
+
+    for a in masks:
+        for b in masks:
+            if a < b and not masks[a] & masks[b]:
+                root[find(a)] = find(b)
+    names = sorted({find(s) for s in masks})
+    return {symbol: f"kind_{names.index(find(symbol))}" for symbol in masks}
+
+
 SLOT = "slot_"
 """A slot's name, before its number (no word of an instruction is one: they are lower-case words)."""
 WEIGHT_FLOOR = 0.05
-"""Least cost of editing a word (a word no stored sentence holds costs this): fewer edits still
-count when every word edited tells nothing of the reading."""
+"""Words whose information gain over the largest is this or less tell nothing of the reading:
+the analogy parse does not read them (nor words no stored sentence holds)."""
+MAX_SPAN = 5
+"""Most words (floor words not counted) in a constituent."""
+COLLAPSE_COST = 0.01
+"""Word edits a collapse into a constituent costs: less than any word that tells something."""
+MAX_COLLAPSES = 2
+"""Most constituents a reading collapses."""
+CHECK_DISTANCE = 0.5
+"""A constituent is checked on a stored pair where the rest of it, the span collapsed, reads
+within this many word edits (half the dearest word's): farther, the analogy is the doubt, not it."""
+MIN_PRECISION = 0.9
+"""Share of its checks a constituent must read right to be kept."""
+KIND_PENALTY = 0.02
+"""Word edits a slot read as one of another kind costs (``a red or X`` read as ``a key or a box``):
+a kind that matches wins a tie, and nothing more."""
+PSEUDO = f"{SLOT}x"
+"""A collapsed span's name, before its number."""
+
+
+@dataclass(frozen=True)
+class Constituent:
+    """A span the stored pairs show to be read as one attribute.
+
+    Attributes:
+        pattern: the span's words, its symbols as slots typed by kind (``slot_0kind_1 or slot_1kind_1``).
+        kind: the kind of attribute the span reads as.
+        reading: its reading over the pattern's slots (``slot_0kind_1 | slot_1kind_1``).
+        checked: stored pairs it was checked on, all read right but ``1 - MIN_PRECISION`` at most.
+    """
+
+    pattern: tuple[str, ...]
+    kind: str
+    reading: Expr
+    checked: int
+
+
+Tokens = tuple[str, ...]
+"""A sentence's words that tell something, each word tied to a symbol as the symbol
+(``("a", "Symbol_7", "Symbol_3")``)."""
 
 
 class Analogies:
@@ -116,7 +204,8 @@ class Analogies:
     store's word-symbol ``ties`` and ``signature`` (``tree -> goal mask``, read off the WVF
     values): a stored expression over symbols its sentence's words do not tie to is read as
     :func:`over_slots` writes it (pairs it cannot be are left out).  Word edits cost each word's
-    :func:`information_gains` over the largest (at least ``WEIGHT_FLOOR``; a slot costs 1)."""
+    :func:`information_gains` over the largest (a slot costs 1); words at ``WEIGHT_FLOOR`` or
+    below are not read.  Constituents (:attr:`constituents`) are learnt on first use."""
 
     def __init__(self, pairs: Sequence[tuple[str, str]], ties: Mapping[str, str], signature: Callable[[Expr], int]):
         self.ties = dict(ties)
@@ -127,46 +216,114 @@ class Analogies:
                 memo[tree] = signature(tree)
             return memo[tree]
 
-        forms, readings = [], []
-        self.readings: dict[int, dict[tuple[str, ...], Counter]] = {}
-        """By number of slots, each stored form and the readings its sentences were verified with
-        (how many of each)."""
+        stored = []
         for instruction, expression in pairs:
             words, slots = form(instruction, ties)
             tree = over_slots(parse(expression), list(slots), goals)
             if tree is not None:
-                forms.append(words)
-                readings.append(renamed(tree, slots))
-                self.readings.setdefault(len(slots), {}).setdefault(words, Counter())[readings[-1]] += 1
-        gains = information_gains(forms, [to_string(r) for r in readings])
+                stored.append((instruction, words, slots, tree))
+        gains = information_gains([words for _, words, _, _ in stored],
+                                  [to_string(renamed(tree, slots)) for _, _, slots, tree in stored])
         top = max(gains.values(), default=0.0) or 1.0
-        self.weight = {word: max(gain / top, WEIGHT_FLOOR) for word, gain in gains.items() if not word.startswith(SLOT)}
-        """Each stored word's edit cost (a word no stored sentence holds costs ``WEIGHT_FLOOR``)."""
-        self._nearest: dict[tuple[str, ...], tuple[Expr, float] | None] = {}
+        self.weight = {word: gain / top for word, gain in gains.items()
+                       if not word.startswith(SLOT) and gain / top > WEIGHT_FLOOR}
+        """Each word's edit cost, for the words that tell something of the readings (the others are not read)."""
+        self.masks = {symbol: goals(Var(symbol)) for symbol in sorted(set(ties.values()))}
+        """Each tied symbol's goal mask (read off the WVF values)."""
+        self.kind = kinds_of(self.masks)
+        self.readings: dict[int, dict[tuple[str, ...], Counter]] = {}
+        """By number of slots, each stored form (words that tell something, slots typed by kind)
+        and the readings its sentences were verified with (how many of each, over untyped slots)."""
+        self.stored: list[tuple[Tokens, Expr, int]] = []
+        """Each stored pair as :data:`Tokens`, its reading over its symbols, and its goal mask."""
+        for instruction, _, slots, tree in stored:
+            tokens = self.tokens(instruction)
+            words, _ = self.slotted(tokens, typed=True)
+            self.readings.setdefault(len(slots), {}).setdefault(words, Counter())[renamed(tree, slots)] += 1
+            self.stored.append((tokens, tree, goals_over(tree, self.masks)))
+        self._constituents: dict[tuple[str, ...], list[Constituent]] | None = None
+        self._nearest: dict[Tokens, tuple[str, float] | None] = {}
+        self._read: dict[tuple[tuple[str, ...], int], tuple[Expr, float] | None] = {}
 
     def cost(self, word: str) -> float:
         """What inserting or deleting ``word`` costs."""
-        return 1.0 if word.startswith(SLOT) else self.weight.get(word, WEIGHT_FLOOR)
+        return 1.0 if word.startswith(SLOT) else self.weight.get(word, 0.0)
+
+    def substitution(self, x: str, y: str) -> float:
+        """What reading word ``x`` as ``y`` costs: ``KIND_PENALTY`` for a slot as the slot of its
+        number of another kind, else the dearer word's cost."""
+        if x.startswith(SLOT) and y.startswith(SLOT) and x.split(":")[0] == y.split(":")[0]:
+            return KIND_PENALTY
+        return max(self.cost(x), self.cost(y))
+
+    def tokens(self, instruction: str) -> Tokens:
+        """``instruction``'s :data:`Tokens`."""
+        return tuple(self.ties.get(word, word) for word in instruction.split()
+                     if word in self.ties or word in self.weight)
+
+    def slotted(self, tokens: Sequence[str], kinds: Mapping[str, str] | None = None,
+                typed: bool = False) -> tuple[tuple[str, ...], dict[str, str]]:
+        """``tokens`` with each symbol (or collapsed span, of ``kinds``) as a slot numbered by
+        first occurrence (``typed``: its kind after the number, ``slot_0:kind_1``), and ``{symbol: slot}``."""
+        kinds = {**self.kind, **(kinds or {})}
+        slots: dict[str, str] = {}
+        words = []
+        for token in tokens:
+            if token in kinds:
+                words.append(slots.setdefault(token, f"{SLOT}{len(slots)}" + (f":{kinds[token]}" if typed else "")))
+            else:
+                words.append(token)
+        return tuple(words), slots
 
     def nearest(self, instruction: str) -> tuple[str, float] | None:
-        """``(expression, word edits)``: the analogy parse of ``instruction`` and how far (in
-        weighted word edits) the nearest stored form was; None when no stored form has as many
-        slots as it."""
-        words, slots = form(instruction, self.ties)
-        if words not in self._nearest:
-            self._nearest[words] = self.reading(words, len(slots))
-        found = self._nearest[words]
+        """``(expression, word edits)``: the analogy parse of ``instruction`` (its direct reading
+        or one through constituents, the cheapest) and its cost in weighted word edits (collapses
+        included); None when no stored form has as many slots as it or a collapse of it."""
+        tokens = self.tokens(instruction)
+        if tokens not in self._nearest:
+            found = min(self.readings_of(tokens, {}, {}, 0), default=None)
+            self._nearest[tokens] = None if found is None else (found[3], found[0])
+        return self._nearest[tokens]
+
+    def readings_of(self, tokens: Tokens, kinds: dict[str, str], meanings: dict[str, Expr],
+                    collapses: int, checked: float = float("inf")) -> Iterator[tuple[float, int, float, str]]:
+        """Each reading of ``tokens`` (collapsed spans in ``kinds`` and ``meanings``), direct and
+        through up to ``MAX_COLLAPSES - collapses`` more constituents: ``(cost, collapses, -fewest
+        checks of its constituents, expression)``, cheapest first when sorted."""
+        found = self.read(tokens, kinds, meanings)
+        if found is not None:
+            yield round(found[1] + COLLAPSE_COST * collapses, 6), collapses, -checked, to_string(found[0])
+        if collapses == MAX_COLLAPSES:
+            return
+        for i, j in self.spans(tokens, kinds):
+            pattern, slots = self.slotted(tokens[i:j], kinds, typed=True)
+            for constituent in self.constituents.get(pattern, []):
+                pseudo = f"{PSEUDO}{collapses}"
+                meaning = substitute(constituent.reading, {slot: meanings.get(t, Var(t)) for t, slot in slots.items()})
+                yield from self.readings_of(tokens[:i] + (pseudo,) + tokens[j:], {**kinds, pseudo: constituent.kind},
+                                            {**meanings, pseudo: meaning}, collapses + 1,
+                                            min(checked, constituent.checked))
+
+    def read(self, tokens: Tokens, kinds: Mapping[str, str], meanings: Mapping[str, Expr]) -> tuple[Expr, float] | None:
+        """The direct reading of ``tokens`` (collapsed spans: ``kinds``, ``meanings``) over their
+        symbols, and its word edits; None when no stored form has as many slots."""
+        words, _ = self.slotted(tokens, kinds, typed=True)
+        _, slots = self.slotted(tokens, kinds)
+        key = (words, len(slots))
+        if key not in self._read:
+            self._read[key] = self.reading(words, len(slots))
+        found = self._read[key]
         if found is None:
             return None
-        symbol_of = {slot: symbol for symbol, slot in slots.items()}
-        return to_string(renamed(found[0], symbol_of)), found[1]
+        return substitute(found[0], {slot: meanings.get(t, Var(t)) for t, slot in slots.items()}), found[1]
 
     def reading(self, words: tuple[str, ...], slots: int) -> tuple[Expr, float] | None:
-        """The reading of the stored forms with ``slots`` slots nearest ``words``, and their distance."""
+        """The reading (over untyped slots) of the stored forms with ``slots`` slots nearest
+        ``words`` (slots typed), and their distance."""
         votes: Counter = Counter()
         fewest = None
         for stored, readings in self.readings.get(slots, {}).items():
-            edits = round(word_edits(words, stored, self.cost), 6)
+            edits = round(word_edits(words, stored, self.cost, self.substitution), 6)
             if fewest is None or edits < fewest:
                 fewest, votes = edits, Counter(readings)
             elif edits == fewest:
@@ -174,3 +331,81 @@ class Analogies:
         if fewest is None:
             return None
         return min(votes, key=lambda r: (-votes[r], length(r), to_string(r))), fewest
+
+    def spans(self, tokens: Tokens, kinds: Mapping[str, str]) -> Iterator[tuple[int, int]]:
+        """``(i, j)`` of each span ``tokens[i:j]`` that could be a constituent: at most ``MAX_SPAN``
+        tokens, two or more symbols (or collapsed spans), none of them also outside it."""
+        kinds = {**self.kind, **kinds}
+        for i in range(len(tokens)):
+            for j in range(i + 2, min(len(tokens), i + MAX_SPAN) + 1):
+                inside = {t for t in tokens[i:j] if t in kinds}
+                if len(inside) >= 2 and not inside & set(tokens[:i] + tokens[j:]):
+                    yield i, j
+
+    @property
+    def constituents(self) -> dict[tuple[str, ...], list[Constituent]]:
+        """The spans the stored pairs show to be read as one attribute (module docstring), by
+        pattern; learnt on first use (:meth:`learn_constituents`)."""
+        if self._constituents is None:
+            self._constituents = {}
+            for constituent in self.learn_constituents():
+                self._constituents.setdefault(constituent.pattern, []).append(constituent)
+        return self._constituents
+
+    def learn_constituents(self) -> list[Constituent]:
+        """Every proposed constituent (:meth:`proposals`) that its checks keep (:meth:`checked`)."""
+        return [c for c in (self.checked(*proposal) for proposal in self.proposals()) if c is not None]
+
+    def proposals(self) -> Iterator[tuple[tuple[str, ...], str, Expr, list[tuple[int, int, int, dict[str, str]]]]]:
+        """``(pattern, kind, reading, places)`` of each span of the stored pairs that reads as one
+        attribute of a kind somewhere: its sentence, the span one slot of the kind, is a stored form
+        word for word, and a reading of the span (the fewest literals) makes that form's reading the
+        pair's goals.  ``reading``: the one most such pairs give; ``places``: where the pattern
+        occurs (pair, span, ``{symbol: slot}``)."""
+        places: dict[tuple[str, ...], list[tuple[int, int, int, dict[str, str]]]] = defaultdict(list)
+        for n, (tokens, _, _) in enumerate(self.stored):
+            for i, j in self.spans(tokens, {}):
+                pattern, slots = self.slotted(tokens[i:j], typed=True)
+                places[pattern].append((n, i, j, slots))
+        hole = f"{PSEUDO}hole"
+        for pattern, found in places.items():
+            for kind in sorted(set(self.kind.values())):
+                votes: Counter = Counter()
+                for n, i, j, slots in found:
+                    tokens, _, goals = self.stored[n]
+                    rest = tokens[:i] + (hole,) + tokens[j:]
+                    context, _ = self.slotted(rest, {hole: kind}, typed=True)
+                    _, context_slots = self.slotted(rest, {hole: kind})
+                    stored = self.readings.get(len(context_slots), {}).get(context)
+                    if stored is None:
+                        continue
+                    outer = stored.most_common(1)[0][0]
+                    symbols = sorted(slots)
+                    for text in grammar_search(symbols, MAX_LEAVES, len(symbols)):
+                        inner = parse_or_none(text)
+                        if inner is None or operands_of(inner) != set(symbols):
+                            continue
+                        whole = substitute(outer, {slot: inner if t == hole else Var(t) for t, slot in context_slots.items()})
+                        if goals_over(whole, self.masks) == goals:
+                            votes[renamed(inner, slots)] += 1
+                            break
+                if votes:
+                    yield pattern, kind, min(votes, key=lambda r: (-votes[r], length(r), to_string(r))), found
+
+    def checked(self, pattern: tuple[str, ...], kind: str, reading: Expr,
+                places: list[tuple[int, int, int, dict[str, str]]]) -> Constituent | None:
+        """The constituent, checked on the stored pairs it occurs in (``places``: pair, span,
+        ``{symbol: slot}``): each whose rest reads within ``CHECK_DISTANCE``; None if fewer
+        than ``MIN_PRECISION`` of the checks read the pair's goals, or none could be made."""
+        right = tried = 0
+        for n, i, j, slots in places:
+            tokens, _, goals = self.stored[n]
+            meaning = substitute(reading, {slot: Var(t) for t, slot in slots.items()})
+            found = self.read(tokens[:i] + (PSEUDO,) + tokens[j:], {PSEUDO: kind}, {PSEUDO: meaning})
+            if found is None or found[1] > CHECK_DISTANCE:
+                continue
+            tried += 1
+            right += goals_over(found[0], self.masks) == goals
+        if not tried or right < MIN_PRECISION * tried:
+            return None
+        return Constituent(pattern, kind, reading, tried)
