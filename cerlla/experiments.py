@@ -262,29 +262,43 @@ def trial_count(n: int) -> str:
     return f"{n} trial" + ("" if n == 1 else "s")
 
 
-def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
-    """A trial's last evaluation, task by task: ``{split: {instruction: success}}`` (from a cerlla
-    run's ``state.json``, a baseline's checkpoint; empty when the trial has none yet)."""
+def trial_state(run_dir: Path, agent: str) -> tuple[dict, dict]:
+    """A trial's saved ``(config, last evaluation)``, from a cerlla run's ``state.json`` or a
+    baseline's checkpoint (``({}, {})`` when it has none yet)."""
     if agent == "cerlla":
         from cerlla.parser.run import STATE_FILE as LEARN_STATE
         from cerlla.parser.run import read_state
 
         path = run_dir / LEARN_STATE
-        last_eval = read_state(path)["last_eval"] if path.exists() else {}
-    else:
-        from cerlla.baseline.train import STATE_FILE
-        from cerlla.io import read_safetensors
+        state = read_state(path) if path.exists() else {}
+        return state.get("config", {}), state.get("last_eval", {})
+    from cerlla.baseline.train import STATE_FILE
+    from cerlla.io import read_safetensors
 
-        path = run_dir / STATE_FILE
-        last_eval = json.loads(read_safetensors(path, tensors=False)[1]["last_eval"]) if path.exists() else {}
-    return {split: result["success"] for split, result in last_eval.items()}
+    path = run_dir / STATE_FILE
+    if not path.exists():
+        return {}, {}
+    meta = read_safetensors(path, tensors=False)[1]
+    return json.loads(meta["config"]), json.loads(meta["last_eval"])
+
+
+def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
+    """A trial's last evaluation, task by task: ``{split: {instruction: success}}`` (empty when
+    the trial has none yet)."""
+    return {split: result["success"] for split, result in trial_state(run_dir, agent)[1].items()}
+
+
+def trial_tasks(run_dir: Path, agent: str) -> list:
+    """The tasks of the family a trial ran on (its saved ``--family``: the paper's 162 by default)."""
+    from cerlla.domain.families import family_tasks
+
+    return family_tasks(trial_state(run_dir, agent)[0].get("family", "paper"))
 
 
 def task_success_rows(run_dir: str | Path) -> list[dict]:
     """The last evaluation of one run (of ``cerlla learn`` or ``cerlla train-baseline``), one row a
     task and split: ``{"task", "instruction", "right_objects", "split", "success"}``, in task order."""
     from cerlla.baseline.train import STATE_FILE
-    from cerlla.domain.tasks import TASKS
     from cerlla.parser.run import STATE_FILE as LEARN_STATE
 
     run_dir = Path(run_dir)
@@ -295,9 +309,10 @@ def task_success_rows(run_dir: str | Path) -> list[dict]:
     by_split = last_task_success(run_dir, agent)
     if not by_split:
         raise ValueError(f"{run_dir} has not been evaluated yet")
+    tasks = trial_tasks(run_dir, agent)
     return [{"task": number, "instruction": task.instruction, "right_objects": len(task.goals), "split": split,
              "success": rates[task.instruction]}
-            for split, rates in by_split.items() for number, task in enumerate(TASKS) if task.instruction in rates]
+            for split, rates in by_split.items() for number, task in enumerate(tasks) if task.instruction in rates]
 
 
 def success_by_breadth(trial_dirs: dict[str, list[Path]]) -> dict[str, dict[int, dict]]:
@@ -305,13 +320,11 @@ def success_by_breadth(trial_dirs: dict[str, list[Path]]) -> dict[str, dict[int,
     last evaluation of each trial in ``trial_dirs`` (agent -> run directories):
     ``{agent/split: {breadth: {"tasks", "mean", "trials"}}}``.  An agent that ignores the
     instruction succeeds about as often as a right object is nearest, so its success climbs
-    with breadth; one that follows it is flat."""
-    from cerlla.domain.tasks import TASKS
-
-    breadth = {t.instruction: len(t.goals) for t in TASKS}
+    with breadth; one that follows it is flat.  Each trial's tasks are its own family's."""
     table: dict[str, dict[int, dict]] = {}
     for agent, dirs in trial_dirs.items():
         trials = [last_task_success(d, agent) for d in dirs]
+        breadth = {t.instruction: len(t.goals) for d in dirs for t in trial_tasks(d, agent)}
         for split in ("train", "held_out"):
             runs = [t[split] for t in trials if t.get(split)]
             if not runs:

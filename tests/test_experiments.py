@@ -198,6 +198,26 @@ def test_seeds_name_the_trials_and_bad_seeds_are_refused_before_any_trial(tmp_pa
 
 
 @pytest.mark.slow
+def test_an_experiment_on_a_task_file_tabulates_its_own_tasks(tmp_path, capsys):
+    """Breadth and the task-by-task rows come from the family the trials ran on, not the paper's
+    162: sentences of a task file that no paper task has, their goal sets of 1, 2 and 12 objects."""
+    family = tmp_path / "mine.jsonl"
+    family.write_text("\n".join(json.dumps(t) for t in [
+        {"instruction": "grab the crimson sphere", "goals": [["red", "ball"]]},
+        {"instruction": "grab a crimson or azure sphere", "goals": [["red", "ball"], ["blue", "ball"]]},
+        {"instruction": "grab anything but a sphere", "expression": "~ball"}]) + "\n")
+    run_experiment(tiny(tmp_path / "exp", kind="simultaneous", trials=1, jobs=1, family=str(family)),
+                   progress=lambda _: None)
+    trial = tmp_path / "exp" / "baseline" / "trial-0"
+    breadth = success_by_breadth({"baseline": [trial]})["baseline/train"]
+    assert set(breadth) == {1, 2, 12} and all(r["tasks"] == 1 for r in breadth.values())
+    assert main(["task-success", str(trial), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [(r["task"], r["right_objects"]) for r in rows] == [(0, 1), (1, 2), (2, 12)]
+    assert rows[2]["instruction"] == "grab anything but a sphere"
+
+
+@pytest.mark.slow
 def test_cerlla_may_be_evaluated_more_often_than_the_baselines(tmp_path):
     from cerlla.experiments import trial_command
 
