@@ -28,8 +28,8 @@ colour, ``red | blue``.  Kinds come from the WVF values alone: symbols whose goa
 pairwise disjoint are of one kind (the colours; the types).  A constituent is kept only where it
 reads the stored pairs it occurs in right (``MIN_PRECISION`` of those whose rest reads within
 ``CHECK_DISTANCE`` edits): "key or a red" reads as a colour in "a key or a red thing" but
-misreads "a red box or a blue ball", so it is no constituent.  A new sentence is read as the
-cheapest of its direct reading and the readings of its forms with up to ``MAX_COLLAPSES`` spans
+misreads "a blue key or a red thing" (as "a blue X thing"), so it is no constituent.  A new
+sentence is read as the cheapest of its direct reading and the readings of its forms with up to ``MAX_COLLAPSES`` spans
 collapsed into constituents (each collapse ``COLLAPSE_COST``; of equally cheap ones, those
 checked on the most stored pairs): "anything but a red key" is "anything but a X" with X = ``red
 & key``, so ``~(red & key)``; "a red or green key" is "a X key" with X = ``red | green``; "a ball
@@ -182,9 +182,9 @@ class Constituent:
     """A span the stored pairs show to be read as one attribute.
 
     Attributes:
-        pattern: the span's words, its symbols as slots typed by kind (``slot_0kind_1 or slot_1kind_1``).
+        pattern: the span's words, its symbols as slots typed by kind (``slot_0:kind_1 or slot_1:kind_1``).
         kind: the kind of attribute the span reads as.
-        reading: its reading over the pattern's slots (``slot_0kind_1 | slot_1kind_1``).
+        reading: its reading over the pattern's slots (``slot_0:kind_1 | slot_1:kind_1``).
         checked: stored pairs it was checked on, all read right but ``1 - MIN_PRECISION`` at most.
     """
 
