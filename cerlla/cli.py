@@ -409,6 +409,7 @@ class ParseConfig:
     family: str | None = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
                                       "'extended' for a run that learnt the paper's")
     beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence")
+    seed: int = arg(0, "seed of the beam's samples (with the instruction: the same sentence, the same confidence)")
     t0_parse: str = arg("run", T0_HELP.removeprefix("with --run: "), choices=T0_PARSES)
     json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right, "
                             "split}")
@@ -432,7 +433,7 @@ def run_parse(cfg: ParseConfig) -> None:
             raise ValueError("give instructions, or --all, or --examples")
         parser, wvf = load_run_parser(cfg.run, cfg.t0_parse)
         rows = [{**row, **judged(row["goals"], tasks.get(row["instruction"]))}
-                for row in parser.parse(instructions, wvf, beam=0 if cfg.all else cfg.beam)]
+                for row in parser.parse(instructions, wvf, beam=0 if cfg.all else cfg.beam, seed=cfg.seed)]
     for row in rows:
         row["split"] = half.get(row["instruction"], "new")      # a task the run trained on, held out, or neither
     if cfg.json:

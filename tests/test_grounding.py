@@ -131,8 +131,24 @@ def test_cerlla_parse_with_a_beam_answers_the_grounded_parse(grounded):
     from cerlla.wvf.checkpoint import load_wvf
 
     instruction = "grab a red item"
-    row = RunParser(grounded, grounded.store).parse([instruction], load_wvf(None), beam=4)[0]
+    run_parser, wvf = RunParser(grounded, grounded.store), load_wvf(None)
+    row = run_parser.parse([instruction], wvf, beam=4)[0]
     assert row["expression"] == grounded.greedy([instruction])[0]
+
+
+@pytest.mark.slow
+def test_a_sentences_confidence_is_the_same_alone_in_a_batch_and_every_time(grounded):
+    """Each beam is drawn from the seed and its instruction alone: `cerlla parse` is reproducible."""
+    from cerlla.parser.run import RunParser
+    from cerlla.wvf.checkpoint import load_wvf
+
+    run_parser, wvf = RunParser(grounded, grounded.store), load_wvf(None)
+    sentences = ["grab a green item", "fetch anything but a red key", "pick up a key or a box"]
+    together = run_parser.parse(sentences, wvf, beam=6)
+    assert run_parser.parse(sentences, wvf, beam=6) == together
+    assert [run_parser.parse([s], wvf, beam=6)[0] for s in reversed(sentences)] == together[::-1]
+    samples = [grounded.parser.samples(sentences[1], 6, 1.0) for _ in range(3)]   # unseeded draws do differ
+    assert len({tuple(s) for s in samples}) > 1
 
 
 @pytest.mark.slow

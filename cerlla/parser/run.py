@@ -35,13 +35,18 @@ class RunParser:
     def __init__(self, parser, store: ExampleStore):
         self.parser, self.store = parser, store
 
-    def parse(self, instructions: list[str], wvf, beam: int = 0) -> list[dict]:
+    def parse(self, instructions: list[str], wvf, beam: int = 0, seed: int = 0) -> list[dict]:
         """``[{"instruction", "expression", "goals", "confidence"}]``: the T=0 parse, the goals its
         composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when the
         parse is not a valid expression) and, with a ``beam`` of samples at T=1, the share of
-        them that reward the same goals (``None`` without).  An instruction none of whose words
-        the store ties to a symbol gets ``expression`` ``None`` and a ``note`` saying so: the
-        run has learnt nothing it names."""
+        them that reward the same goals (``None`` without).  Each instruction's beam is drawn
+        from ``seed`` and the instruction alone, so it gets the same confidence every time,
+        alone or among others.  An instruction none of whose words the store ties to a symbol
+        gets ``expression`` ``None`` and a ``note`` saying so: the run has learnt nothing it names."""
+        import zlib
+
+        import torch
+
         from cerlla.domain.attributes import goals_of_mask
 
         rows: list[dict] = []
@@ -53,6 +58,7 @@ class RunParser:
                 continue
             samples = []
             if beam:                                       # one pass: the T=0 parse is the beam's row 0
+                torch.manual_seed((seed << 32) | zlib.crc32(instruction.encode()))
                 expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
             tree = parse_or_none(expression)
             mask = wvf.goal_signature(tree) if tree is not None else None
