@@ -28,10 +28,11 @@ colour, ``red | blue``.  Kinds come from the WVF values alone: symbols whose goa
 pairwise disjoint are of one kind (the colours; the types).  A constituent is kept only where it
 reads the stored pairs it occurs in right (``MIN_PRECISION`` of those whose rest reads within
 ``CHECK_DISTANCE`` edits): "key or a red" reads as a colour in "a key or a red thing" but
-misreads "a blue key or a red thing" (as "a blue X thing"), so it is no constituent.  A new
-sentence is read as the cheapest of its direct reading and the readings of its forms with up to ``MAX_COLLAPSES`` spans
-collapsed into constituents (each collapse ``COLLAPSE_COST``; of equally cheap ones, those
-checked on the most stored pairs): "anything but a red key" is "anything but a X" with X = ``red
+misreads "a blue key or a red thing" (as "a blue X thing"), so it is no constituent.  Slots
+carry their kind: reading one as a slot of another kind costs ``KIND_PENALTY``, a tie-break.  A
+new sentence is read as the cheapest of its direct reading and the readings of its forms with up
+to ``MAX_COLLAPSES`` spans collapsed into constituents (each collapse ``COLLAPSE_COST``; of
+equally cheap ones, those checked on the most stored pairs): "anything but a red key" is "anything but a X" with X = ``red
 & key``, so ``~(red & key)``; "a red or green key" is "a X key" with X = ``red | green``; "a ball
 or a red box" is "a ball or a X" with X = ``red & box``.  Learnt from verified examples and the
 WVF values alone: the symbol map stays hidden.  What it cannot do: read a form that neither a
