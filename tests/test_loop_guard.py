@@ -6,7 +6,7 @@ import torch
 from cerlla.domain.expression import Var
 from cerlla.domain.tasks import TASKS
 from cerlla.env.loop_guard import LoopGuard, frame_hashes
-from cerlla.env.vector import PickUpVectorEnv
+from cerlla.env.vector import PICKUP, PickUpVectorEnv
 from cerlla.wvf.compose import action_values, compose
 
 
@@ -45,16 +45,28 @@ def test_frame_hashes_tell_frames_apart_and_match_equal_ones():
 def test_a_policy_stuck_turning_left_times_out_plainly_and_escapes_with_the_guard():
     task = TASKS[0]
     prefer_left = lambda frames: torch.arange(7, 0, -1, dtype=torch.float32).expand(len(frames), 7)  # noqa: E731
-    _, plain_steps, _ = play(prefer_left, task, 32, seed=1, enabled=False)
+    _, plain_steps, plain_pairs = play(prefer_left, task, 32, seed=1, enabled=False)
     assert (plain_steps == 100).all()                      # it turns in place until the step limit
-    won, steps, pairs = play(prefer_left, task, 32, seed=1, enabled=True)
-    assert (steps < 100).mean() > 0.9                      # it tries forward, then pickup, and ends episodes
+    _, _, pairs = play(prefer_left, task, 32, seed=1, enabled=True)
+    frames_met = [len({frame for frame, _ in episode}) for episode in pairs]
+    assert min(frames_met) > max(len({frame for frame, _ in e}) for e in plain_pairs)   # it leaves the cycle
     for episode in pairs:                                  # never the same action twice in the same frame ...
         taken: dict[int, set] = {}
         for frame, action in episode:
-            if len(taken.get(frame, ())) < 7:              # ... while an untried one remains there
+            if len(taken.get(frame, set()) - {PICKUP}) < 6:  # ... while an untried move remains there
                 assert action not in taken.get(frame, set())
             taken.setdefault(frame, set()).add(action)
+
+
+def test_an_escape_never_picks_up():
+    """Values that rank picking up second: plain greedy turns left for ever; the guard's escapes
+    are the moves, so a pickup comes only as the greedy action, once all six others were tried
+    in that frame (here: never, left stays greedy)."""
+    task = TASKS[0]
+    ranks = torch.tensor([7.0, 5, 4, 6, 3, 2, 1])           # left, then pickup, then right, forward
+    _, _, pairs = play(lambda frames: ranks.expand(len(frames), 7), task, 32, seed=1, enabled=True)
+    assert not any(action == PICKUP for episode in pairs for _, action in episode)
+    assert any(action == 1 for episode in pairs for _, action in episode)       # right: an escape
 
 
 def test_guarded_and_plain_greedy_play_every_episode_plain_wins_identically():

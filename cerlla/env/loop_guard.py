@@ -5,10 +5,14 @@ So a memoryless greedy policy that meets the same frame twice in an episode
 is in a cycle it can never leave; it turns or bumps into a wall until the
 step limit (100 steps, a certain failure).  The guard remembers, per env, a
 hash of every frame it acted in and the actions it took there, and in a frame
-seen before it takes the highest-valued action not yet tried there (any
-action once all seven were).  Up to the first repeated frame it acts exactly
-as plain greedy, so every episode plain greedy wins is won the same way, in
-the same steps; it only changes episodes plain greedy would lose by timeout.
+seen before it takes the highest-valued action not yet tried there other than
+picking up (the greedy action once all six others were).  An escape from a
+cycle is a move: picking up ends the episode, on the object ahead, which only
+the values should choose (at development seed 0, 95 of the 124 episodes the
+guard lost in 9,000 basis episodes ended on a pickup it chose as an escape).
+Up to the first repeated frame it acts exactly as plain greedy, so every
+episode plain greedy wins is won the same way, in the same steps; it only
+changes episodes plain greedy would lose by timeout.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from cerlla.env.layout import MAX_STEPS
+from cerlla.env.vector import PICKUP
 
 LOOP_GUARD_HELP = ("act greedily but never repeat an action in a frame already seen this episode "
                    "(--no-loop-guard: plain greedy, the paper's rule, which times out in any cycle)")
@@ -61,6 +66,7 @@ class LoopGuard:
         tried = np.zeros(values.shape, dtype=bool)
         rows, steps = np.nonzero(seen)
         tried[rows, self.actions[envs[rows], steps]] = True
+        tried[seen.any(axis=1), PICKUP] = True             # an escape never picks up
         tried[tried.all(axis=1)] = False
         actions = np.where(tried, -np.inf, values).argmax(axis=1)
         slot = np.minimum(self.length[envs], history.shape[1] - 1)
