@@ -8,7 +8,7 @@ hash of every frame it acted in and the actions it took there, and in a frame
 seen before it takes the highest-valued action not yet tried there other than
 picking up (the greedy action once all six others were).  An escape from a
 cycle is a move: picking up ends the episode, on the object ahead, which only
-the values should choose (at development seed 0, 95 of the 124 episodes the
+the values should choose (at development seed 0, 95 of the 144 episodes the
 guard lost in 9,000 basis episodes ended on a pickup it chose as an escape).
 Up to the first repeated frame it acts exactly as plain greedy, so every
 episode plain greedy wins is won the same way, in the same steps; it only
