@@ -50,18 +50,19 @@ def test_a_policy_stuck_turning_left_times_out_plainly_and_escapes_with_the_guar
     _, _, pairs = play(prefer_left, task, 32, seed=1, enabled=True)
     frames_met = [len({frame for frame, _ in episode}) for episode in pairs]
     assert min(frames_met) > max(len({frame for frame, _ in e}) for e in plain_pairs)   # it leaves the cycle
-    for episode in pairs:                                  # never the same action twice in the same frame ...
-        taken: dict[int, set] = {}
+    for episode in pairs:                                  # in a frame met before, a move tried fewest times there
+        taken: dict[int, list] = {}
         for frame, action in episode:
-            if len(taken.get(frame, set()) - {PICKUP}) < 6:  # ... while an untried move remains there
-                assert action not in taken.get(frame, set())
-            taken.setdefault(frame, set()).add(action)
+            if frame in taken:
+                counts = [taken[frame].count(a) for a in range(7) if a != PICKUP]
+                assert action != PICKUP and taken[frame].count(action) == min(counts)
+            taken.setdefault(frame, []).append(action)
 
 
 def test_an_escape_never_picks_up():
     """Values that rank picking up second: plain greedy turns left for ever; the guard's escapes
-    are the moves, so a pickup comes only as the greedy action, once all six others were tried
-    in that frame (here: never, left stays greedy)."""
+    are the moves, so a pickup comes only as the greedy action of a frame met for the first
+    time (here: never, left is greedy everywhere)."""
     task = TASKS[0]
     ranks = torch.tensor([7.0, 5, 4, 6, 3, 2, 1])           # left, then pickup, then right, forward
     _, _, pairs = play(lambda frames: ranks.expand(len(frames), 7), task, 32, seed=1, enabled=True)

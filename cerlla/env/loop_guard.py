@@ -5,11 +5,15 @@ So a memoryless greedy policy that meets the same frame twice in an episode
 is in a cycle it can never leave; it turns or bumps into a wall until the
 step limit (100 steps, a certain failure).  The guard remembers, per env, a
 hash of every frame it acted in and the actions it took there, and in a frame
-seen before it takes the highest-valued action not yet tried there other than
-picking up (the greedy action once all six others were).  An escape from a
-cycle is a move: picking up ends the episode, on the object ahead, which only
-the values should choose (at development seed 0, 95 of the 144 episodes the
-guard lost in 9,000 basis episodes ended on a pickup it chose as an escape).
+seen before it takes, of the six moves (every action but picking up), the
+highest-valued of those tried fewest times there: first each untried one, then
+each again in turn.  An escape from a cycle is a move: picking up ends the
+episode, on the object ahead, which only the values should choose (at
+development seed 0, 95 of the 144 episodes a guard that could escape by a pickup
+lost in 9,000 basis episodes ended on such a pickup); and a frame met again
+after every move was tried there is a larger cycle, left by the next move in
+turn, not by the greedy one that began it (with the greedy fallback, 98 of that
+seed's 127 lost episodes still timed out).
 Up to the first repeated frame it acts exactly as plain greedy, so every
 episode plain greedy wins is won the same way, in the same steps; it only
 changes episodes plain greedy would lose by timeout.
@@ -63,12 +67,12 @@ class LoopGuard:
         hashes = frame_hashes(frames)
         history = self.frames[envs]
         seen = (history == hashes[:, None]) & (np.arange(history.shape[1]) < self.length[envs][:, None])
-        tried = np.zeros(values.shape, dtype=bool)
+        tries = np.zeros(values.shape, dtype=np.int64)      # (n, 7): times each action was taken in this frame
         rows, steps = np.nonzero(seen)
-        tried[rows, self.actions[envs[rows], steps]] = True
-        tried[seen.any(axis=1), PICKUP] = True             # an escape never picks up
-        tried[tried.all(axis=1)] = False
-        actions = np.where(tried, -np.inf, values).argmax(axis=1)
+        np.add.at(tries, (rows, self.actions[envs[rows], steps]), 1)
+        tries[seen.any(axis=1), PICKUP] = MAX_STEPS + 1     # an escape never picks up
+        fewest = tries == tries.min(axis=1, keepdims=True)  # a new frame: every action, so plain greedy
+        actions = np.where(fewest, values, -np.inf).argmax(axis=1)
         slot = np.minimum(self.length[envs], history.shape[1] - 1)
         self.frames[envs, slot] = hashes
         self.actions[envs, slot] = actions
