@@ -26,8 +26,9 @@ import numpy as np
 from cerlla.env.layout import MAX_STEPS
 from cerlla.env.vector import PICKUP
 
-LOOP_GUARD_HELP = ("act greedily but never repeat an action in a frame already seen this episode "
-                   "(--no-loop-guard: plain greedy, the paper's rule, which times out in any cycle)")
+LOOP_GUARD_HELP = ("act greedily, but in a frame already seen this episode take the best of the moves tried "
+                   "fewest times there, never a pickup (--no-loop-guard: plain greedy, the paper's rule, which "
+                   "times out in any cycle)")
 _FRAME_WORDS = 56 * 56 * 3 // 8
 _HASH_WEIGHTS = np.random.default_rng(0).integers(1, 2**63, _FRAME_WORDS, dtype=np.uint64) | np.uint64(1)
 
