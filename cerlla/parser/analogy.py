@@ -63,12 +63,19 @@ def form(instruction: str, ties: Mapping[str, str]) -> tuple[tuple[str, ...], di
     return tuple(words), slots
 
 
+def substitute(tree: Expr, meanings: Mapping[str, Expr]) -> Expr:
+    """``tree`` with each operand in ``meanings`` replaced by the tree given for it (the others kept)."""
+    return fold(tree, lambda name: meanings.get(name, Var(name)), Not, And, Or)
+
+
 def renamed(tree: Expr, names: Mapping[str, str]) -> Expr:
     """``tree`` with each operand in ``names`` renamed (the others kept)."""
-    def leaf(name: str) -> Expr:
-        return Var(names.get(name, name))
+    return substitute(tree, {old: Var(new) for old, new in names.items()})
 
-    return fold(tree, leaf, Not, And, Or)
+
+def most_voted(votes: Counter) -> Expr:
+    """The reading with the most votes; of a tie, the shortest, then the first in print order."""
+    return min(votes, key=lambda r: (-votes[r], length(r), to_string(r)))
 
 
 def word_edits(a: Sequence[str], b: Sequence[str], cost: Callable[[str], float] = lambda word: 1.0,
@@ -126,11 +133,6 @@ def over_slots(tree: Expr, symbols: list[str], signature: Callable[[Expr], int])
     return None
 
 
-def substitute(tree: Expr, meanings: Mapping[str, Expr]) -> Expr:
-    """``tree`` with each operand in ``meanings`` replaced by the tree given for it (the others kept)."""
-    return fold(tree, lambda name: meanings.get(name, Var(name)), Not, And, Or)
-
-
 def goals_over(tree: Expr, masks: Mapping[str, int]) -> int:
     """The goal mask of ``tree`` from its operands' goal masks (``masks``), combined as
     composition combines WVFs: ``&`` intersects, ``|`` unites, ``~`` complements."""
@@ -185,7 +187,7 @@ class Constituent:
     Attributes:
         pattern: the span's words, its symbols as slots typed by kind (``slot_0:kind_1 or slot_1:kind_1``).
         kind: the kind of attribute the span reads as.
-        reading: its reading over the pattern's slots (``slot_0:kind_1 | slot_1:kind_1``).
+        reading: its reading over the pattern's slots, untyped (``slot_0 | slot_1``).
         checked: stored pairs it was checked on, all read right but ``1 - MIN_PRECISION`` at most.
     """
 
@@ -265,13 +267,15 @@ class Analogies:
     def slotted(self, tokens: Sequence[str], kinds: Mapping[str, str] | None = None,
                 typed: bool = False) -> tuple[tuple[str, ...], dict[str, str]]:
         """``tokens`` with each symbol (or collapsed span, of ``kinds``) as a slot numbered by
-        first occurrence (``typed``: its kind after the number, ``slot_0:kind_1``), and ``{symbol: slot}``."""
+        first occurrence (``typed``: its kind after the number, ``slot_0:kind_1``), and ``{symbol:
+        slot}`` (untyped: ``slot_0``, the name readings use)."""
         kinds = {**self.kind, **(kinds or {})}
         slots: dict[str, str] = {}
         words = []
         for token in tokens:
             if token in kinds:
-                words.append(slots.setdefault(token, f"{SLOT}{len(slots)}" + (f":{kinds[token]}" if typed else "")))
+                slot = slots.setdefault(token, f"{SLOT}{len(slots)}")
+                words.append(f"{slot}:{kinds[token]}" if typed else slot)
             else:
                 words.append(token)
         return tuple(words), slots
@@ -308,8 +312,7 @@ class Analogies:
     def read(self, tokens: Tokens, kinds: Mapping[str, str], meanings: Mapping[str, Expr]) -> tuple[Expr, float] | None:
         """The direct reading of ``tokens`` (collapsed spans: ``kinds``, ``meanings``) over their
         symbols, and its word edits; None when no stored form has as many slots."""
-        words, _ = self.slotted(tokens, kinds, typed=True)
-        _, slots = self.slotted(tokens, kinds)
+        words, slots = self.slotted(tokens, kinds, typed=True)
         key = (words, len(slots))
         if key not in self._read:
             self._read[key] = self.reading(words, len(slots))
@@ -331,7 +334,7 @@ class Analogies:
                 votes.update(readings)
         if fewest is None:
             return None
-        return min(votes, key=lambda r: (-votes[r], length(r), to_string(r))), fewest
+        return most_voted(votes), fewest
 
     def spans(self, tokens: Tokens, kinds: Mapping[str, str]) -> Iterator[tuple[int, int]]:
         """``(i, j)`` of each span ``tokens[i:j]`` that could be a constituent: at most ``MAX_SPAN``
@@ -375,8 +378,7 @@ class Analogies:
                 for n, i, j, slots in found:
                     tokens, _, goals = self.stored[n]
                     rest = tokens[:i] + (hole,) + tokens[j:]
-                    context, _ = self.slotted(rest, {hole: kind}, typed=True)
-                    _, context_slots = self.slotted(rest, {hole: kind})
+                    context, context_slots = self.slotted(rest, {hole: kind}, typed=True)
                     stored = self.readings.get(len(context_slots), {}).get(context)
                     if stored is None:
                         continue
@@ -391,7 +393,7 @@ class Analogies:
                             votes[renamed(inner, slots)] += 1
                             break
                 if votes:
-                    yield pattern, kind, min(votes, key=lambda r: (-votes[r], length(r), to_string(r))), found
+                    yield pattern, kind, most_voted(votes), found
 
     def checked(self, pattern: tuple[str, ...], kind: str, reading: Expr,
                 places: list[tuple[int, int, int, dict[str, str]]]) -> Constituent | None:
