@@ -262,37 +262,25 @@ def trial_count(n: int) -> str:
     return f"{n} trial" + ("" if n == 1 else "s")
 
 
-def trial_state(run_dir: Path, agent: str) -> tuple[dict, dict]:
-    """A trial's saved ``(config, last evaluation)``, from a cerlla run's ``state.json`` or a
-    baseline's checkpoint (``({}, {})`` when it has none yet)."""
+def trial_results(run_dir: Path, agent: str) -> tuple[str, dict[str, dict[str, float]]]:
+    """A trial's task family (its saved ``--family``: the paper's 162 by default) and its last
+    evaluation, task by task: ``(family, {split: {instruction: success}})``, from a cerlla run's
+    ``state.json`` or a baseline's checkpoint (no splits when the trial has none yet)."""
     if agent == "cerlla":
         from cerlla.parser.run import STATE_FILE as LEARN_STATE
         from cerlla.parser.run import read_state
 
         path = run_dir / LEARN_STATE
         state = read_state(path) if path.exists() else {}
-        return state.get("config", {}), state.get("last_eval", {})
-    from cerlla.baseline.train import STATE_FILE
-    from cerlla.io import read_safetensors
+        config, last_eval = state.get("config", {}), state.get("last_eval", {})
+    else:
+        from cerlla.baseline.train import STATE_FILE
+        from cerlla.io import read_safetensors
 
-    path = run_dir / STATE_FILE
-    if not path.exists():
-        return {}, {}
-    meta = read_safetensors(path, tensors=False)[1]
-    return json.loads(meta["config"]), json.loads(meta["last_eval"])
-
-
-def last_task_success(run_dir: Path, agent: str) -> dict[str, dict[str, float]]:
-    """A trial's last evaluation, task by task: ``{split: {instruction: success}}`` (empty when
-    the trial has none yet)."""
-    return {split: result["success"] for split, result in trial_state(run_dir, agent)[1].items()}
-
-
-def trial_tasks(run_dir: Path, agent: str) -> list:
-    """The tasks of the family a trial ran on (its saved ``--family``: the paper's 162 by default)."""
-    from cerlla.domain.families import family_tasks
-
-    return family_tasks(trial_state(run_dir, agent)[0].get("family", "paper"))
+        path = run_dir / STATE_FILE
+        meta = read_safetensors(path, tensors=False)[1] if path.exists() else {}
+        config, last_eval = json.loads(meta.get("config", "{}")), json.loads(meta.get("last_eval", "{}"))
+    return config.get("family", "paper"), {split: result["success"] for split, result in last_eval.items()}
 
 
 def task_success_rows(run_dir: str | Path) -> list[dict]:
@@ -306,10 +294,12 @@ def task_success_rows(run_dir: str | Path) -> list[dict]:
     if agent is None:
         raise FileNotFoundError(f"{run_dir} holds no run: expected the {LEARN_STATE} of `cerlla learn` or the "
                                 f"{STATE_FILE} of `cerlla train-baseline`")
-    by_split = last_task_success(run_dir, agent)
+    from cerlla.domain.families import family_tasks
+
+    family, by_split = trial_results(run_dir, agent)
     if not by_split:
         raise ValueError(f"{run_dir} has not been evaluated yet")
-    tasks = trial_tasks(run_dir, agent)
+    tasks = family_tasks(family)
     return [{"task": number, "instruction": task.instruction, "right_objects": len(task.goals), "split": split,
              "success": rates[task.instruction]}
             for split, rates in by_split.items() for number, task in enumerate(tasks) if task.instruction in rates]
@@ -321,10 +311,13 @@ def success_by_breadth(trial_dirs: dict[str, list[Path]]) -> dict[str, dict[int,
     ``{agent/split: {breadth: {"tasks", "mean", "trials"}}}``.  An agent that ignores the
     instruction succeeds about as often as a right object is nearest, so its success climbs
     with breadth; one that follows it is flat.  Each trial's tasks are its own family's."""
+    from cerlla.domain.families import family_tasks
+
     table: dict[str, dict[int, dict]] = {}
     for agent, dirs in trial_dirs.items():
-        trials = [last_task_success(d, agent) for d in dirs]
-        breadth = {t.instruction: len(t.goals) for d in dirs for t in trial_tasks(d, agent)}
+        results = [trial_results(d, agent) for d in dirs]
+        trials = [success for _, success in results]
+        breadth = {t.instruction: len(t.goals) for family in {f for f, _ in results} for t in family_tasks(family)}
         for split in ("train", "held_out"):
             runs = [t[split] for t in trials if t.get(split)]
             if not runs:

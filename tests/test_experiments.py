@@ -17,11 +17,11 @@ from cerlla.domain.tasks import TASKS
 from cerlla.experiments import (
     ExperimentConfig,
     combine,
-    last_task_success,
     mean_and_interval,
     plot_experiment,
     run_experiment,
     success_by_breadth,
+    trial_results,
 )
 from cerlla.trials import SUMMARY_FILE
 
@@ -95,7 +95,7 @@ def test_a_heldout_experiment_runs_its_trials_and_draws_from_the_logs_alone(tmp_
     trial = tmp_path / "baseline" / "trial-0"                       # `cerlla task-success`: one run, task by task
     assert main(["task-success", str(trial), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    saved = last_task_success(trial, "baseline")
+    _, saved = trial_results(trial, "baseline")
     assert [sum(r["split"] == s for r in rows) for s in ("train", "held_out")] == [81, 81]
     assert all(r["success"] == saved[r["split"]][TASKS[r["task"]].instruction] for r in rows)
     assert main(["task-success", str(tmp_path)]) == 2 and "holds no run" in capsys.readouterr().err
