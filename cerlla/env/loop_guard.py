@@ -9,11 +9,11 @@ seen before it takes, of the six moves (every action but picking up), the
 highest-valued of those tried fewest times there: first each untried one, then
 each again in turn.  An escape from a cycle is a move: picking up ends the
 episode, on the object ahead, which only the values should choose (at
-development seed 0, 95 of the 144 episodes a guard that could escape by a pickup
-lost in 9,000 basis episodes ended on such a pickup); and a frame met again
-after every move was tried there is a larger cycle, left by the next move in
-turn, not by the greedy one that began it (with the greedy fallback, 98 of that
-seed's 127 lost episodes still timed out).
+development seed 0, most basis episodes lost by a guard that could escape by a
+pickup ended on such a pickup, by a scratch count); and a frame met again after
+every move was tried there is a larger cycle, left by the next move in turn, not
+by the greedy one that began it (with the greedy fallback, most of that seed's
+lost episodes still timed out).
 Up to the first repeated frame it acts exactly as plain greedy, so every
 episode plain greedy wins is won the same way, in the same steps; it only
 changes episodes plain greedy would lose by timeout.
