@@ -432,8 +432,8 @@ class Learner:
         signature (its shortest text, the model's before the search's, and every text of that
         signature as short: :meth:`spelled` picks among them), shortest first.  They are the beam, the
         atoms and the grammar search over the symbols the task's words tie to (as for
-        :meth:`candidates`), and every expression of at most two literals over all nine symbols:
-        the rivals a right candidate must be told apart from.  When the task's labels allow none of
+        :meth:`candidates`), and (``rivals="all"``) every expression of at most two literals over all
+        nine symbols: the rivals a right candidate must be told apart from.  When the task's labels allow none of
         them, the whole grammar search over all nine symbols joins (up to ``MAX_LEAVES`` literals):
         a task is never left without a candidate its episodes have not ruled out, if the grammar
         has one.  With a stored example, only shorter ones."""
@@ -455,7 +455,8 @@ class Learner:
                 elif length(tree) == length(pool[goals][1]):
                     pool[goals][3].append(text)
 
-        join([*beam, *atoms, *search, *grammar_search(list(SYMBOLS), max_leaves=2)])
+        rivals = grammar_search(list(SYMBOLS), max_leaves=2) if self.cfg.rivals == "all" else ()
+        join([*beam, *atoms, *search, *rivals])
         if not any(labels.allows(goals) for goals in pool):
             join(grammar_search(list(SYMBOLS), wide=len(SYMBOLS)))
         return sorted(pool.values(), key=lambda candidate: length(candidate[1]))
