@@ -304,7 +304,9 @@ class BenchParseConfig:
     beam: int = arg(10, "candidates per beam")
     repeats: int = arg(10, "instructions timed (each a different task)")
     finetune_repeats: int = arg(5, "times each fine-tuning cost is measured (the median is reported)")
-    run: str | None = arg(None, "a `cerlla learn` run whose fine-tuned parser to time (default: the untouched model)")
+    run: str | None = arg(None, "a `cerlla learn` run whose fine-tuned parser to time (default: the untouched model); "
+                                "then `cerlla parse` of it on sentences it never verified, the first (which also "
+                                "learns the store's analogies) and the rest apart")
     json: bool = arg(False, "print the result as JSON")
 
 

@@ -118,7 +118,9 @@ def test_the_grammar_vocabulary_holds_every_token_the_grammar_allows(local):
 
 @pytest.mark.slow
 def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
-    """Two single-attribute tasks, learned from rollouts alone by the local model; then parsed."""
+    """Two single-attribute tasks, learned from rollouts alone by the local model; then parsed, and
+    its parse of sentences it never verified timed."""
+    from cerlla.parser.bench import bench_run_parse
     from cerlla.parser.evaluation import evaluate_run
     from cerlla.parser.learn import Learner
     from cerlla.parser.protocol import LearnConfig
@@ -132,6 +134,9 @@ def test_a_small_learning_run_solves_its_tasks(tmp_path, local):
     parser, wvf = load_run_parser(tmp_path)
     goals = parser.parse(["pick up a red object"], wvf)[0]["goals"]
     assert sorted(goals) == [["red", "ball"], ["red", "box"], ["red", "key"]]
+    timed = bench_run_parse(tmp_path, beam=2, repeats=2)   # `cerlla bench parse --run`: sentences never verified
+    assert timed["run_parse_sentences"] == 3 and timed["run_first_parse_s"] > 0
+    assert 0 < timed["run_parse_median_s"] <= timed["run_parse_max_s"]
     for guard in (True, False):                            # `cerlla evaluate --run`, guarded and plain greedy
         result = evaluate_run(tmp_path, 20, seed=3, loop_guard=guard)
         assert set(result) == {"train"} and set(result["train"]["success"]) == {

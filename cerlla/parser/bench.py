@@ -24,7 +24,7 @@ def bench_parse(beam: int = 10, repeats: int = 10, run: str | None = None, finet
     """Median and largest seconds of a beam of ``beam`` candidates (constrained sampling) and median
     seconds of a greedy parse, over ``repeats`` paper tasks, with :func:`bench_finetune` of the same
     model (each cost measured ``finetune_repeats`` times): the untouched one, or the fine-tuned
-    parser of the ``cerlla learn`` run ``run``."""
+    parser of the ``cerlla learn`` run ``run``, then :func:`bench_run_parse` of that run."""
     llm = LocalModel(progress=progress, path=Path(run) / "parser" if run else None)
     parser = FinetunedParser(llm, ExampleStore())
     instructions = [TASKS[i].instruction for i in range(0, len(TASKS), max(1, len(TASKS) // repeats))][:repeats]
@@ -41,7 +41,37 @@ def bench_parse(beam: int = 10, repeats: int = 10, run: str | None = None, finet
               "beam_max_s": round(max(beams), 3), "greedy_median_s": round(float(np.median(greedy)), 3),
               "instructions": len(instructions), "threads": torch.get_num_threads()}
     result.update(bench_finetune(llm, repeats=finetune_repeats))
+    if run:
+        del llm, parser
+        result.update(bench_run_parse(run, beam, repeats))
     return result
+
+
+def bench_run_parse(run: str | Path, beam: int = 10, repeats: int = 10) -> dict:
+    """Seconds of ``cerlla parse`` on sentences the run ``run`` never verified (the extended
+    family's, spread over it), each with its confidence beam of ``beam`` samples, as the command
+    parses them: the run's T=0 parse (its analogy or grounded reading where it has one).  The first
+    parse in a process also builds the store's analogies and learns their constituents, a one-time
+    cost: ``run_first_parse_s``; then the median and largest of ``repeats`` more.  The model's
+    loading is not timed."""
+    from cerlla.domain.families import family_tasks
+    from cerlla.parser.run import load_run_parser
+
+    parser, wvf = load_run_parser(run)
+    unseen = [t.instruction for t in family_tasks("extended") if t.instruction not in parser.store.examples]
+    if not unseen:
+        raise ValueError(f"{run}: its store holds every sentence of the extended family; none is left unseen to time")
+    chosen = unseen[::max(1, len(unseen) // (repeats + 1))][:repeats + 1]
+
+    def seconds(instruction: str) -> float:
+        start = time.perf_counter()
+        parser.parse([instruction], wvf, beam=beam)
+        return time.perf_counter() - start
+
+    first = seconds(chosen[0])
+    rest = [seconds(instruction) for instruction in chosen[1:]] or [first]
+    return {"run_first_parse_s": round(first, 3), "run_parse_median_s": round(float(np.median(rest)), 3),
+            "run_parse_max_s": round(max(rest), 3), "run_parse_sentences": len(chosen)}
 
 
 def bench_finetune(llm, layers: int = 6, repeats: int = 5) -> dict:
