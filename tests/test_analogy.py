@@ -115,3 +115,23 @@ def test_a_span_that_misreads_the_stored_pairs_is_no_constituent(signature):
     assert span in {pattern for pattern, *_ in analogies.proposals()} and span not in analogies.constituents
     expression, _ = analogies.nearest("get a ball or a red box")
     assert signature(parse(expression)) == signature(parse("Symbol_6 | Symbol_7 & Symbol_5"))
+
+
+def test_support_is_the_share_of_the_stored_evidence_behind_a_reading(signature):
+    """``support``: the share of the nearest forms' sentences verified with the reading, times the
+    precision of each constituent it is read through; None where there is no analogy parse."""
+    agreeing = Analogies([("get a red or blue key", "(Symbol_7 | Symbol_2) & Symbol_3"),
+                          ("get a green or red ball", "(Symbol_8 | Symbol_7) & Symbol_6")], TIES, signature)
+    assert agreeing.support("fetch a red or green box") == 1.0
+    stray = Analogies([("get a red or blue key", "(Symbol_7 | Symbol_2) & Symbol_3"),
+                       ("get a green or red ball", "(Symbol_8 | Symbol_7) & Symbol_6"),
+                       ("get a blue or red box", "Symbol_2 | Symbol_7 | Symbol_5")], TIES, signature)
+    assert stray.support("get a red or green box") == pytest.approx(2 / 3)     # two of the form's three sentences
+    assert stray.support("a green box") is None                                # no stored form of two slots
+    analogies = Analogies(PAIRS + [("get anything but a ball", "Symbol_6"),        # a wrong reading in the store
+                                   ("get anything but a box", "~Symbol_5")], TIES, signature)
+    expression, edits = analogies.nearest("get anything but a green box")      # through "green box", a type
+    assert signature(parse(expression)) == signature(parse("~(Symbol_8 & Symbol_5)")) and edits == COLLAPSE_COST
+    precision = {c.reading: c.precision for c in analogies.constituents[(f"slot_0:{analogies.kind['Symbol_8']}",
+                                                                          f"slot_1:{analogies.kind['Symbol_5']}")]}
+    assert analogies.support("get anything but a green box") == pytest.approx(2 / 3 * max(precision.values()))

@@ -157,10 +157,14 @@ def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_
     sentence of its form ("pick up a red key or a ball"), whatever the greedy parse; a sentence
     with more slots than any stored form reads through a constituent ("green ball" a type, as "a
     green ball" and "a ball" show); one that no stored form nor constituent reads gets the
-    grounded parse; the analogies follow the store."""
+    grounded parse; the analogies follow the store.  ``cerlla parse`` reads a new sentence by
+    analogy without the model, its confidence the store's support; a verified one by the model,
+    its confidence the beam's agreement."""
     from cerlla.parser.grounding import GroundedParser
     from cerlla.parser.parsers import FinetunedParser
+    from cerlla.parser.run import RunParser
     from cerlla.parser.store import Example, ExampleStore
+    from cerlla.wvf.checkpoint import load_wvf
 
     store = ExampleStore()
     for example in grounded.store.examples.values():
@@ -178,6 +182,12 @@ def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_
     instructions = ["fetch a green key or a ball", "grab a red item"]
     plain = grounded.parser.greedy(instructions)
     assert analogy.greedy(instructions) == [analogy.t0(i, p, ties) for i, p in zip(instructions, plain)]
+    new = "fetch a green key or a ball"                           # the analogy parse, whatever the model writes
+    assert analogy.analogy_read(new) == ("Symbol_8 & Symbol_3 | Symbol_6", analogy.analogies().support(new))
+    assert analogy.analogy_read("pick up a red key") is None      # a verified sentence: the model's parse first
+    rows = RunParser(analogy, store).parse([new, "pick up a red key"], load_wvf(None), beam=3)
+    assert rows[0]["expression"] == "Symbol_8 & Symbol_3 | Symbol_6" and rows[0]["confidence"] == 1.0
+    assert sorted(rows[1]["goals"]) == [["red", "key"]] and 0 <= rows[1]["confidence"] <= 1   # the beam's agreement
     built = analogy.analogies()
     assert analogy.analogies() is built
     store.add(Example("pick up a red key or a green ball", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_6", 1.0, 0))

@@ -189,12 +189,14 @@ class Constituent:
         kind: the kind of attribute the span reads as.
         reading: its reading over the pattern's slots, untyped (``slot_0 | slot_1``).
         checked: stored pairs it was checked on, all read right but ``1 - MIN_PRECISION`` at most.
+        precision: the share of them it read right.
     """
 
     pattern: tuple[str, ...]
     kind: str
     reading: Expr
     checked: int
+    precision: float
 
 
 Tokens = tuple[str, ...]
@@ -245,8 +247,8 @@ class Analogies:
             self.readings.setdefault(len(slots), {}).setdefault(words, Counter())[renamed(tree, slots)] += 1
             self.stored.append((tokens, tree, goals_over(tree, self.masks)))
         self._constituents: dict[tuple[str, ...], list[Constituent]] | None = None
-        self._nearest: dict[Tokens, tuple[str, float] | None] = {}
-        self._read: dict[tuple[tuple[str, ...], int], tuple[Expr, float] | None] = {}
+        self._nearest: dict[Tokens, tuple[str, float, float] | None] = {}
+        self._read: dict[tuple[tuple[str, ...], int], tuple[Expr, float, float] | None] = {}
 
     def cost(self, word: str) -> float:
         """What inserting or deleting ``word`` costs."""
@@ -284,20 +286,37 @@ class Analogies:
         """``(expression, word edits)``: the analogy parse of ``instruction`` (its direct reading
         or one through constituents, the cheapest) and its cost in weighted word edits (collapses
         included); None when no stored form has as many slots as it or a collapse of it."""
+        found = self.nearest_reading(instruction)
+        return None if found is None else found[:2]
+
+    def support(self, instruction: str) -> float | None:
+        """How much of the store's evidence backs the analogy parse of ``instruction`` (None
+        where there is none): the share of the nearest stored forms' sentences verified with its
+        reading, times the precision of each constituent it was read through (the share of the
+        stored pairs it occurs in that it reads right).  1 for a sentence whose form every stored
+        sentence of it reads alike; it is no estimate of how far a new form is from the stored ones."""
+        found = self.nearest_reading(instruction)
+        return None if found is None else found[2]
+
+    def nearest_reading(self, instruction: str) -> tuple[str, float, float] | None:
+        """``(expression, word edits, support)`` of :meth:`nearest` and :meth:`support`, memoised."""
         tokens = self.tokens(instruction)
         if tokens not in self._nearest:
             found = min(self.readings_of(tokens, {}, {}, 0), default=None)
-            self._nearest[tokens] = None if found is None else (found[3], found[0])
+            self._nearest[tokens] = None if found is None else (found[3], found[0], found[4])
         return self._nearest[tokens]
 
     def readings_of(self, tokens: Tokens, kinds: dict[str, str], meanings: dict[str, Expr],
-                    collapses: int, checked: float = float("inf")) -> Iterator[tuple[float, int, float, str]]:
-        """Each reading of ``tokens`` (collapsed spans in ``kinds`` and ``meanings``), direct and
-        through up to ``MAX_COLLAPSES - collapses`` more constituents: ``(cost, collapses, -fewest
-        checks of its constituents, expression)``, cheapest first when sorted."""
+                    collapses: int, checked: float = float("inf"),
+                    precision: float = 1.0) -> Iterator[tuple[float, int, float, str, float]]:
+        """Each reading of ``tokens`` (collapsed spans in ``kinds`` and ``meanings``, read with
+        ``precision``, the product of their constituents'), direct and through up to
+        ``MAX_COLLAPSES - collapses`` more constituents: ``(cost, collapses, -fewest checks of its
+        constituents, expression, support)`` (:meth:`support`), cheapest first when sorted."""
         found = self.read(tokens, kinds, meanings)
         if found is not None:
-            yield round(found[1] + COLLAPSE_COST * collapses, 6), collapses, -checked, to_string(found[0])
+            yield (round(found[1] + COLLAPSE_COST * collapses, 6), collapses, -checked, to_string(found[0]),
+                   found[2] * precision)
         if collapses == MAX_COLLAPSES:
             return
         for i, j in self.spans(tokens, kinds):
@@ -307,11 +326,13 @@ class Analogies:
                 meaning = substitute(constituent.reading, {slot: meanings.get(t, Var(t)) for t, slot in slots.items()})
                 yield from self.readings_of(tokens[:i] + (pseudo,) + tokens[j:], {**kinds, pseudo: constituent.kind},
                                             {**meanings, pseudo: meaning}, collapses + 1,
-                                            min(checked, constituent.checked))
+                                            min(checked, constituent.checked), precision * constituent.precision)
 
-    def read(self, tokens: Tokens, kinds: Mapping[str, str], meanings: Mapping[str, Expr]) -> tuple[Expr, float] | None:
+    def read(self, tokens: Tokens, kinds: Mapping[str, str],
+             meanings: Mapping[str, Expr]) -> tuple[Expr, float, float] | None:
         """The direct reading of ``tokens`` (collapsed spans: ``kinds``, ``meanings``) over their
-        symbols, and its word edits; None when no stored form has as many slots."""
+        symbols, its word edits and its share of the nearest forms' votes; None when no stored
+        form has as many slots."""
         words, slots = self.slotted(tokens, kinds, typed=True)
         key = (words, len(slots))
         if key not in self._read:
@@ -319,11 +340,11 @@ class Analogies:
         found = self._read[key]
         if found is None:
             return None
-        return substitute(found[0], {slot: meanings.get(t, Var(t)) for t, slot in slots.items()}), found[1]
+        return substitute(found[0], {slot: meanings.get(t, Var(t)) for t, slot in slots.items()}), found[1], found[2]
 
-    def reading(self, words: tuple[str, ...], slots: int) -> tuple[Expr, float] | None:
+    def reading(self, words: tuple[str, ...], slots: int) -> tuple[Expr, float, float] | None:
         """The reading (over untyped slots) of the stored forms with ``slots`` slots nearest
-        ``words`` (slots typed), and their distance."""
+        ``words`` (slots typed), their distance, and the share of their sentences verified with it."""
         votes: Counter = Counter()
         fewest = None
         for stored, readings in self.readings.get(slots, {}).items():
@@ -334,7 +355,8 @@ class Analogies:
                 votes.update(readings)
         if fewest is None:
             return None
-        return most_voted(votes), fewest
+        winner = most_voted(votes)
+        return winner, fewest, votes[winner] / sum(votes.values())
 
     def spans(self, tokens: Tokens, kinds: Mapping[str, str]) -> Iterator[tuple[int, int]]:
         """``(i, j)`` of each span ``tokens[i:j]`` that could be a constituent: at most ``MAX_SPAN``
@@ -411,4 +433,4 @@ class Analogies:
             right += goals_over(found[0], self.masks) == goals
         if not tried or right < MIN_PRECISION * tried:
             return None
-        return Constituent(pattern, kind, reading, tried)
+        return Constituent(pattern, kind, reading, tried, right / tried)

@@ -36,6 +36,7 @@ name.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from typing import cast
 
 from cerlla.domain.expression import Expr, fold, operands_of, parse
 from cerlla.parser.analogy import Analogies
@@ -137,6 +138,16 @@ class GroundedParser:
         if found is None or not self.signature(parse(found[0])):
             return None
         return found[0]
+
+    def analogy_read(self, instruction: str) -> tuple[str, float] | None:
+        """``(expression, support)`` where the T=0 parse of ``instruction`` is the analogy parse
+        whatever the model writes (with ``analogy``, for a sentence with no verified example, where
+        :meth:`by_analogy` answers): the parse, and how much of the store backs it
+        (:meth:`~cerlla.parser.analogy.Analogies.support`); None elsewhere."""
+        if not self.analogy or instruction in self.parser.store.examples:
+            return None
+        text = self.by_analogy(instruction)
+        return None if text is None else (text, cast(float, self.analogies().support(instruction)))
 
     def verified(self, instruction: str, text: str) -> bool:
         """Does ``text`` parse and reward the goals of ``instruction``'s verified example?"""
