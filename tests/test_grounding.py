@@ -182,12 +182,16 @@ def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_
     instructions = ["fetch a green key or a ball", "grab a red item"]
     plain = grounded.parser.greedy(instructions)
     assert analogy.greedy(instructions) == [analogy.t0(i, p, ties) for i, p in zip(instructions, plain)]
-    new = "fetch a green key or a ball"                           # the analogy parse, whatever the model writes
-    assert analogy.analogy_read(new) == ("Symbol_8 & Symbol_3 | Symbol_6", analogy.analogies().support(new))
+    known = "pick up a green key or a ball"                       # every word stored: the store's support
+    assert analogy.analogy_read(known) == ("Symbol_8 & Symbol_3 | Symbol_6", 1.0) == \
+        (analogy.by_analogy(known), analogy.analogies().support(known))
+    assert analogy.analogy_read("fetch a green key or a ball") == ("Symbol_8 & Symbol_3 | Symbol_6", None)  # "fetch": new
     assert analogy.analogy_read("pick up a red key") is None      # a verified sentence: the model's parse first
-    rows = RunParser(analogy, store).parse([new, "pick up a red key"], load_wvf(None), beam=3)
-    assert rows[0]["expression"] == "Symbol_8 & Symbol_3 | Symbol_6" and rows[0]["confidence"] == 1.0
-    assert sorted(rows[1]["goals"]) == [["red", "key"]] and 0 <= rows[1]["confidence"] <= 1   # the beam's agreement
+    rows = RunParser(analogy, store).parse([known, "fetch a green key or a ball", "pick up a red key"],
+                                           load_wvf(None), beam=3)
+    assert [r["expression"] for r in rows[:2]] == ["Symbol_8 & Symbol_3 | Symbol_6"] * 2
+    assert rows[0]["confidence"] == 1.0                           # read without the model
+    assert all(0 <= r["confidence"] <= 1 for r in rows[1:]) and sorted(rows[2]["goals"]) == [["red", "key"]]
     built = analogy.analogies()
     assert analogy.analogies() is built
     store.add(Example("pick up a red key or a green ball", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_6", 1.0, 0))

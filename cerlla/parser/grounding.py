@@ -39,7 +39,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import cast
 
 from cerlla.domain.expression import Expr, fold, operands_of, parse
-from cerlla.parser.analogy import Analogies
+from cerlla.parser.analogy import CHECK_DISTANCE, Analogies
 from cerlla.parser.search import MAX_LEAVES, grammar_search, parse_or_none
 from cerlla.parser.spelling import inversions
 
@@ -139,15 +139,30 @@ class GroundedParser:
             return None
         return found[0]
 
-    def analogy_read(self, instruction: str) -> tuple[str, float] | None:
+    def analogy_read(self, instruction: str) -> tuple[str, float | None] | None:
         """``(expression, support)`` where the T=0 parse of ``instruction`` is the analogy parse
         whatever the model writes (with ``analogy``, for a sentence with no verified example, where
         :meth:`by_analogy` answers): the parse, and how much of the store backs it
-        (:meth:`~cerlla.parser.analogy.Analogies.support`); None elsewhere."""
+        (:meth:`~cerlla.parser.analogy.Analogies.support`).  Support is None where the analogy
+        itself is the doubt: the reading is more than ``CHECK_DISTANCE`` word edits from the
+        stored forms, or a word it does not read is one the store never held (it may mean
+        anything: "excluding") or one the store associates with a symbol
+        (:meth:`~cerlla.parser.store.ExampleStore.associations`; a word every stored sentence
+        holds tells nothing by it) but does not tie ("sphere" beside "spheres").  None where the
+        T=0 parse is not the analogy's."""
         if not self.analogy or instruction in self.parser.store.examples:
             return None
         text = self.by_analogy(instruction)
-        return None if text is None else (text, cast(float, self.analogies().support(instruction)))
+        if text is None:
+            return None
+        analogies = self.analogies()
+        _, edits, support = cast(tuple[str, float, float], analogies.nearest_reading(instruction))
+        store = self.parser.store
+        unread = {word for word in instruction.split() if word not in analogies.ties and word not in analogies.weight}
+        stored = [set(example.instruction.split()) for example in store.examples.values()]
+        contrasted = {word for word in unread if any(word not in words for words in stored)}   # not in every one
+        doubt = edits > CHECK_DISTANCE or not unread <= store.vocabulary() or store.associations(contrasted)
+        return text, None if doubt else support
 
     def verified(self, instruction: str, text: str) -> bool:
         """Does ``text`` parse and reward the goals of ``instruction``'s verified example?"""

@@ -38,14 +38,15 @@ class RunParser:
     def parse(self, instructions: list[str], wvf, beam: int = 0, seed: int = 0) -> list[dict]:
         """``[{"instruction", "expression", "goals", "confidence"}]``: the T=0 parse, the goals its
         composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when the
-        parse is not a valid expression) and how sure it is: for an analogy parse, the share of
-        the store's evidence behind it (:meth:`GroundedParser.analogy_read`, no model run); else, with a ``beam`` of
-        samples at T=1, the share of them that reward the same goals (``None`` without).  A
-        fine-tuned model's samples seldom write a reading it was never trained on, one made
-        through constituents, so their agreement does not measure an analogy parse.  Each instruction's beam is drawn
-        from ``seed`` and the instruction alone, so it gets the same confidence every time,
-        alone or among others.  An instruction none of whose words the store ties to a symbol
-        gets ``expression`` ``None`` and a ``note`` saying so: the run has learnt nothing it names."""
+        parse is not a valid expression) and how sure it is.  For an analogy parse near the
+        stored forms that is the share of the store's evidence behind it
+        (:meth:`GroundedParser.analogy_read`; the model is not run): a fine-tuned model's samples
+        seldom write a reading it was never trained on, one made through constituents, so their
+        agreement does not measure it.  Else, with a ``beam`` of samples at T=1, the share of them
+        that reward the same goals (``None`` without); each instruction's beam is drawn from
+        ``seed`` and the instruction alone, so it gets the same confidence every time, alone or
+        among others.  An instruction none of whose words the store ties to a symbol gets
+        ``expression`` ``None`` and a ``note`` saying so: the run has learnt nothing it names."""
         import zlib
 
         import torch
@@ -53,7 +54,7 @@ class RunParser:
         from cerlla.domain.attributes import goals_of_mask
 
         analogy_read = getattr(self.parser, "analogy_read", lambda instruction: None)
-        by_analogy: dict[str, tuple[str, float] | None] = {i: analogy_read(i) for i in instructions}
+        by_analogy: dict[str, tuple[str, float | None] | None] = {i: analogy_read(i) for i in instructions}
         modelled = [i for i in instructions if by_analogy[i] is None]
         greedy = dict(zip(modelled, self.parser.greedy(modelled))) if modelled and not beam else {}
         rows: list[dict] = []
@@ -65,13 +66,13 @@ class RunParser:
             samples: list[str] = []
             confidence: float | None = None
             read = by_analogy[instruction]
-            if read is not None:                           # the model's samples do not measure it
+            if read is not None and read[1] is not None:   # the model's samples do not measure it
                 expression, confidence = read[0], round(read[1], 2)
             elif beam:                                     # one pass: the T=0 parse is the beam's row 0
                 torch.manual_seed((seed << 32) | zlib.crc32(instruction.encode()))
                 expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
             else:
-                expression = greedy[instruction]
+                expression = read[0] if read is not None else greedy[instruction]
             tree = parse_or_none(expression)
             mask = wvf.goal_signature(tree) if tree is not None else None
             if samples and mask is not None:
