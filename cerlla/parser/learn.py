@@ -66,7 +66,7 @@ from cerlla.domain.tasks import Task
 from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
 from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
 from cerlla.parser.goals import GoalLabels, destinations, disputed, own_episodes_needed
-from cerlla.parser.grounding import GroundedParser
+from cerlla.parser.grounding import GroundedParser, named_symbols
 from cerlla.parser.parsers import FinetunedParser, InContextParser
 from cerlla.parser.protocol import (
     CHALLENGERS,
@@ -432,8 +432,9 @@ class Learner:
         signature (its shortest text, the model's before the search's, and every text of that
         signature as short: :meth:`spelled` picks among them), shortest first.  They are the beam, the
         atoms and the grammar search over the symbols the task's words tie to (as for
-        :meth:`candidates`), and (``rivals="all"``) every expression of at most two literals over all
-        nine symbols: the rivals a right candidate must be told apart from.  When the task's labels allow none of
+        :meth:`candidates`; ``rivals="named"``: over the symbols its words are tied to one for one),
+        and (``rivals="all"``) every expression of at most two literals over all nine symbols: the
+        rivals a right candidate must be told apart from.  When the task's labels allow none of
         them, the whole grammar search over all nine symbols joins (up to ``MAX_LEAVES`` literals):
         a task is never left without a candidate its episodes have not ruled out, if the grammar
         has one.  With a stored example, only shorter ones."""
@@ -455,6 +456,8 @@ class Learner:
                 elif length(tree) == length(pool[goals][1]):
                     pool[goals][3].append(text)
 
+        if self.cfg.rivals == "named":
+            search = grammar_search(named_symbols(task.instruction, self.store.word_symbols()))
         rivals = grammar_search(list(SYMBOLS), max_leaves=2) if self.cfg.rivals == "all" else ()
         join([*beam, *atoms, *search, *rivals])
         if not any(labels.allows(goals) for goals in pool):

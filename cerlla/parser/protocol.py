@@ -88,12 +88,13 @@ class LearnConfig:
                                "most per learning episode) or 'rollouts' (it wins at least --threshold of --rollouts "
                                "episodes; the default before 2026-12-18, and the paper protocol's)",
                       choices=("goals", "rollouts"))
-    rivals: str = arg("all", "--verify goals: the rivals a candidate is told apart from besides the beam and "
-                             "the search over the symbols the instruction's words tie to: 'all', every expression "
-                             "of at most two literals over the nine symbols (a new word may name any of them); "
-                             "'tied', none beyond (the store's ties are trusted: fewer, cheaper labels, but a new "
-                             "word naming an untied symbol can leave a narrower reading uncontested)",
-                      choices=("all", "tied"))
+    rivals: str = arg("all", "--verify goals: the candidates a right one is told apart from, beside the beam and "
+                             "the atoms: 'all', the search over the symbols the instruction's words tie to and "
+                             "every expression of at most two literals over the nine symbols (a new word may name "
+                             "any of them); 'tied', the search alone; 'named', the search over the symbols its "
+                             "words are tied to one for one (ExampleStore.word_symbols) alone (the store's ties "
+                             "trusted: fewer, cheaper labels, but a word naming a symbol it is not tied to can "
+                             "leave a narrower reading uncontested)", choices=("all", "tied", "named"))
     goal_wave: int = arg(GOAL_WAVE, "--verify goals: episodes played at once while rivals are left (fewer: the "
                                     "verdict sooner, in fewer steps; more: fewer, larger batches)")
     beam: int = arg(10, "candidates sampled per learning episode")
