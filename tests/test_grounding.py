@@ -138,13 +138,18 @@ def test_cerlla_parse_with_a_beam_answers_the_grounded_parse(grounded):
 
 @pytest.mark.slow
 def test_a_sentences_confidence_is_the_same_alone_in_a_batch_and_every_time(grounded):
-    """Each beam is drawn from the seed and its instruction alone: `cerlla parse` is reproducible."""
+    """Each beam is drawn from the seed and its instruction alone: `cerlla parse` is reproducible,
+    and leaves the caller's random state as it was."""
+    import torch
+
     from cerlla.parser.run import RunParser
     from cerlla.wvf.checkpoint import load_wvf
 
     run_parser, wvf = RunParser(grounded, grounded.store), load_wvf(None)
     sentences = ["grab a green item", "fetch anything but a red key", "pick up a key or a box"]
+    state = torch.random.get_rng_state()
     together = run_parser.parse(sentences, wvf, beam=6)
+    assert torch.equal(torch.random.get_rng_state(), state)
     assert run_parser.parse(sentences, wvf, beam=6) == together
     assert [run_parser.parse([s], wvf, beam=6)[0] for s in reversed(sentences)] == together[::-1]
     samples = [grounded.parser.samples(sentences[1], 6, 1.0) for _ in range(3)]   # unseeded draws do differ

@@ -69,8 +69,9 @@ class RunParser:
             if read is not None and read[1] is not None:   # the model's samples do not measure it
                 expression, confidence = read[0], round(read[1], 2)
             elif beam:                                     # one pass: the T=0 parse is the beam's row 0
-                torch.manual_seed((seed << 32) | zlib.crc32(instruction.encode()))
-                expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
+                with torch.random.fork_rng():              # the caller's random state is left as it was
+                    torch.manual_seed((seed << 32) | zlib.crc32(instruction.encode()))
+                    expression, *samples = self.parser.samples(instruction, beam, 1.0, greedy_first=True)
             else:
                 expression = read[0] if read is not None else greedy[instruction]
             tree = parse_or_none(expression)
