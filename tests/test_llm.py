@@ -667,8 +667,8 @@ def test_a_fine_tune_takes_at_most_its_rounds(tmp_path, local, rounds):
 @pytest.mark.slow
 def test_goal_verifications_rivals_are_as_wide_as_rivals_says(tmp_path, local):
     """``rivals``: 'named' pools the beam, the atoms and the grammar over the symbols the words are
-    tied to one for one; 'tied' widens the search to the symbols the words associate with; 'all'
-    adds every expression of at most two literals over the nine symbols."""
+    tied to one for one; 'all' also the search over the symbols the words associate with and every
+    expression of at most two literals over the nine symbols."""
     from cerlla.domain.expression import SYMBOLS
     from cerlla.domain.expression import parse as parse_expression
     from cerlla.domain.tasks import Task
@@ -676,11 +676,10 @@ def test_goal_verifications_rivals_are_as_wide_as_rivals_says(tmp_path, local):
     from cerlla.parser.protocol import LearnConfig
     from cerlla.parser.search import grammar_search
     from cerlla.parser.store import Example
-    from cerlla.wvf.checkpoint import load_wvf
 
     task = Task("grab a red key", "red & key")
 
-    def pool(rivals: str) -> set[int]:
+    def pool(rivals: str) -> tuple[set[int], Learner]:
         cfg = LearnConfig(task_ids="0", seed=0, out=str(tmp_path / rivals), temperature=0.0, verify="goals",
                           rivals=rivals)
         learner = Learner(cfg, progress=lambda m: None, llm=local)
@@ -689,13 +688,12 @@ def test_goal_verifications_rivals_are_as_wide_as_rivals_says(tmp_path, local):
                                         ("pick up a blue key", "blue & key"), ("pick up a red box", "red & box")]:
             text = " ".join(symbol.get(w, w) for w in expression.split())
             learner.store.add(Example(instruction, text, 1.0, 0))
-        assert learner.store.word_symbols()["red"] == symbol["red"] and learner.store.word_symbols()["key"] == symbol["key"]
+        ties = learner.store.word_symbols()
+        assert ties["red"] == symbol["red"] and ties["key"] == symbol["key"]
         got = {goals for _, _, goals, _ in learner.goal_pool(task)}
-        named = {learner.signature(t, parse_expression(t)) for t in grammar_search([symbol["red"], symbol["key"]])}
-        assert named <= got
-        return got
+        assert {learner.signature(t, parse_expression(t)) for t in grammar_search([symbol["red"], symbol["key"]])} <= got
+        return got, learner
 
-    named, tied, everything = pool("named"), pool("tied"), pool("all")
-    signature = load_wvf().goal_signature
-    two_literals = {signature(parse_expression(t)) for t in grammar_search(list(SYMBOLS), max_leaves=2)}
-    assert named < tied < everything and two_literals <= everything and not two_literals <= tied
+    (named, learner), (everything, _) = pool("named"), pool("all")
+    two_literals = {learner.signature(t, parse_expression(t)) for t in grammar_search(list(SYMBOLS), max_leaves=2)}
+    assert named < everything and two_literals <= everything and not two_literals <= named

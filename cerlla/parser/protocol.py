@@ -91,10 +91,11 @@ class LearnConfig:
     rivals: str = arg("all", "--verify goals: the candidates a right one is told apart from, beside the beam and "
                              "the atoms: 'all', the search over the symbols the instruction's words tie to and "
                              "every expression of at most two literals over the nine symbols (a new word may name "
-                             "any of them); 'tied', the search alone; 'named', the search over the symbols its "
-                             "words are tied to one for one (ExampleStore.word_symbols) alone (the store's ties "
-                             "trusted: fewer, cheaper labels, but a word naming a symbol it is not tied to can "
-                             "leave a narrower reading uncontested)", choices=("all", "tied", "named"))
+                             "any of them); 'named', only the search over the symbols its words are tied to one "
+                             "for one (ExampleStore.word_symbols): the store's ties trusted, fewer and cheaper "
+                             "labels (development, the words split's 505 online in 20k steps: 432 against 380 "
+                             "with the tied search alone), but a word naming a symbol it is not tied to can leave "
+                             "a narrower reading uncontested", choices=("all", "named"))
     goal_wave: int = arg(GOAL_WAVE, "--verify goals: episodes played at once while rivals are left (fewer: the "
                                     "verdict sooner, in fewer steps; more: fewer, larger batches)")
     beam: int = arg(10, "candidates sampled per learning episode")
