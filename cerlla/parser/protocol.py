@@ -93,8 +93,8 @@ class LearnConfig:
                              "every expression of at most two literals over the nine symbols (a new word may name "
                              "any of them); 'named', only the search over the symbols its words are tied to one "
                              "for one (ExampleStore.word_symbols): the store's ties trusted, fewer and cheaper "
-                             "labels (development, the words split's 505 online in 20k steps: 432 against 380 "
-                             "with the tied search alone), but a word naming a symbol it is not tied to can leave "
+                             "labels (development, the words split's 505 online in 20k steps: 432 against 368 "
+                             "with 'all'), but a word naming a symbol it is not tied to can leave "
                              "a narrower reading uncontested", choices=("all", "named"))
     goal_wave: int = arg(GOAL_WAVE, "--verify goals: episodes played at once while rivals are left (fewer: the "
                                     "verdict sooner, in fewer steps; more: fewer, larger batches)")
