@@ -214,6 +214,11 @@ class Analogies:
 
     def __init__(self, pairs: Sequence[tuple[str, str]], ties: Mapping[str, str], signature: Callable[[Expr], int]):
         self.ties = dict(ties)
+        sentences = [set(instruction.split()) for instruction, _ in pairs]
+        self.vocabulary: set[str] = set().union(*sentences)
+        """The words of the pairs' instructions."""
+        self.everywhere: set[str] = set.intersection(*sentences) if sentences else set()
+        """The words every pair's instruction holds (no contrast: they tell of no symbol)."""
         memo: dict[Expr, int] = {}
 
         def goals(tree: Expr) -> int:

@@ -157,11 +157,9 @@ class GroundedParser:
             return None
         analogies = self.analogies()
         _, edits, support = cast(tuple[str, float, float], analogies.nearest_reading(instruction))
-        store = self.parser.store
         unread = {word for word in instruction.split() if word not in analogies.ties and word not in analogies.weight}
-        stored = [set(example.instruction.split()) for example in store.examples.values()]
-        contrasted = {word for word in unread if any(word not in words for words in stored)}   # not in every one
-        doubt = edits > CHECK_DISTANCE or not unread <= store.vocabulary() or store.associations(contrasted)
+        doubt = (edits > CHECK_DISTANCE or not unread <= analogies.vocabulary
+                 or self.parser.store.associations(unread - analogies.everywhere))
         return text, None if doubt else support
 
     def verified(self, instruction: str, text: str) -> bool:
