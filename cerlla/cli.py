@@ -402,7 +402,8 @@ def run_learn(cfg) -> None:
 class ParseConfig:
     """Parse instructions with a learning run's parser; goals are read off the composed WVF's values."""
 
-    instructions: list[str] = arg((), "instructions to parse", positional=True)
+    instructions: list[str] = arg((), "instructions to parse; '-' alone: read them from standard input, one a "
+                                      "line, each answered as it comes (the model loaded once)", positional=True)
     run: str = arg("runs/learn", "the run directory of `cerlla learn`")
     all: bool = arg(False, "parse every task of the run's family and count the parses that select exactly the "
                            "task's goals")
@@ -416,42 +417,78 @@ class ParseConfig:
                         "constituents' precision), and the model is not run")
     seed: int = arg(0, "seed of the beam's samples (with the instruction: the same sentence, the same confidence)")
     t0_parse: str = arg("run", T0_HELP.removeprefix("with --run: "), choices=T0_PARSES)
-    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, relation, right, "
-                            "split}")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, verified, relation, "
+                            "right, split} (with '-': one such object a line)")
+
+
+STDIN = "-"
+"""The instruction that makes `cerlla parse` read its instructions from standard input."""
 
 
 def run_parse(cfg: ParseConfig) -> None:
-    from collections import Counter
-
     from cerlla.domain.families import family_tasks, split_tasks
     from cerlla.parser.run import audit_examples, judged, load_run_parser, run_config
 
     run = run_config(cfg.run)
     train, held_out = split_tasks(run.family, run.tasks, run.seed, run.task_ids)
     half = {t.instruction: "train" for t in train} | {t.instruction: "held_out" for t in held_out}
+    stream = STDIN in cfg.instructions
+    if stream and (len(cfg.instructions) > 1 or cfg.all or cfg.examples):
+        raise ValueError(f"'{STDIN}' reads the instructions from standard input: give it alone, without "
+                         "other instructions, --all or --examples")
     if cfg.examples:
-        rows = audit_examples(cfg.run)
-    else:
-        tasks = {t.instruction: t for t in family_tasks(cfg.family or run.family)}
-        instructions = list(tasks) if cfg.all else list(cfg.instructions)
-        if not instructions:
-            raise ValueError("give instructions, or --all, or --examples")
-        parser, wvf = load_run_parser(cfg.run, cfg.t0_parse)
-        rows = [{**row, **judged(row["goals"], tasks.get(row["instruction"]))}
-                for row in parser.parse(instructions, wvf, beam=0 if cfg.all else cfg.beam, seed=cfg.seed)]
-    for row in rows:
-        row["split"] = half.get(row["instruction"], "new")      # a task the run trained on, held out, or neither
-    if cfg.json:
+        rows = [{**row, "split": half.get(row["instruction"], "new")} for row in audit_examples(cfg.run)]
+        return show_parses(rows, cfg.json)
+    tasks = {t.instruction: t for t in family_tasks(cfg.family or run.family)}
+    instructions = list(tasks) if cfg.all else list(cfg.instructions)
+    if not instructions:
+        raise ValueError("give instructions, '-' to read them from standard input, or --all, or --examples")
+    parser, wvf = load_run_parser(cfg.run, cfg.t0_parse)
+
+    def parsed(batch: list[str]) -> list[dict]:
+        """Each row judged against its task of the family, if any, and named by the run's split."""
+        return [{**row, **judged(row["goals"], tasks.get(row["instruction"])),
+                 "split": half.get(row["instruction"], "new")}      # trained on, held out, or neither
+                for row in parser.parse(batch, wvf, beam=0 if cfg.all else cfg.beam, seed=cfg.seed)]
+
+    if not stream:
+        return show_parses(parsed(instructions), cfg.json)
+    rows = []
+    for line in sys.stdin:
+        if line.strip():
+            row, = parsed([line.strip()])
+            print(json.dumps(row) if cfg.json else parse_line(row), flush=True)
+            rows.append(row)
+    if not cfg.json:
+        print_relations(rows)
+
+
+def show_parses(rows: list[dict], as_json: bool) -> None:
+    """``cerlla parse``'s rows as one JSON list, or a line each and the counts of their relations."""
+    if as_json:
         print(json.dumps(rows))
         return
     for row in rows:
-        if row["expression"] is None and "note" in row:
-            print(f"{row['instruction']!r} -> no answer: {row['note']}")
-            continue
-        verdict = "" if row["relation"] is None else "  (right)" if row["right"] else f"  (WRONG goals: {row['relation']})"
-        sure = f"  confidence {row['confidence']:.0%}" if row.get("confidence") is not None else ""
-        print(f"{row['instruction']!r} -> {row['expression']}  goals: "
-              f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{sure}{verdict}")
+        print(parse_line(row))
+    print_relations(rows)
+
+
+def parse_line(row: dict) -> str:
+    """One parse as text: the instruction, its expression, goals and confidence, and whether the
+    goals are its task's."""
+    if row["expression"] is None and "note" in row:
+        return f"{row['instruction']!r} -> no answer: {row['note']}"
+    verdict = "" if row["relation"] is None else "  (right)" if row["right"] else f"  (WRONG goals: {row['relation']})"
+    sure = f"  confidence {row['confidence']:.0%}" if row.get("confidence") is not None else ""
+    sure += "  verified" if row.get("verified") else ""
+    return (f"{row['instruction']!r} -> {row['expression']}  goals: "
+            f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{sure}{verdict}")
+
+
+def print_relations(rows: list[dict]) -> None:
+    """Per split of the run, how many parses select exactly their task's goals, and how the rest differ."""
+    from collections import Counter
+
     for split in ("train", "held_out", "new"):
         relations = Counter(r["relation"] for r in rows if r["relation"] is not None and r["split"] == split)
         if relations:

@@ -126,6 +126,35 @@ def test_parse_examples_audits_a_runs_store_against_its_tasks(tmp_path):
     assert "trained on: 1 of 3 select exactly their task's goals; of the rest 1 narrower, 1 broader, 0 other" in text
 
 
+@pytest.mark.slow
+def test_parse_reads_instructions_from_standard_input_and_answers_each_as_given(tmp_path):
+    """``cerlla parse -``: one answer a line of standard input (blank lines skipped), the same
+    answers as the sentences given as arguments."""
+    from cerlla.parser.run import STATE_TYPES
+    from cerlla.parser.store import Example, ExampleStore
+    from cerlla.wvf.checkpoint import load_wvf
+
+    inverse = {a: s for s, a in load_wvf().symbol_map.items()}
+    store = ExampleStore(tmp_path / "examples.jsonl")
+    for colour, kind in (("red", "key"), ("blue", "ball"), ("red", "ball")):
+        store.add(Example(f"pick up a {colour} {kind}", f"{inverse[colour]} & {inverse[kind]}", 0.99, 500))
+    state = {key: kind() if isinstance(kind, type) else 0 for key, kind in STATE_TYPES.items()}
+    config = {"wvf": None, "finetune": False, "analogy": True}            # in context, read by analogy
+    (tmp_path / "state.json").write_text(json.dumps({**state, "config": config}))
+    sentences = ["pick up a red key", "pick up a blue key", "zorp"]
+    args = [sys.executable, "-m", "cerlla.cli", "parse", "--run", str(tmp_path), "--beam", "2", "--json"]
+    streamed = subprocess.run([*args, "-"], input="\n".join([sentences[0], "", *sentences[1:]]) + "\n",
+                              capture_output=True, text=True, check=True).stdout.splitlines()
+    assert [json.loads(line) for line in streamed] == json.loads(cerlla(*args[3:], *sentences).stdout)
+    assert [json.loads(line)["instruction"] for line in streamed] == sentences
+    rows = [json.loads(line) for line in streamed]
+    assert rows[0]["goals"] == [["red", "key"]] and rows[0]["verified"]   # as the store's example
+    assert rows[1]["goals"] == [["blue", "key"]] and not rows[1]["verified"]
+    assert rows[2]["expression"] is None and not rows[2]["verified"]       # names nothing the run learnt
+    refused = cerlla("parse", "--run", str(tmp_path), "-", "pick up a red key", check=False)
+    assert refused.returncode == 2 and "give it alone" in refused.stderr
+
+
 def test_parse_names_a_directory_that_is_not_a_run(tmp_path):
     proc = cerlla("parse", "pick up a red ball", "--run", str(tmp_path), check=False)
     assert proc.returncode == 2

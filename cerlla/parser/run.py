@@ -36,9 +36,10 @@ class RunParser:
         self.parser, self.store = parser, store
 
     def parse(self, instructions: list[str], wvf, beam: int = 0, seed: int = 0) -> list[dict]:
-        """``[{"instruction", "expression", "goals", "confidence"}]``: the T=0 parse, the goals its
-        composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when the
-        parse is not a valid expression) and how sure it is.  For an analogy parse near the
+        """``[{"instruction", "expression", "goals", "confidence", "verified"}]``: the T=0 parse, the
+        goals its composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when
+        the parse is not a valid expression), how sure it is, and whether the run verified the
+        instruction in rollouts with an expression that rewards the same goals (its store's example).  For an analogy parse near the
         stored forms that is the share of the store's evidence behind it
         (:meth:`GroundedParser.analogy_read`; the model is not run): a fine-tuned model's samples
         seldom write a reading it was never trained on, one made through constituents, so their
@@ -61,7 +62,7 @@ class RunParser:
         for instruction in instructions:
             if not self.store.associated_symbols(instruction):
                 rows.append({"instruction": instruction, "expression": None, "goals": [], "confidence": 0.0,
-                             "note": "no word of this instruction ties to a symbol this run has learnt"})
+                             "verified": False, "note": "no word of this instruction ties to a symbol this run has learnt"})
                 continue
             samples: list[str] = []
             confidence: float | None = None
@@ -79,8 +80,11 @@ class RunParser:
             if samples and mask is not None:
                 trees = [t for t in map(parse_or_none, samples) if t is not None]
                 confidence = round(sum(wvf.goal_signature(t) == mask for t in trees) / max(len(trees), 1), 2)
+            stored = self.store.examples.get(instruction)
+            verified = stored is not None and mask is not None and wvf.goal_signature(parse(stored.expression)) == mask
             rows.append({"instruction": instruction, "expression": expression,
-                         "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence})
+                         "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence,
+                         "verified": verified})
         return rows
 
 
