@@ -411,14 +411,16 @@ class ParseConfig:
                                 "their task's goals")
     family: str | None = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
                                       "'extended' for a run that learnt the paper's")
-    beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse is its confidence; an analogy parse "
+    beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse, times how near the sentence is to "
+                        "the stored forms (1 within CHECK_DISTANCE word edits, 0 where none has as many slots), is "
+                        "its confidence; an analogy parse "
                         "read near the stored forms, every word it leaves unread stored and tied to nothing, gets "
                         "instead the share of the store's evidence behind it (its nearest forms' readings, its "
                         "constituents' precision), and the model is not run")
     seed: int = arg(0, "seed of the beam's samples (with the instruction: the same sentence, the same confidence)")
     t0_parse: str = arg("run", T0_HELP.removeprefix("with --run: "), choices=T0_PARSES)
-    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, verified, relation, "
-                            "right, split} (with '-': one such object a line)")
+    json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, agreement (the "
+                            "beam's), verified, relation, right, split} (with '-': one such object a line)")
 
 
 STDIN = "-"

@@ -202,3 +202,31 @@ def test_the_analogy_parse_reads_a_new_sentence_as_its_nearest_stored_form_else_
     store.add(Example("pick up a red key or a green ball", "Symbol_7 & Symbol_3 | Symbol_8 & Symbol_6", 1.0, 0))
     assert analogy.analogies() is not built
     assert analogy.t0("lift a green key or a red ball", "Symbol_7", ties) == "Symbol_8 & Symbol_3 | Symbol_7 & Symbol_6"
+
+
+@pytest.mark.slow
+def test_the_beams_agreement_is_weighed_by_how_near_the_sentence_is_to_the_stored_forms(grounded):
+    """A form the store never verified is as easy for the samples to agree on as a stored one:
+    ``cerlla parse``'s confidence is the beam's agreement times :meth:`GroundedParser.nearness`,
+    1 near the stored forms, ``CHECK_DISTANCE / edits`` beyond, 0 where no stored form has as
+    many slots; a parser that reads no analogies leaves the agreement as it is."""
+    from cerlla.parser.analogy import CHECK_DISTANCE
+    from cerlla.parser.grounding import GroundedParser
+    from cerlla.parser.run import RunParser
+    from cerlla.wvf.checkpoint import load_wvf
+
+    analogy = GroundedParser(grounded.parser, grounded.signature, analogy=True)
+    far, unlike = "pick up a key that is neither red nor green", "pick up a ball or a box that is not red or green"
+    assert analogy.nearness("pick up a red key") == 1.0 == analogy.nearness("fetch a green key or a ball")
+    edits = analogy.analogies().nearest_reading(far)[1]
+    assert edits > CHECK_DISTANCE and analogy.nearness(far) == CHECK_DISTANCE / edits
+    assert analogy.analogies().nearest_reading(unlike) is None and analogy.nearness(unlike) == 0.0
+    assert grounded.nearness(far) == 1.0                                   # no analogies read
+    wvf = load_wvf(None)
+    rows = RunParser(analogy, analogy.store).parse([far, unlike, "pick up a red key"], wvf, beam=6)
+    for row, instruction in zip(rows, (far, unlike, "pick up a red key")):
+        assert row["agreement"] is not None
+        assert row["confidence"] == round(row["agreement"] * analogy.nearness(instruction), 2)
+    assert rows[1]["confidence"] == 0.0
+    plain = RunParser(grounded, grounded.store).parse([far], wvf, beam=6)[0]
+    assert plain["confidence"] == plain["agreement"]

@@ -162,6 +162,19 @@ class GroundedParser:
                  or self.parser.store.associations(unread - analogies.everywhere))
         return text, None if doubt else support
 
+    def nearness(self, instruction: str) -> float:
+        """How near ``instruction`` is to the forms the store verified, in [0, 1]: 1 where its
+        nearest reading (:meth:`~cerlla.parser.analogy.Analogies.nearest_reading`) is within
+        ``CHECK_DISTANCE`` word edits of the stored forms, ``CHECK_DISTANCE / edits`` beyond, 0
+        where no stored form has as many slots (nothing verified is read like it); 1 without
+        ``analogy``.  What the beam's agreement is weighed by in ``cerlla parse``'s confidence."""
+        if not self.analogy:
+            return 1.0
+        found = self.analogies().nearest_reading(instruction)
+        if found is None:
+            return 0.0
+        return min(1.0, CHECK_DISTANCE / found[1]) if found[1] > 0 else 1.0
+
     def verified(self, instruction: str, text: str) -> bool:
         """Does ``text`` parse and reward the goals of ``instruction``'s verified example?"""
         stored, tree = self.parser.store.examples.get(instruction), parse_or_none(text)

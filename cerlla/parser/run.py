@@ -36,18 +36,24 @@ class RunParser:
         self.parser, self.store = parser, store
 
     def parse(self, instructions: list[str], wvf, beam: int = 0, seed: int = 0) -> list[dict]:
-        """``[{"instruction", "expression", "goals", "confidence", "verified"}]``: the T=0 parse, the
-        goals its composed WVF rewards (read off its values, :meth:`WVF.goal_signature`; ``[]`` when
-        the parse is not a valid expression), how sure it is, and whether the run verified the
-        instruction in rollouts with an expression that rewards the same goals (its store's example).  For an analogy parse near the
-        stored forms that is the share of the store's evidence behind it
-        (:meth:`GroundedParser.analogy_read`; the model is not run): a fine-tuned model's samples
-        seldom write a reading it was never trained on, one made through constituents, so their
-        agreement does not measure it.  Else, with a ``beam`` of samples at T=1, the share of them
-        that reward the same goals (``None`` without); each instruction's beam is drawn from
-        ``seed`` and the instruction alone, so it gets the same confidence every time, alone or
-        among others.  An instruction none of whose words the store ties to a symbol gets
-        ``expression`` ``None`` and a ``note`` saying so: the run has learnt nothing it names."""
+        """``[{"instruction", "expression", "goals", "confidence", "agreement", "verified"}]``: the T=0
+        parse, the goals its composed WVF rewards (read off its values, :meth:`WVF.goal_signature`;
+        ``[]`` when the parse is not a valid expression), how sure it is, and whether the run
+        verified the instruction in rollouts with an expression that rewards the same goals (its
+        store's example).
+
+        For an analogy parse near the stored forms the confidence is the share of the store's
+        evidence behind it (:meth:`GroundedParser.analogy_read`; the model is not run): a fine-tuned
+        model's samples seldom write a reading it was never trained on, one made through
+        constituents, so their agreement does not measure it.  Else, with a ``beam`` of samples at
+        T=1, ``agreement`` is the share of them that reward the same goals (``None`` without), and
+        the confidence is that agreement times how near the sentence is to the stored forms
+        (:meth:`GroundedParser.nearness`; 1 for a parser that reads no analogies): the samples
+        agree on a form the model never saw as readily as on one it did.  Each instruction's beam
+        is drawn from ``seed`` and the instruction alone, so it gets the same confidence every
+        time, alone or among others.  An instruction none of whose words the store ties to a
+        symbol gets ``expression`` ``None`` and a ``note`` saying so: the run has learnt nothing
+        it names."""
         import zlib
 
         import torch
@@ -55,6 +61,7 @@ class RunParser:
         from cerlla.domain.attributes import goals_of_mask
 
         analogy_read = getattr(self.parser, "analogy_read", lambda instruction: None)
+        nearness = getattr(self.parser, "nearness", lambda instruction: 1.0)
         by_analogy: dict[str, tuple[str, float | None] | None] = {i: analogy_read(i) for i in instructions}
         modelled = [i for i in instructions if by_analogy[i] is None]
         greedy = dict(zip(modelled, self.parser.greedy(modelled))) if modelled and not beam else {}
@@ -62,10 +69,12 @@ class RunParser:
         for instruction in instructions:
             if not self.store.associated_symbols(instruction):
                 rows.append({"instruction": instruction, "expression": None, "goals": [], "confidence": 0.0,
-                             "verified": False, "note": "no word of this instruction ties to a symbol this run has learnt"})
+                             "agreement": None, "verified": False,
+                             "note": "no word of this instruction ties to a symbol this run has learnt"})
                 continue
             samples: list[str] = []
             confidence: float | None = None
+            agreement: float | None = None
             read = by_analogy[instruction]
             if read is not None and read[1] is not None:   # the model's samples do not measure it
                 expression, confidence = read[0], round(read[1], 2)
@@ -79,12 +88,14 @@ class RunParser:
             mask = wvf.goal_signature(tree) if tree is not None else None
             if samples and mask is not None:
                 trees = [t for t in map(parse_or_none, samples) if t is not None]
-                confidence = round(sum(wvf.goal_signature(t) == mask for t in trees) / max(len(trees), 1), 2)
+                agreement = sum(wvf.goal_signature(t) == mask for t in trees) / max(len(trees), 1)
+                confidence = round(agreement * nearness(instruction), 2)
+                agreement = round(agreement, 2)
             stored = self.store.examples.get(instruction)
             verified = stored is not None and mask is not None and wvf.goal_signature(parse(stored.expression)) == mask
             rows.append({"instruction": instruction, "expression": expression,
                          "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence,
-                         "verified": verified})
+                         "agreement": agreement, "verified": verified})
         return rows
 
 
