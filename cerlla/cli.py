@@ -488,8 +488,11 @@ def parse_line(row: dict) -> str:
 
 
 def print_relations(rows: list[dict]) -> None:
-    """Per split of the run, how many parses select exactly their task's goals, and how the rest differ."""
+    """Per split of the run, how many parses select exactly their task's goals, and how the rest
+    differ; then how well the confidence tells them apart (:func:`~cerlla.parser.run.calibration`)."""
     from collections import Counter
+
+    from cerlla.parser.run import SURE, calibration
 
     for split in ("train", "held_out", "new"):
         relations = Counter(r["relation"] for r in rows if r["relation"] is not None and r["split"] == split)
@@ -498,6 +501,11 @@ def print_relations(rows: list[dict]) -> None:
             name = {"train": "trained on", "held_out": "held out", "new": "not in the run's family"}[split]
             print(f"{name}: {relations['exact']} of {sum(relations.values())} select exactly their task's goals; "
                   f"of the rest {wrong}")
+    told = calibration(rows)
+    if told is not None and told["auroc"] is not None:
+        print(f"confidence: mean {told['right_mean']:.0%} on the right parses, {told['wrong_mean']:.0%} on the "
+              f"wrong (AUROC {told['auroc']:.3f}); {told['sure_right']} of the {told['sure']} at {SURE:.0%} or "
+              "more are right")
 
 
 # ---------------------------------------------------------------- baselines

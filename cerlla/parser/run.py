@@ -120,6 +120,35 @@ def judged(goals: list[list[str]], task: Task | None) -> dict:
     return {"relation": relation, "right": None if relation is None else relation == "exact"}
 
 
+SURE = 0.9
+"""A confidence at or above which a parse is called sure in :func:`calibration`."""
+
+
+def calibration(rows: list[dict], key: str = "confidence") -> dict | None:
+    """How well ``key`` (``"confidence"``, or the beam's ``"agreement"``) tells right parses from
+    wrong among ``rows`` judged against their tasks (:func:`judged`): ``{"right", "wrong"}`` (how
+    many of each), their mean ``key``, ``auroc`` (the chance that a right parse has the higher
+    ``key`` than a wrong one, ties half: Mann-Whitney U over both counts; None without both kinds),
+    and ``sure`` / ``sure_right`` (parses at ``key`` >= :data:`SURE`, and how many are right).
+    Rows with no task or no ``key`` do not count; None when none counts.  For evaluation only."""
+    from scipy.stats import mannwhitneyu
+
+    scored = [(row[key], row["right"]) for row in rows if row.get(key) is not None and row.get("right") is not None]
+    if not scored:
+        return None
+    right = [value for value, ok in scored if ok]
+    wrong = [value for value, ok in scored if not ok]
+
+    def mean(values: list[float]) -> float | None:
+        return round(sum(values) / len(values), 3) if values else None
+
+    auroc = (round(float(mannwhitneyu(right, wrong).statistic) / (len(right) * len(wrong)), 3)
+             if right and wrong else None)
+    return {"right": len(right), "wrong": len(wrong), "right_mean": mean(right), "wrong_mean": mean(wrong),
+            "auroc": auroc, "sure": sum(value >= SURE for value, _ in scored),
+            "sure_right": sum(value >= SURE and ok for value, ok in scored)}
+
+
 STATE_TYPES: dict[str, type | tuple[type, ...]] = {
     "config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict, "tried": dict,
     "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
