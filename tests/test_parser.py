@@ -348,3 +348,22 @@ def test_start_from_a_folder_that_holds_no_run_is_refused_before_anything_is_wri
     with pytest.raises(ValueError, match="--start-from .*no examples.jsonl"):
         Learner(LearnConfig(out=str(tmp_path / "out"), start_from=str(tmp_path)), progress=lambda m: None)
     assert not (tmp_path / "out").exists()
+
+
+def test_calibration_tells_how_well_a_confidence_ranks_right_parses_above_wrong(capsys):
+    """AUROC as the share of (right, wrong) pairs ranked right, ties half; sure parses at 90% or
+    more; rows without a task or a confidence left out; `cerlla parse` prints it after the counts."""
+    from cerlla.cli import print_relations
+    from cerlla.parser.run import calibration
+
+    def row(confidence, right):
+        return {"confidence": confidence, "right": right, "relation": None if right is None else
+                "exact" if right else "other", "split": "new"}
+
+    rows = [row(0.9, True), row(0.5, True), row(0.1, False), row(0.9, False), row(None, True), row(1.0, None)]
+    assert calibration(rows) == {"right": 2, "wrong": 2, "right_mean": 0.7, "wrong_mean": 0.5,
+                                 "auroc": 0.625, "sure": 2, "sure_right": 1}     # (1 + 0.5 + 1 + 0) / 4
+    assert calibration([row(0.9, True)])["auroc"] is None and calibration([row(None, True)]) is None
+    print_relations(rows)
+    assert capsys.readouterr().out.splitlines()[-1] == \
+        "confidence: mean 70% on the right parses, 50% on the wrong (AUROC 0.625); 1 of the 2 at 90% or more are right"
