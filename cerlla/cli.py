@@ -410,7 +410,8 @@ class ParseConfig:
     examples: bool = arg(False, "audit the run's verified examples instead of parsing: which select exactly "
                                 "their task's goals")
     family: str | None = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
-                                      "'extended' for a run that learnt the paper's")
+                                      "'extended' for a run that learnt the paper's; else the family whose tasks "
+                                      "the instructions are judged against")
     beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse, times how near the sentence is to "
                         "the stored forms (1 within CHECK_DISTANCE word edits, 0 where none has as many slots), is "
                         "its confidence; an analogy parse "
