@@ -464,7 +464,11 @@ CASES: list[Case] = [
          cerlla("parse", "pick up a red key", "--run", "{DIR}/run"),
          r"^cerlla parse: error: {DIR}/run has no fine-tuned parser yet", learn_run()),
     Case("parse-nothing", "`parse` with no instructions, `--all` or `--examples`", cerlla("parse", "--run", "{DIR}/run"),
-         r"^cerlla parse: error: give instructions, or --all, or --examples$", learn_run()),
+         r"^cerlla parse: error: give instructions, '-' to read them from standard input, or --all, or --examples$", learn_run()),
+    Case("parse-stdin-and-more", "`parse -` (instructions from standard input) beside other instructions",
+         cerlla("parse", "-", "pick up a red key", "--run", "{DIR}/run"),
+         r"^cerlla parse: error: '-' reads the instructions from standard input: give it alone, without other "
+         r"instructions, --all or --examples$", learn_run()),
     Case("learn-resume-bad-store", "`learn --resume` of a run whose `examples.jsonl` has a bad line: refused, kept",
          cerlla("learn", "--resume", "--llm", "openai:m", *SERVER),
          r"^cerlla learn: error: {DIR}/run/examples\.jsonl, line 1: not a verified example",
