@@ -421,7 +421,8 @@ class ParseConfig:
     seed: int = arg(0, "seed of the beam's samples (with the instruction: the same sentence, the same confidence)")
     t0_parse: str = arg("run", T0_HELP.removeprefix("with --run: "), choices=T0_PARSES)
     json: bool = arg(False, "print a JSON list of {instruction, expression, goals, confidence, agreement (the "
-                            "beam's), verified, relation, right, split} (with '-': one such object a line)")
+                            "beam's), verified, new_words (no stored sentence holds them), relation, right, "
+                            "split} (with '-': one such object a line)")
 
 
 STDIN = "-"
@@ -484,6 +485,7 @@ def parse_line(row: dict) -> str:
     verdict = "" if row["relation"] is None else "  (right)" if row["right"] else f"  (WRONG goals: {row['relation']})"
     sure = f"  confidence {row['confidence']:.0%}" if row.get("confidence") is not None else ""
     sure += "  verified" if row.get("verified") else ""
+    sure += f"  new words: {', '.join(row['new_words'])}" if row.get("new_words") else ""
     return (f"{row['instruction']!r} -> {row['expression']}  goals: "
             f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{sure}{verdict}")
 

@@ -149,8 +149,12 @@ def test_parse_reads_instructions_from_standard_input_and_answers_each_as_given(
     assert [json.loads(line)["instruction"] for line in streamed] == sentences
     rows = [json.loads(line) for line in streamed]
     assert rows[0]["goals"] == [["red", "key"]] and rows[0]["verified"]   # as the store's example
-    assert rows[1]["goals"] == [["blue", "key"]] and not rows[1]["verified"]
+    assert rows[1]["goals"] == [["blue", "key"]] and not rows[1]["verified"] and rows[1]["new_words"] == []
     assert rows[2]["expression"] is None and not rows[2]["verified"]       # names nothing the run learnt
+    assert rows[2]["new_words"] == ["zorp"]
+    text = subprocess.run([*args[:-1], "-"], input="fetch a blue key\n", capture_output=True, text=True,
+                          check=True).stdout
+    assert "new words: fetch" in text
     refused = cerlla("parse", "--run", str(tmp_path), "-", "pick up a red key", check=False)
     assert refused.returncode == 2 and "give it alone" in refused.stderr
 

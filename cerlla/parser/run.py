@@ -36,11 +36,13 @@ class RunParser:
         self.parser, self.store = parser, store
 
     def parse(self, instructions: list[str], wvf, beam: int = 0, seed: int = 0) -> list[dict]:
-        """``[{"instruction", "expression", "goals", "confidence", "agreement", "verified"}]``: the T=0
-        parse, the goals its composed WVF rewards (read off its values, :meth:`WVF.goal_signature`;
-        ``[]`` when the parse is not a valid expression), how sure it is, and whether the run
-        verified the instruction in rollouts with an expression that rewards the same goals (its
-        store's example).
+        """``[{"instruction", "expression", "goals", "confidence", "agreement", "verified",
+        "new_words"}]``: the T=0 parse, the goals its composed WVF rewards (read off its values,
+        :meth:`WVF.goal_signature`; ``[]`` when the parse is not a valid expression), how sure it
+        is, whether the run verified the instruction in rollouts with an expression that rewards
+        the same goals (its store's example), and the words of the instruction no stored sentence
+        holds, in order: what the run knows nothing of ("anything but" where it never met them),
+        which no confidence here can weigh.
 
         For an analogy parse near the stored forms the confidence is the share of the store's
         evidence behind it (:meth:`GroundedParser.analogy_read`; the model is not run): a fine-tuned
@@ -62,14 +64,19 @@ class RunParser:
 
         analogy_read = getattr(self.parser, "analogy_read", lambda instruction: None)
         nearness = getattr(self.parser, "nearness", lambda instruction: 1.0)
+        vocabulary = self.store.vocabulary()
         by_analogy: dict[str, tuple[str, float | None] | None] = {i: analogy_read(i) for i in instructions}
         modelled = [i for i in instructions if by_analogy[i] is None]
         greedy = dict(zip(modelled, self.parser.greedy(modelled))) if modelled and not beam else {}
         rows: list[dict] = []
+
+        def new_words(instruction: str) -> list[str]:
+            return [word for word in dict.fromkeys(instruction.split()) if word not in vocabulary]
+
         for instruction in instructions:
             if not self.store.associated_symbols(instruction):
                 rows.append({"instruction": instruction, "expression": None, "goals": [], "confidence": 0.0,
-                             "agreement": None, "verified": False,
+                             "agreement": None, "verified": False, "new_words": new_words(instruction),
                              "note": "no word of this instruction ties to a symbol this run has learnt"})
                 continue
             samples: list[str] = []
@@ -95,7 +102,7 @@ class RunParser:
             verified = stored is not None and mask is not None and wvf.goal_signature(parse(stored.expression)) == mask
             rows.append({"instruction": instruction, "expression": expression,
                          "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence,
-                         "agreement": agreement, "verified": verified})
+                         "agreement": agreement, "verified": verified, "new_words": new_words(instruction)})
         return rows
 
 
