@@ -506,9 +506,9 @@ def print_relations(rows: list[dict]) -> None:
                   f"of the rest {wrong}")
     told = calibration(rows)
     if told is not None and told["auroc"] is not None:
-        print(f"confidence: mean {told['right_mean']:.0%} on the right parses, {told['wrong_mean']:.0%} on the "
-              f"wrong (AUROC {told['auroc']:.3f}); {told['sure_right']} of the {told['sure']} at {SURE:.0%} or "
-              "more are right")
+        print(f"confidence, of the {told['right'] + told['wrong']} parses judged that have one: mean "
+              f"{told['right_mean']:.0%} on the right, {told['wrong_mean']:.0%} on the wrong (AUROC "
+              f"{told['auroc']:.3f}); {told['sure_right']} of the {told['sure']} at {SURE:.0%} or more are right")
 
 
 # ---------------------------------------------------------------- baselines

@@ -366,4 +366,5 @@ def test_calibration_tells_how_well_a_confidence_ranks_right_parses_above_wrong(
     assert calibration([row(0.9, True)])["auroc"] is None and calibration([row(None, True)]) is None
     print_relations(rows)
     assert capsys.readouterr().out.splitlines()[-1] == \
-        "confidence: mean 70% on the right parses, 50% on the wrong (AUROC 0.625); 1 of the 2 at 90% or more are right"
+        "confidence, of the 4 parses judged that have one: mean 70% on the right, 50% on the wrong (AUROC 0.625); " \
+        "1 of the 2 at 90% or more are right"
