@@ -177,8 +177,8 @@ class GroundedParser:
 
     def verified(self, instruction: str, text: str) -> bool:
         """Does ``text`` parse and reward the goals of ``instruction``'s verified example?"""
-        stored, tree = self.parser.store.examples.get(instruction), parse_or_none(text)
-        return stored is not None and tree is not None and self.signature(tree) == self.signature(parse(stored.expression))
+        tree, goals = parse_or_none(text), self.parser.store.verified_goals(instruction, self.signature)
+        return goals is not None and tree is not None and self.signature(tree) == goals
 
     def repaired(self, instruction: str, plain: str, ties: Mapping[str, str]) -> str:
         """``plain`` or the candidate the module's rules prefer to it."""

@@ -98,8 +98,7 @@ class RunParser:
                 agreement = sum(wvf.goal_signature(t) == mask for t in trees) / max(len(trees), 1)
                 confidence = round(agreement * nearness(instruction), 2)
                 agreement = round(agreement, 2)
-            stored = self.store.examples.get(instruction)
-            verified = stored is not None and mask is not None and wvf.goal_signature(parse(stored.expression)) == mask
+            verified = mask is not None and self.store.verified_goals(instruction, wvf.goal_signature) == mask
             rows.append({"instruction": instruction, "expression": expression,
                          "goals": [list(g) for g in goals_of_mask(mask or 0)], "confidence": confidence,
                          "agreement": agreement, "verified": verified, "new_words": new_words(instruction)})

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cerlla.domain.expression import length, operands_of, parse
+from cerlla.domain.expression import Expr, length, operands_of, parse
 
 if TYPE_CHECKING:
     import bm25s
@@ -177,6 +178,12 @@ class ExampleStore:
         for (_, symbol), value in self.associations(instruction.split()).items():
             strength[symbol] = max(strength.get(symbol, 0.0), value)
         return sorted(strength, key=lambda symbol: (-strength[symbol], symbol))[:k]
+
+    def verified_goals(self, instruction: str, signature: Callable[[Expr], int]) -> int | None:
+        """The goal signature (``signature``, e.g. :meth:`WVF.goal_signature`) of ``instruction``'s
+        verified example; None when the store holds none for it."""
+        stored = self.examples.get(instruction)
+        return None if stored is None else signature(parse(stored.expression))
 
     def vocabulary(self) -> set[str]:
         """The words of the stored instructions."""
