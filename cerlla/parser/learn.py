@@ -91,6 +91,7 @@ from cerlla.parser.run import (
 from cerlla.parser.search import MAX_LEAVES, SEARCH_POOL, SEARCH_WIDTH, grammar_search, parse_or_none
 from cerlla.parser.spelling import in_sentence_order, spellings
 from cerlla.parser.store import Example, ExampleStore
+from cerlla.parser.vouching import WordRecord
 from cerlla.progress import Heartbeat
 from cerlla.steps import StepCounter
 
@@ -167,6 +168,12 @@ class Learner:
         """``(store version, {goal signature: instructions})`` of the store's examples (:meth:`held_for_another`)."""
         self.labels: dict[str, GoalLabels] = {}
         """What goal verification's episodes settled of each instruction's goal set (``verify="goals"``)."""
+        self.readings: dict[str, int] = {}
+        """With ``vouch``: the goal signature of each instruction's T=0 parse when the loop first met it."""
+        self.record = WordRecord()
+        """With ``vouch``: how often those readings were what goal verification kept (``cerlla.parser.vouching``)."""
+        self.t0_parser = GroundedParser(self.parser, self.wvf.goal_signature, analogy=True)
+        """The analogy T=0 parse the readings are read with."""
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
         """Wall time of the loop's three parts (evaluation apart)."""
         self.challenges = {"steps": 0, "replaced": 0}
@@ -195,6 +202,8 @@ class Learner:
             self.eval_row, self.eval_rates = state["eval_row"], state["eval_rates"]
             self.unfitted = [tuple(p) for p in state["unfitted"]]
             self.labels = {k: GoalLabels(*v) for k, v in state["labels"].items()}
+            self.readings = state.get("readings", {})
+            self.record = WordRecord(*state.get("word_record", ({}, {})))
             verified_at = max((e.env_steps for e in self.store.examples.values()), default=0)
             if verified_at > self.counter["validate"]:      # killed between an example's append and the save after it
                 self.counter.add("validate", verified_at - self.counter["validate"])
@@ -392,11 +401,17 @@ class Learner:
         task = self.draw_task()
         self.attempts[task.instruction] = self.attempts.get(task.instruction, 0) + 1
         if c.verify == "goals":
+            vouched = self.vouched_reading(task) if c.vouch else None
             with self.timed("sampling"):
-                pool = self.goal_pool(task)
-            verified = self.verified_by_goals(task, pool)
+                pool = self.goal_pool(task, vouched)
+            verified = self.verified_by_goals(task, pool, vouched)
             self.episodes += 1
-            return verified if verified is not None and self.store.add(verified) else None
+            if verified is None or not self.store.add(verified):
+                return None
+            if not verified.vouched and task.instruction in self.readings:
+                goals = self.signature(verified.expression, parse(verified.expression))
+                self.record.mark(task.instruction, self.readings[task.instruction] == goals)
+            return verified
         verified = None
         with self.timed("sampling"):
             candidates = [(text, tree) for text in self.candidates(task)
@@ -427,7 +442,25 @@ class Learner:
             written = in_sentence_order(task.instruction, spellings(texts), self.store.word_symbols())
             return self.parser.likeliest(task.instruction, written)
 
-    def goal_pool(self, task: Task) -> list[tuple[str, Expr, int, list[str]]]:
+    def vouched_reading(self, task: Task) -> str | None:
+        """``vouch``: the T=0 parse of an instruction with no verified example where the run's
+        record vouches for it (``cerlla.parser.vouching``: each of its words in ``MIN_RECORD``
+        sentences read right, none read wrong, and the analogy parse with no doubt on it); None
+        otherwise.  The first time the loop meets the instruction, its reading is kept for the record."""
+        instruction = task.instruction
+        if instruction in self.store:
+            return None
+        with self.timed("sampling"):
+            if instruction not in self.readings:
+                text = self.t0_parser.greedy([instruction])[0]
+                tree = parse_or_none(text)
+                self.readings[instruction] = 0 if tree is None else self.signature(text, tree)
+            if not self.record.vouches_for(instruction):
+                return None
+            read = self.t0_parser.analogy_read(instruction)
+        return read[0] if read is not None and read[1] is not None else None
+
+    def goal_pool(self, task: Task, vouched: str | None = None) -> list[tuple[str, Expr, int, list[str]]]:
         """Goal verification's candidates: ``(text, tree, goal signature, spellings)``, one per
         signature (its shortest text, the model's before the search's, and every text of that
         signature as short: :meth:`spelled` picks among them), shortest first.  They are the beam, the
@@ -437,7 +470,7 @@ class Learner:
         rivals a right candidate must be told apart from.  When the task's labels allow none of
         them, the whole grammar search over all nine symbols joins (up to ``MAX_LEAVES`` literals):
         a task is never left without a candidate its episodes have not ruled out, if the grammar
-        has one.  With a stored example, only shorter ones."""
+        has one.  With a stored example, only shorter ones; ``vouched`` (:meth:`vouched_reading`) joins too."""
         atoms, search = self.loop_candidates(task)
         beam = self.parser.propose(task.instruction, self.cfg.beam, self.cfg.temperature,
                                    greedy_first=self.cfg.greedy_first)
@@ -459,18 +492,21 @@ class Learner:
         if self.cfg.rivals == "named":
             search = grammar_search(named_symbols(task.instruction, self.store.word_symbols()))
         rivals = grammar_search(list(SYMBOLS), max_leaves=2) if self.cfg.rivals == "all" else ()
-        join([*beam, *atoms, *search, *rivals])
+        join([*beam, *atoms, *search, *rivals, *([vouched] if vouched else [])])
         if not any(labels.allows(goals) for goals in pool):
             join(grammar_search(list(SYMBOLS), wide=len(SYMBOLS)))
         return sorted(pool.values(), key=lambda candidate: length(candidate[1]))
 
-    def verified_by_goals(self, task: Task, pool: list[tuple[str, Expr, int, list[str]]]) -> Example | None:
+    def verified_by_goals(self, task: Task, pool: list[tuple[str, Expr, int, list[str]]],
+                          vouched: str | None = None) -> Example | None:
         """Goal verification (``verify="goals"``) of ``pool`` (:meth:`goal_pool`), in waves of
         ``goal_wave`` episodes (once no rival is left, just the episodes its own check still needs:
         :func:`~cerlla.parser.goals.own_episodes_needed`), ``rollouts`` at most: the best candidate
         is the shortest the task's labels (:class:`~cerlla.parser.goals.GoalLabels`) still allow;
         each wave's episodes go to the goals on which it and the other allowed candidates disagree
         (where their rooms hold one: :func:`~cerlla.parser.goals.destinations`), or else play it.
+        A ``vouched`` reading (:meth:`vouched_reading`) is the best candidate while the labels allow
+        it, with no rivals: its own check alone decides.
         Once no rival is left and it has won at least ``threshold`` of its own episodes,
         ``GOAL_CONFIRM`` or more (one, with ``pooled_confirm``, for a goal set the store holds for
         another instruction: :meth:`held_for_another`), it is the example returned
@@ -480,19 +516,21 @@ class Learner:
 
         c = self.cfg
         labels = self.labels.setdefault(task.instruction, GoalLabels())
+        vouched_goals = None if vouched is None else self.signature(vouched, parse(vouched))
         best_goals, own_wins, own_played, played = -1, 0, 0, 0
         while played < self.rollouts:
             live = [candidate for candidate in pool if labels.allows(candidate[2])]
             if not live:
                 return None
-            text, tree, goals, spellings = live[0]
+            best = next((candidate for candidate in live if candidate[2] == vouched_goals), live[0])
+            text, tree, goals, spellings = best
             if goals != best_goals:                         # a new best candidate: its own check starts
                 best_goals, own_wins, own_played = goals, 0, 0
-            rivals = [candidate[2] for candidate in live[1:]]
+            rivals = [] if goals == vouched_goals else [candidate[2] for candidate in live if candidate is not best]
             least = 1 if c.pooled_confirm and self.held_for_another(task, goals) else GOAL_CONFIRM
             if not rivals and own_played >= least and own_wins >= self.threshold * own_played:
                 return Example(task.instruction, self.spelled(task, spellings), own_wins / own_played,
-                               self.counter["validate"])
+                               self.counter["validate"], vouched=goals == vouched_goals)
             dispute = disputed(goals, rivals, labels)
             wave = c.goal_wave if rivals else max(own_episodes_needed(own_wins, own_played, self.threshold,
                                                                       least, c.goal_wave), 1)
@@ -656,7 +694,8 @@ class Learner:
                  "seconds": self.seconds, "challenges": self.challenges,
                  "last_eval": self.last_eval, "evaluated_at": self.evaluated_at, "eval_row": self.eval_row,
                  "eval_rates": self.eval_rates, "unfitted": self.unfitted,
-                 "labels": {k: [v.right, v.wrong] for k, v in self.labels.items()}}
+                 "labels": {k: [v.right, v.wrong] for k, v in self.labels.items()},
+                 "readings": self.readings, "word_record": [self.record.right, self.record.wrong]}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:
@@ -777,4 +816,6 @@ class Learner:
         summary["wall_s"] = round(self.wall_s, 1)
         summary["seconds"] = {k: round(v, 1) for k, v in self.seconds.items()}
         summary["challenges"] = dict(self.challenges)
+        if self.cfg.vouch:
+            summary["vouched"] = sum(e.vouched for e in self.store.examples.values())
         return summary

@@ -10,6 +10,7 @@ from cerlla.config import arg, precision_arg
 from cerlla.domain.families import SPLITS
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.search import MAX_LEAVES
+from cerlla.parser.vouching import MIN_RECORD
 
 CHALLENGERS = 16
 """Untried candidates of a beam that may challenge the one that passed (``challenge``)."""
@@ -162,6 +163,12 @@ class LearnConfig:
                                      "instruction's own, which goals reward it, its labels settle (off: "
                                      f"{GOAL_CONFIRM} own episodes for every instruction, the default before "
                                      "2026-12-23)")
+    vouch: bool = arg(False, "cerlla, --verify goals: a task whose words have each been in "
+                             f"{MIN_RECORD} or more sentences whose zero-shot reading its episodes then verified "
+                             "(and never in one read wrong), and whose T=0 parse is the analogy's with no doubt, "
+                             "keeps that reading without its rivals ruled out, on its own episodes' check "
+                             "(cerlla.parser.vouching): far fewer steps a sentence, on the run's record of "
+                             "reading right; off: every rival ruled out by labels")
     loop_guard: bool = arg(True, "cerlla: " + LOOP_GUARD_HELP + "; in validation and evaluation, for CERLLA and the "
                                  "oracle alike")
     json: bool = arg(False, "print a JSON summary as the last line")
@@ -174,7 +181,7 @@ class LearnConfig:
         their protocol's defaults."""
         paper = self.protocol == "paper"
         changes: dict[str, Any] = (dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off", verify="rollouts",
-                                        ground=False)
+                                        ground=False, vouch=False)
                                    if paper else {})
         if self.threshold is None:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD

@@ -33,6 +33,9 @@ class Example:
     """Success rate the expression got in validation."""
     env_steps: int
     """Environment steps of the run when it was verified."""
+    vouched: bool = False
+    """Kept on the run's record of its readings, its rivals not ruled out (``cerlla.parser.vouching``);
+    written to the store only when true."""
 
     @property
     def length(self) -> int:
@@ -50,13 +53,15 @@ def example_of(entry) -> Example:
         raise ValueError(f"expected an object, got {type(entry).__name__}")
     expected: dict[str, type | tuple[type, ...]] = {"instruction": str, "expression": str, "success": (int, float), "env_steps": int}
     for key in entry:
-        if key not in expected:
+        if key not in expected and key != "vouched":
             raise ValueError(f"unknown key {key!r}")
     for key, kind in expected.items():
         if key not in entry:
             raise ValueError(f"missing key {key!r}")
         if not isinstance(entry[key], kind) or isinstance(entry[key], bool):
             raise ValueError(f"{key!r} has the wrong type ({type(entry[key]).__name__})")
+    if not isinstance(entry.get("vouched", False), bool):
+        raise ValueError(f"'vouched' is true or false, got {entry['vouched']!r}")
     if not 0 <= entry["success"] <= 1:                     # NaN fails both
         raise ValueError(f"'success' is a rate in [0, 1], got {entry['success']}")
     if entry["env_steps"] < 0:
@@ -125,7 +130,10 @@ class ExampleStore:
         if kept and self.path:
             from cerlla.io import failpoint
 
-            line = json.dumps(asdict(example)) + "\n"
+            entry = asdict(example)
+            if not example.vouched:
+                del entry["vouched"]
+            line = json.dumps(entry) + "\n"
             with self.path.open("a") as f:
                 f.write(line[: len(line) // 2])
                 f.flush()
