@@ -697,3 +697,49 @@ def test_goal_verifications_rivals_are_as_wide_as_rivals_says(tmp_path, local):
     (named, learner), (everything, _) = pool("named"), pool("all")
     two_literals = {learner.signature(t, parse_expression(t)) for t in grammar_search(list(SYMBOLS), max_leaves=2)}
     assert named < everything and two_literals <= everything and not two_literals <= named
+
+
+@pytest.mark.slow
+def test_a_vouched_reading_is_kept_on_its_own_episodes_and_a_wrong_one_gives_way(tmp_path, local):
+    """``vouch``: a vouched reading is the best candidate with no rivals, so it is kept in fewer
+    steps than goal verification ruling its rivals out, with the same goal set, marked vouched; a
+    vouched reading its own episode finds unrewarded is ruled out and the rivals come back.  A
+    learning episode keeps its task's first reading and marks the words of a task it verifies
+    in full."""
+    from cerlla.domain.tasks import Task
+    from cerlla.parser.learn import Learner
+    from cerlla.parser.protocol import LearnConfig
+    from cerlla.parser.store import Example
+
+    def learner(name: str) -> tuple[Learner, dict[str, str]]:
+        cfg = LearnConfig(task_ids="0", seed=0, out=str(tmp_path / name), temperature=0.0, vouch=True)
+        made = Learner(cfg, progress=lambda m: None, llm=local)
+        symbol = {attribute: s for s, attribute in made.wvf.symbol_map.items()}   # the test's own knowledge
+        for instruction, expression in [("pick up a red ball", "red & ball"), ("pick up a key", "key"),
+                                        ("pick up a blue key", "blue & key"), ("get the red key", "red & key")]:
+            made.store.add(Example(instruction, " ".join(symbol.get(w, w) for w in expression.split()), 1.0, 0))
+        return made, symbol
+
+    task = Task("grab a red key", "red & key")
+    full, symbol = learner("full")
+    right, wrong = f"{symbol['red']} & {symbol['key']}", f"{symbol['blue']} & {symbol['key']}"
+    by_labels = full.verified_by_goals(task, full.goal_pool(task))
+    vouched, _ = learner("vouched")
+    kept = vouched.verified_by_goals(task, vouched.goal_pool(task, right), right)
+    assert by_labels is not None and kept is not None and kept.vouched and not by_labels.vouched
+    goals = full.signature(right, parse(right))
+    assert full.signature(kept.expression, parse(kept.expression)) == goals
+    assert full.signature(by_labels.expression, parse(by_labels.expression)) == goals
+    assert vouched.counter["validate"] < full.counter["validate"]
+
+    mistaken, _ = learner("mistaken")
+    gave_way = mistaken.verified_by_goals(task, mistaken.goal_pool(task, wrong), wrong)
+    assert gave_way is not None and not gave_way.vouched
+    assert mistaken.signature(gave_way.expression, parse(gave_way.expression)) == goals
+
+    looped, _ = learner("looped")
+    instruction = looped.train_tasks[0].instruction
+    stored = looped.learning_episode()
+    assert stored is not None and not stored.vouched and instruction in looped.readings
+    read_right = looped.readings[instruction] == looped.signature(stored.expression, parse(stored.expression))
+    assert set(instruction.split()) <= set(looped.record.right if read_right else looped.record.wrong)

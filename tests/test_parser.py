@@ -312,7 +312,48 @@ def test_a_state_saved_before_the_evaluation_memo_the_fine_tune_schedule_and_goa
            if key not in STATE_DEFAULTS}
     path = tmp_path / "state.json"
     path.write_text(json.dumps(old))
-    assert read_state(path) == {**old, "eval_rates": {}, "unfitted": [], "labels": {}}
+    assert read_state(path) == {**old, "eval_rates": {}, "unfitted": [], "labels": {}, "readings": {},
+                                "word_record": []}
+    for record in ([{}], [{}, {"a": "1"}], [{}, {"a": True}], [[], {}]):
+        path.write_text(json.dumps({**old, "word_record": record}))
+        with pytest.raises(ValueError, match=r"state.json: 'word_record' is \[right marks, wrong marks\]"):
+            read_state(path)
+
+
+def test_the_word_record_vouches_once_each_word_was_read_right_enough_and_never_wrong():
+    """``cerlla.parser.vouching``: every word of an instruction needs ``MIN_RECORD`` right marks;
+    a word counts once a sentence; one wrong reading bars each of its words for good."""
+    from cerlla.parser.vouching import MIN_RECORD, WordRecord
+
+    record = WordRecord()
+    for _ in range(MIN_RECORD - 1):
+        record.mark("lift a red key", True)
+    assert not record.vouches_for("lift a red key")
+    record.mark("lift a red key", True)
+    assert record.vouches_for("lift a red key") and record.vouches_for("a key")
+    assert not record.vouches_for("lift a blue key")                       # "blue": never marked
+    record.mark("a red or a blue ball", True)
+    assert record.right["a"] == MIN_RECORD + 1 and record.right["blue"] == 1
+    record.mark("lift a key that is not red", False)
+    for _ in range(10):
+        record.mark("lift a red key", True)
+    assert not record.vouches_for("lift a red key") and not record.vouches_for("a key")
+
+
+def test_a_vouched_example_says_so_in_the_store_and_others_keep_their_lines(tmp_path):
+    """The store writes ``vouched`` only when true, reads it back, and refuses one that is not a
+    true or false."""
+    path = tmp_path / "examples.jsonl"
+    store = ExampleStore(path)
+    store.add(Example("pick up a key", "Symbol_1", 1.0, 5))
+    store.add(Example("lift a key", "Symbol_1", 1.0, 9, vouched=True))
+    first, second = (json.loads(line) for line in path.read_text().splitlines())
+    assert "vouched" not in first and second["vouched"] is True
+    again = ExampleStore(path).examples
+    assert not again["pick up a key"].vouched and again["lift a key"].vouched
+    path.write_text(json.dumps({**second, "vouched": 1}) + "\n")
+    with pytest.raises(ValueError, match="line 1: .*'vouched' is true or false, got 1"):
+        ExampleStore(path)
 
 
 def test_a_fine_tuned_parser_is_checked_against_its_checksum_and_a_half_done_swap_is_undone(tmp_path):
