@@ -202,8 +202,8 @@ class Learner:
             self.eval_row, self.eval_rates = state["eval_row"], state["eval_rates"]
             self.unfitted = [tuple(p) for p in state["unfitted"]]
             self.labels = {k: GoalLabels(*v) for k, v in state["labels"].items()}
-            self.readings = state.get("readings", {})
-            self.record = WordRecord(*state.get("word_record", ({}, {})))
+            self.readings = state["readings"]
+            self.record = WordRecord(*state["word_record"])
             verified_at = max((e.env_steps for e in self.store.examples.values()), default=0)
             if verified_at > self.counter["validate"]:      # killed between an example's append and the save after it
                 self.counter.add("validate", verified_at - self.counter["validate"])

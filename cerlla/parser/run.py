@@ -158,10 +158,11 @@ def calibration(rows: list[dict], key: str = "confidence") -> dict | None:
 STATE_TYPES: dict[str, type | tuple[type, ...]] = {
     "config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict, "tried": dict,
     "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
-    "eval_row": dict, "eval_rates": dict, "unfitted": list, "labels": dict}
+    "eval_row": dict, "eval_rates": dict, "unfitted": list, "labels": dict, "readings": dict, "word_record": list}
 """The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
-STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": [], "labels": {}}
-"""Keys a run saved before they existed lacks (2026-12-17, labels 2026-12-18), and what such a run resumes with."""
+STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": [], "labels": {}, "readings": {}, "word_record": []}
+"""Keys a run saved before they existed lacks (2026-12-17, labels 2026-12-18, the readings and their
+record of ``vouch`` 2026-12-24), and what such a run resumes with."""
 
 
 def read_state(path: Path) -> dict:
@@ -181,6 +182,10 @@ def read_state(path: Path) -> dict:
     for key, kind in STATE_TYPES.items():
         if key not in state or not isinstance(state[key], kind) or isinstance(state[key], bool):
             raise ValueError(f"{path}: {key!r} is missing or not of type {getattr(kind, '__name__', 'number')}")
+    record = state["word_record"]
+    if len(record) not in (0, 2) or not all(isinstance(marks, dict) and all(
+            isinstance(n, int) and not isinstance(n, bool) for n in marks.values()) for marks in record):
+        raise ValueError(f"{path}: 'word_record' is [right marks, wrong marks], two {{word: count}} objects")
     check_values(LearnConfig, state["config"], f"{path}, config")
     return state
 
