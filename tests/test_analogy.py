@@ -135,3 +135,17 @@ def test_support_is_the_share_of_the_stored_evidence_behind_a_reading(signature)
     precision = {c.reading: c.precision for c in analogies.constituents[(f"slot_0:{analogies.kind['Symbol_8']}",
                                                                           f"slot_1:{analogies.kind['Symbol_5']}")]}
     assert analogies.support("get anything but a green box") == pytest.approx(2 / 3 * max(precision.values()))
+
+
+def test_a_build_that_shares_the_memo_of_an_earlier_one_reads_as_a_fresh_build(signature):
+    """``Analogies(..., memo)``: the goal masks and slot rewritings an earlier build over fewer
+    pairs worked out (and one whose words' ties differ) are reused, not changed: the grown store is
+    read exactly as a build of its own reads it."""
+    memo: dict = {}
+    Analogies(PAIRS[:-3], TIES, signature, memo)
+    Analogies(PAIRS, {word: symbol for word, symbol in TIES.items() if word != "box"}, signature, memo)
+    shared, fresh = Analogies(PAIRS, TIES, signature, memo), Analogies(PAIRS, TIES, signature)
+    assert memo["goals"] and memo["over_slots"]
+    assert shared.stored == fresh.stored and shared.readings == fresh.readings and shared.weight == fresh.weight
+    for sentence in ("get anything but a green box", "get a red or green box", "fetch a blue key please"):
+        assert shared.nearest(sentence) == fresh.nearest(sentence)

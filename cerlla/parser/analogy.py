@@ -212,24 +212,32 @@ class Analogies:
     :func:`information_gains` over the largest (a slot costs 1); words at ``WEIGHT_FLOOR`` or
     below are not read.  Constituents (:attr:`constituents`) are learnt on first use."""
 
-    def __init__(self, pairs: Sequence[tuple[str, str]], ties: Mapping[str, str], signature: Callable[[Expr], int]):
+    def __init__(self, pairs: Sequence[tuple[str, str]], ties: Mapping[str, str], signature: Callable[[Expr], int],
+                 memo: dict | None = None):
+        """``memo``: a dict kept between builds over one ``signature`` (the store's, as it grows), where
+        each goal mask and each expression written over its slots is worked out once."""
         self.ties = dict(ties)
         sentences = [set(instruction.split()) for instruction, _ in pairs]
         self.vocabulary: set[str] = set().union(*sentences)
         """The words of the pairs' instructions."""
         self.everywhere: set[str] = set.intersection(*sentences) if sentences else set()
         """The words every pair's instruction holds (no contrast: they tell of no symbol)."""
-        memo: dict[Expr, int] = {}
+        memo = {} if memo is None else memo
+        masks: dict[Expr, int] = memo.setdefault("goals", {})
+        written: dict[tuple[str, tuple[str, ...]], Expr | None] = memo.setdefault("over_slots", {})
 
         def goals(tree: Expr) -> int:
-            if tree not in memo:
-                memo[tree] = signature(tree)
-            return memo[tree]
+            if tree not in masks:
+                masks[tree] = signature(tree)
+            return masks[tree]
 
         stored = []
         for instruction, expression in pairs:
             words, slots = form(instruction, ties)
-            tree = over_slots(parse(expression), list(slots), goals)
+            key = (expression, tuple(slots))
+            if key not in written:
+                written[key] = over_slots(parse(expression), list(slots), goals)
+            tree = written[key]
             if tree is not None:
                 stored.append((instruction, words, slots, tree))
         gains = information_gains([words for _, words, _, _ in stored],

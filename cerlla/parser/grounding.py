@@ -98,6 +98,8 @@ class GroundedParser:
     def __init__(self, parser, signature: Callable[[Expr], int], analogy: bool = False):
         self.parser, self.signature, self.analogy = parser, signature, analogy
         self._analogies: tuple[int, Analogies | None] = (-1, None)
+        self._memo: dict = {}
+        """What each build of :meth:`analogies` leaves for the next (``Analogies``' ``memo``)."""
 
     def __getattr__(self, name: str):
         return getattr(self.parser, name)
@@ -127,7 +129,7 @@ class GroundedParser:
         store = self.parser.store
         version, built = self._analogies
         if version != store.version or built is None:
-            built = Analogies(store.pairs(), store.word_symbols(), self.signature)
+            built = Analogies(store.pairs(), store.word_symbols(), self.signature, self._memo)
             self._analogies = (store.version, built)
         return built
 
