@@ -485,6 +485,7 @@ def parse_line(row: dict) -> str:
     verdict = "" if row["relation"] is None else "  (right)" if row["right"] else f"  (WRONG goals: {row['relation']})"
     sure = f"  confidence {row['confidence']:.0%}" if row.get("confidence") is not None else ""
     sure += "  verified" if row.get("verified") else ""
+    sure += "  vouched" if row.get("vouched") else ""
     sure += f"  new words: {', '.join(row['new_words'])}" if row.get("new_words") else ""
     return (f"{row['instruction']!r} -> {row['expression']}  goals: "
             f"{', '.join(' '.join(g) for g in row['goals']) or '(none)'}{sure}{verdict}")

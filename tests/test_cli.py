@@ -114,15 +114,17 @@ def test_parse_examples_audits_a_runs_store_against_its_tasks(tmp_path):
     store.add(Example("pick up a red key", f"{inverse['red']} & {inverse['key']}", 0.99, 500))
     store.add(Example("pick up a box that is not red", inverse["box"], 0.93, 900))   # a box, red ones too
     store.add(Example("pick up a key or a red object", inverse["key"], 0.97, 1400))  # keys only
+    store.add(Example("grab a red key", f"{inverse['red']} & {inverse['key']}", 1.0, 1500, vouched=True))
     state = {key: kind() if isinstance(kind, type) else 0 for key, kind in STATE_TYPES.items()}
     (tmp_path / "state.json").write_text(json.dumps({**state, "config": {"wvf": None}}))
     rows = json.loads(cerlla("parse", "--examples", "--run", str(tmp_path), "--json").stdout)
-    assert [(r["instruction"], r["relation"], r["right"]) for r in rows] == [
-        ("pick up a red key", "exact", True), ("pick up a box that is not red", "broader", False),
-        ("pick up a key or a red object", "narrower", False)]
+    assert [(r["instruction"], r["relation"], r["right"], r["vouched"]) for r in rows] == [
+        ("pick up a red key", "exact", True, False), ("pick up a box that is not red", "broader", False, False),
+        ("pick up a key or a red object", "narrower", False, False), ("grab a red key", None, None, True)]
     assert rows[0]["goals"] == [["red", "key"]] and len(rows[1]["goals"]) == 6
     text = cerlla("parse", "--examples", "--run", str(tmp_path)).stdout
     assert "(WRONG goals: narrower)" in text
+    assert "'grab a red key' -> " in text and text.split("'grab a red key' -> ")[1].split("\n")[0].endswith("vouched")
     assert "trained on: 1 of 3 select exactly their task's goals; of the rest 1 narrower, 1 broader, 0 other" in text
 
 

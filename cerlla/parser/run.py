@@ -201,8 +201,9 @@ def run_config(run_dir: str | Path) -> LearnConfig:
 
 def audit_examples(run_dir: str | Path) -> list[dict]:
     """The run's verified examples as ``[{"instruction", "expression", "goals", "relation", "right",
-    "success", "env_steps"}]``: how the goals the expression's composed WVF rewards relate to its
-    task's (:func:`judged`, against the run's task family); for evaluation only."""
+    "success", "env_steps", "vouched"}]``: how the goals the expression's composed WVF rewards relate to its
+    task's (:func:`judged`, against the run's task family), and whether it was kept on the run's
+    record of its readings (``--vouch``); for evaluation only."""
     from cerlla.domain.attributes import goals_of_mask
     from cerlla.domain.families import family_tasks
     from cerlla.wvf.checkpoint import load_wvf
@@ -214,7 +215,7 @@ def audit_examples(run_dir: str | Path) -> list[dict]:
         goals = [list(g) for g in goals_of_mask(wvf.goal_signature(parse(example.expression)))]
         rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
                      **judged(goals, tasks.get(example.instruction)), "success": example.success,
-                     "env_steps": example.env_steps})
+                     "env_steps": example.env_steps, "vouched": example.vouched})
     return rows
 
 
