@@ -449,7 +449,7 @@ def check_store(path: Path, file: FuzzFile) -> str:
             if line.tag == VALID:
                 old = kept.get(line.value["instruction"])
                 if old is None or length(parse(line.value["expression"])) < length(parse(old["expression"])):
-                    kept[line.value["instruction"]] = line.value
+                    kept[line.value["instruction"]] = {"vouched": False, **line.value}   # written only when true
         assert {i: asdict(e) for i, e in store.examples.items()} == kept
     return "loaded"
 
@@ -470,7 +470,11 @@ def state_value(rng: random.Random) -> dict:
             return [random_json(rng, 2) for _ in range(rng.randint(0, 3))]
         return rng.randint(0, 10**9) if kind is int else rng.uniform(0, 1e5)
 
-    return {key: value_of(kind) for key, kind in STATE_TYPES.items() if key not in STATE_DEFAULTS or rng.random() < 0.7}
+    value = {key: value_of(kind) for key, kind in STATE_TYPES.items() if key not in STATE_DEFAULTS or rng.random() < 0.7}
+    if "word_record" in value:                             # [right marks, wrong marks], or none yet
+        value["word_record"] = rng.choice(([], [{f"w{n}": rng.randint(0, 9) for n in range(rng.randint(0, 3))}
+                                                for _ in range(2)]))
+    return value
 
 
 UNDECODABLE_STATES = (b"[" * 5000, b'{"episodes": ' + b"7" * 5000 + b"}")
