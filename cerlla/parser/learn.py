@@ -173,7 +173,8 @@ class Learner:
         self.record = WordRecord()
         """With ``vouch``: how often those readings were what goal verification kept (``cerlla.parser.vouching``)."""
         self.t0_parser = GroundedParser(self.parser, self.wvf.goal_signature, analogy=True)
-        """The analogy T=0 parse the readings are read with."""
+        """The analogy T=0 parse: the readings of ``vouch`` and, with ``analogy``, the evaluations (one
+        cache of the store's analogies for both)."""
         self.seconds = {"sampling": 0.0, "rollouts": 0.0, "fine-tuning": 0.0}
         """Wall time of the loop's three parts (evaluation apart)."""
         self.challenges = {"steps": 0, "replaced": 0}
@@ -675,8 +676,8 @@ class Learner:
     def evaluate(self) -> dict:
         """T=0 parse (grounded with ``ground``, by analogy with ``analogy``) of every task of each
         set, ``eval_episodes`` episodes each; the oracle on the same layouts."""
-        t0 = GroundedParser(self.parser, self.wvf.goal_signature, analogy=self.cfg.analogy) \
-            if self.cfg.ground or self.cfg.analogy else self.parser
+        t0 = self.t0_parser if self.cfg.analogy else \
+            GroundedParser(self.parser, self.wvf.goal_signature) if self.cfg.ground else self.parser
         result = evaluate_parser(t0, self.wvf, {"train": self.train_tasks, "held_out": self.held_out},
                                  self.cfg.eval_episodes, EVAL_SEED + self.cfg.seed, self.counter, self.cfg.loop_guard,
                                  self.eval_rates)
