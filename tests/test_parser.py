@@ -352,7 +352,7 @@ def test_a_vouched_example_says_so_in_the_store_and_others_keep_their_lines(tmp_
     again = ExampleStore(path).examples
     assert not again["pick up a key"].vouched and again["lift a key"].vouched
     path.write_text(json.dumps({**second, "vouched": 1}) + "\n")
-    with pytest.raises(ValueError, match="line 1: .*'vouched' is true or false, got 1"):
+    with pytest.raises(ValueError, match=r"line 1: .*'vouched' has the wrong type \(int; expected bool\)"):
         ExampleStore(path)
 
 

@@ -47,21 +47,28 @@ class Example:
         return set(operands_of(parse(self.expression)))
 
 
+REQUIRED_KEYS: dict[str, type | tuple[type, ...]] = {"instruction": str, "expression": str, "success": (int, float),
+                                                    "env_steps": int}
+"""The keys of every line of the store and their types (a bool is not taken for a number)."""
+OPTIONAL_KEYS: dict[str, type | tuple[type, ...]] = {"vouched": bool}
+"""Keys a line may leave out (their :class:`Example` defaults), and their types."""
+
+
 def example_of(entry) -> Example:
     """The :class:`Example` a line of the store holds, or a ValueError saying what is wrong with it."""
     if not isinstance(entry, dict):
         raise ValueError(f"expected an object, got {type(entry).__name__}")
-    expected: dict[str, type | tuple[type, ...]] = {"instruction": str, "expression": str, "success": (int, float), "env_steps": int}
     for key in entry:
-        if key not in expected and key != "vouched":
+        if key not in REQUIRED_KEYS and key not in OPTIONAL_KEYS:
             raise ValueError(f"unknown key {key!r}")
-    for key, kind in expected.items():
+    for key in REQUIRED_KEYS:
         if key not in entry:
             raise ValueError(f"missing key {key!r}")
-        if not isinstance(entry[key], kind) or isinstance(entry[key], bool):
-            raise ValueError(f"{key!r} has the wrong type ({type(entry[key]).__name__})")
-    if not isinstance(entry.get("vouched", False), bool):
-        raise ValueError(f"'vouched' is true or false, got {entry['vouched']!r}")
+    for key, value in entry.items():
+        kind = REQUIRED_KEYS.get(key) or OPTIONAL_KEYS[key]
+        if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+            expected = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+            raise ValueError(f"{key!r} has the wrong type ({type(value).__name__}; expected {expected})")
     if not 0 <= entry["success"] <= 1:                     # NaN fails both
         raise ValueError(f"'success' is a rate in [0, 1], got {entry['success']}")
     if entry["env_steps"] < 0:
