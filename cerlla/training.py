@@ -153,11 +153,9 @@ class OffPolicyTrainer:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.online.parameters(), 10.0)
         self.optimizer.step()
-        with torch.no_grad():
-            for p_t, p in zip(self.target.parameters(), self.online.parameters()):
-                p_t.lerp_(p, self.cfg.target_tau)
-            for b_t, b in zip(self.target.buffers(), self.online.buffers()):
-                b_t.copy_(b)
+        with torch.no_grad():                    # each tensor as a loop of lerp_ / copy_ would, in one call
+            torch._foreach_lerp_(list(self.target.parameters()), list(self.online.parameters()), self.cfg.target_tau)
+            torch._foreach_copy_(list(self.target.buffers()), list(self.online.buffers()))
         self.updates += 1
         return loss.item()
 

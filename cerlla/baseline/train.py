@@ -126,7 +126,8 @@ class BaselineTrainer(OffPolicyTrainer):
                                                   if cfg.encoder == "mpnet" else None), cfg.channels)
         self.target.load_state_dict(self.online.state_dict())
         self.target.eval()                                  # batch norm: the online net's running statistics
-        self.optimizer = torch.optim.Adam([p for p in self.online.parameters() if p.requires_grad], lr=cfg.lr)
+        self.optimizer = torch.optim.Adam([p for p in self.online.parameters() if p.requires_grad], lr=cfg.lr,
+                                          foreach=True)
         self.view = VIEW_CODES[cfg.view]
         self.replay = TransitionReplay(cfg.buffer_size)
         self.codec = FrameCodec()

@@ -291,7 +291,7 @@ class Pretrainer(OffPolicyTrainer):
         self.online.init_values(never_ending_value(cfg.gamma))
         self.target = WVFNetwork(cfg.channels, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr, foreach=True)
         self.replay = Replay(cfg.buffer_size, cfg.num_envs)
         self.env = PickUpVectorEnv(cfg.num_envs, obs_mode="symbolic")   # cell codes: the network reads them as frames
         obs, _ = self.env.reset(seed=cfg.seed)
