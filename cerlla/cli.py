@@ -371,6 +371,8 @@ def run_bench_sb3(cfg: BenchSB3Config) -> None:
     print(f"cerlla / SB3: {r['ratio']['updates_per_s']}x the updates per second of the training loop, "
           f"{r['ratio']['update_ms']}x for an update alone ({r['channels']} channels, batch {r['batch']}, "
           f"{r['num_envs']} rooms, {r['threads']} threads)")
+    print(f"the network alone (a forward pass without gradient, one with its backward): {r['network_floor_ms']} ms, "
+          f"so no update with it can be more than {r['ceiling']['update_ms']}x faster than SB3's")
 
 
 # ---------------------------------------------------------------- main

@@ -231,3 +231,5 @@ def test_bench_sb3_times_both_loops_over_the_same_updates():
         assert r[side]["updates_per_s"] == pytest.approx(r[side]["updates"] / r[side]["seconds"], rel=0.05)
     assert r["ratio"]["updates_per_s"] == pytest.approx(r["cerlla"]["updates_per_s"] / r["sb3"]["updates_per_s"],
                                                         rel=0.05)
+    assert r["network_floor_ms"] > 0
+    assert r["ceiling"]["update_ms"] == pytest.approx(r["sb3"]["update_ms"] / r["network_floor_ms"], rel=0.05)

@@ -22,10 +22,11 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch
 from gymnasium import spaces
 from torch import nn
@@ -133,9 +134,11 @@ def bench_against_sb3(family: str = "paper", channels: int = 32, env_steps: int 
     """Both loops on every task of ``family`` (a name or task file, as ``cerlla train-baseline``):
     ``learning_starts`` environment steps of acting first (untimed), then ``env_steps`` more
     timed, acting and updating as in training (one update per 4 steps), then 20 updates alone,
-    timed.  Returns ``{"cerlla": ..., "sb3": ...,
-    "ratio": ...}``: each side's ``updates``, ``seconds``, ``updates_per_s`` and ``env_steps_per_s``
-    of the loop, and ``update_ms`` (median of one update alone); the ratios are cerlla's over SB3's."""
+    timed.  Returns ``{"cerlla": ..., "sb3": ..., "ratio": ..., "network_floor_ms": ...,
+    "ceiling": ...}``: each side's ``updates``, ``seconds``, ``updates_per_s`` and ``env_steps_per_s``
+    of the loop, and ``update_ms`` (median of one update alone); the ratios are cerlla's over SB3's;
+    :func:`network_floor`'s median, and SB3's update over it (the most an update of any loop with
+    this network could gain on SB3's)."""
     import tempfile
 
     from cerlla.baseline.train import BaselineTrainer
@@ -162,6 +165,7 @@ def bench_against_sb3(family: str = "paper", channels: int = 32, env_steps: int 
                 trainer.update()
         ours_seconds, ours_updates = time.perf_counter() - start, trainer.updates - first
         ours_update_ms = 1000 * median_seconds(trainer.update, 20)
+        floor_ms = 1000 * median_seconds(network_floor(trainer), 20)
 
     def figures(x: float) -> float:
         return float(f"{x:.3g}")                                    # 3 significant figures
@@ -174,4 +178,21 @@ def bench_against_sb3(family: str = "paper", channels: int = 32, env_steps: int 
     return {"family": family, "channels": channels, "env_steps": env_steps, "num_envs": cfg.num_envs, "batch": cfg.batch_size,
             "threads": torch.get_num_threads(), "cerlla": ours, "sb3": sb3,
             "ratio": {"updates_per_s": figures(ours_updates / ours_seconds / (sb3_updates / sb3_seconds)),
-                      "update_ms": figures(sb3_update_ms / ours_update_ms)}}
+                      "update_ms": figures(sb3_update_ms / ours_update_ms)},
+            "network_floor_ms": figures(floor_ms), "ceiling": {"update_ms": figures(sb3_update_ms / floor_ms)}}
+
+
+def network_floor(trainer) -> Callable[[], None]:
+    """The least any DQN update with ``trainer``'s network does, on one replayed batch of its
+    size: the target's values of the next states (a forward pass, no gradient) and the online
+    values of the states, forward and backward; no optimizer step.  SB3's update over this floor
+    bounds what any loop with the same network can gain on it per update (``ceiling``)."""
+    batch = trainer.replay.sample(np.random.default_rng(0), trainer.cfg.batch_size)   # the trainer's rng untouched
+    task = torch.from_numpy(batch["task"])
+
+    def floor() -> None:
+        with torch.no_grad():
+            trainer.values(trainer.target, batch["next_obs"], trainer.target.encoder(task))
+        trainer.values(trainer.online, batch["obs"], trainer.online.encoder(task)).sum().backward()
+
+    return floor
