@@ -546,12 +546,14 @@ class PlotConfig:
     trials_from: str | None = arg(None, "draw agents run in other experiment directories beside OUT's, e.g. "
                                      "'cerlla=runs/exp-a,baseline=runs/exp-b' (OUT/AGENT is then not read; "
                                      "saved in OUT/plot.json, paths from OUT, so a later plot of OUT draws the same)")
+    pretrain_steps: int | None = arg(None, "WVF pretraining steps of CERLLA trials whose folder holds no state.json "
+                                           "(a results folder's copies: log and summary only); saved in OUT/plot.json")
 
 
 def run_plot(cfg: PlotConfig) -> None:
     from cerlla.experiments import plot_experiment
 
-    print(json.dumps(plot_experiment(cfg.out, cfg.trials_from)))
+    print(json.dumps(plot_experiment(cfg.out, cfg.trials_from, cfg.pretrain_steps)))
 
 
 @dataclass

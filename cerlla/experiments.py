@@ -183,21 +183,30 @@ def read_log(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def pretrain_steps_of(run_dir: Path) -> int:
-    """The pretraining steps of the WVFs a cerlla run used (its curve starts there)."""
+def pretrain_steps_of(run_dir: Path, given: int | None = None) -> int:
+    """The pretraining steps of the WVFs a cerlla run used (its curve starts there): from the
+    run's ``state.json``, or ``given`` where the folder kept no state (a results folder's copy of
+    a trial holds its log and summary only)."""
     from cerlla.wvf.checkpoint import load_wvf
 
-    config = json.loads((run_dir / "state.json").read_text())["config"]
+    state = run_dir / "state.json"
+    if not state.exists():
+        if given is None:
+            raise FileNotFoundError(f"{run_dir} holds no state.json to read its WVFs' pretraining steps from: pass "
+                                    "--pretrain-steps N (the steps of the WVFs its trials learnt on, as their card gives)")
+        return given
+    config = json.loads(state.read_text())["config"]
     return load_wvf(config.get("wvf")).pretrain_steps
 
 
-def agent_curves(run_dir: Path, agent: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def agent_curves(run_dir: Path, agent: str, pretrain_steps: int | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Curves of one trial, ``{series: (steps, values)}``: "train" and "held_out" success, and
-    for cerlla also "oracle", "oracle_held_out" and "solved"; steps on the paper's axis."""
+    for cerlla also "oracle", "oracle_held_out" and "solved"; steps on the paper's axis
+    (``pretrain_steps``: :func:`pretrain_steps_of`'s fallback)."""
     rows = read_log(run_dir / "log.csv")
     x = np.array([int(r["env_steps"]) for r in rows], dtype=np.float64)
     if agent == "cerlla":
-        x = x + pretrain_steps_of(run_dir)
+        x = x + pretrain_steps_of(run_dir, pretrain_steps)
         columns = {"train": "eval_mean", "held_out": "held_out_eval_mean", "oracle": "oracle_mean",
                    "oracle_held_out": "held_out_oracle_mean", "solved": "solved"}
     else:
@@ -450,8 +459,10 @@ def trial_sources(out: Path, trials_from: str | dict | None = None) -> dict[str,
     return sources
 
 
-def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> dict:
-    """Figures and summaries of an experiment directory, from its saved logs alone.
+def plot_experiment(out: str | Path, trials_from: str | dict | None = None, pretrain_steps: int | None = None) -> dict:
+    """Figures and summaries of an experiment directory, from its saved logs (and CERLLA trials'
+    ``state.json``, for their WVFs' pretraining steps; ``pretrain_steps`` where a trial's folder
+    kept none).
 
     Writes ``success.png`` (train set; Figure 3, or Figure 4's left panel),
     ``held_out.png`` (held-out experiments), ``solved.png`` (tasks with a
@@ -462,17 +473,24 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> d
     trials' last evaluations where their state files are still there); these two count finished
     trials only (a trial still running has not shown what it does at the later budgets).
     ``trials_from`` draws agents run in other experiment directories beside this one's
-    (:func:`trial_sources`; saved in ``plot.json``, so a later plot of ``out`` draws the same).
-    Returns the summary's last points.
+    (:func:`trial_sources`); it and ``pretrain_steps`` are saved in ``plot.json``, so a later
+    plot of ``out`` draws the same.  Returns the summary's last points.
     """
     from cerlla.plots import plot_bands
 
     out = Path(out)
     sources = trial_sources(out, trials_from)
-    if trials_from:
+    saved = json.loads((out / PLOT_SOURCES_FILE).read_text()) if (out / PLOT_SOURCES_FILE).exists() else {}
+    if pretrain_steps is None:
+        pretrain_steps = saved.get("pretrain_steps")
+    if trials_from or pretrain_steps is not None:
+        record = {"relative_to": "plot directory", "trials_from": saved.get("trials_from", {})}
+        if trials_from:
+            record["trials_from"] = {a: os.path.relpath(d.parent, out) for a, d in sources.items() if d.parent != out}
+        if pretrain_steps is not None:
+            record["pretrain_steps"] = pretrain_steps
         out.mkdir(parents=True, exist_ok=True)
-        (out / PLOT_SOURCES_FILE).write_text(json.dumps({"relative_to": "plot directory", "trials_from": {
-            a: os.path.relpath(d.parent, out) for a, d in sources.items() if d.parent != out}}))
+        (out / PLOT_SOURCES_FILE).write_text(json.dumps(record))
     summary: dict[str, dict] = {}
     finished: dict[str, list[Path]] = {}
     """Agent -> its finished trials (with their summary), the ones compared at every budget."""
@@ -480,7 +498,7 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None) -> d
     """Agent -> its finished trials' curves."""
     for agent, agent_dir in sorted(sources.items()):
         dirs = [d for d in sorted(agent_dir.glob("trial-*")) if (d / "log.csv").exists()]
-        trials = [agent_curves(d, agent) for d in dirs]
+        trials = [agent_curves(d, agent, pretrain_steps) for d in dirs]
         if not trials:
             continue
         done = [(d / SUMMARY_FILE).exists() for d in dirs]

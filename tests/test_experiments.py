@@ -334,3 +334,23 @@ def test_a_failed_trial_stops_the_others_and_a_second_experiment_on_the_same_out
             run_experiment(ExperimentConfig(agents="baseline", trials=1, out=str(tmp_path), resume=True))
     finally:
         held.close()
+
+
+def test_a_results_folder_copy_of_cerlla_trials_is_drawn_with_its_pretraining_steps_given(tmp_path, capsys):
+    """A CERLLA trial kept as its log and summary only (a results folder's copy, no state.json):
+    the plot says which flag gives its WVFs' pretraining steps, draws its curve from there when
+    given, and keeps that in plot.json for the next plot of the folder."""
+    for seed, last in ((0, 0.97), (1, 0.99)):
+        trial = tmp_path / "cerlla" / f"trial-{seed}"
+        trial.mkdir(parents=True)
+        (trial / "log.csv").write_text("env_steps,learning_episodes,solved,eval_mean,oracle_mean,held_out_eval_mean,"
+                                       f"held_out_oracle_mean,wall_s\n0,0,0,0.0,0.99,,,0.0\n10000,50,162,{last},0.99,,,60.0\n")
+        (trial / SUMMARY_FILE).write_text(json.dumps({"env_steps": 10000, "solved": 162, "eval_mean": last}))
+    with pytest.raises(FileNotFoundError, match=r"trial-0 holds no state\.json .*--pretrain-steps N"):
+        plot_experiment(tmp_path)
+    assert main(["plot", str(tmp_path)]) == 2 and "--pretrain-steps" in capsys.readouterr().err
+    result = plot_experiment(tmp_path, pretrain_steps=25_024)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["cerlla/train"]["steps"] == [25_024, 35_024] and summary["cerlla/train"]["mean"][-1] == pytest.approx(0.98)
+    assert json.loads((tmp_path / "plot.json").read_text())["pretrain_steps"] == 25_024
+    assert plot_experiment(tmp_path) == result and (tmp_path / "success.png").stat().st_size > 0
