@@ -440,7 +440,7 @@ def trial_sources(out: Path, trials_from: str | dict | None = None) -> dict[str,
     if trials_from is None and (out / PLOT_SOURCES_FILE).exists():
         saved = json.loads((out / PLOT_SOURCES_FILE).read_text())
         base = out if saved.get("relative_to") == "plot directory" else Path()   # older files: from the cwd
-        trials_from = {agent: str(base / experiment) for agent, experiment in saved["trials_from"].items()}
+        trials_from = {agent: str(base / experiment) for agent, experiment in saved.get("trials_from", {}).items()}
         origin = str(out / PLOT_SOURCES_FILE)
     if isinstance(trials_from, str):
         pairs = [item.partition("=") for item in trials_from.split(",") if item.strip()]
@@ -484,9 +484,10 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None, pret
     if pretrain_steps is None:
         pretrain_steps = saved.get("pretrain_steps")
     if trials_from or pretrain_steps is not None:
-        record = {"relative_to": "plot directory", "trials_from": saved.get("trials_from", {})}
+        record = dict(saved)                                 # what this plot does not name stays as saved
         if trials_from:
-            record["trials_from"] = {a: os.path.relpath(d.parent, out) for a, d in sources.items() if d.parent != out}
+            record.update({"relative_to": "plot directory", "trials_from": {
+                a: os.path.relpath(d.parent, out) for a, d in sources.items() if d.parent != out}})
         if pretrain_steps is not None:
             record["pretrain_steps"] = pretrain_steps
         out.mkdir(parents=True, exist_ok=True)

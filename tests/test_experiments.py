@@ -352,5 +352,5 @@ def test_a_results_folder_copy_of_cerlla_trials_is_drawn_with_its_pretraining_st
     result = plot_experiment(tmp_path, pretrain_steps=25_024)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["cerlla/train"]["steps"] == [25_024, 35_024] and summary["cerlla/train"]["mean"][-1] == pytest.approx(0.98)
-    assert json.loads((tmp_path / "plot.json").read_text())["pretrain_steps"] == 25_024
+    assert json.loads((tmp_path / "plot.json").read_text()) == {"pretrain_steps": 25_024}   # no other sources
     assert plot_experiment(tmp_path) == result and (tmp_path / "success.png").stat().st_size > 0
