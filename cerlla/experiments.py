@@ -430,15 +430,22 @@ def comparison_markdown(rows: list[dict], split: str) -> str:
 PLOT_SOURCES_FILE = "plot.json"
 
 
-def trial_sources(out: Path, trials_from: str | dict | None = None) -> dict[str, Path]:
+def saved_plot(out: Path) -> dict:
+    """What an earlier plot of ``out`` saved in ``out/plot.json`` (its sources and pretraining
+    steps); empty when none did."""
+    path = out / PLOT_SOURCES_FILE
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def trial_sources(out: Path, trials_from: str | dict | None, saved: dict) -> dict[str, Path]:
     """Agent -> the directory holding its ``trial-N`` directories: ``out/AGENT``, except for the
     agents ``trials_from`` takes from other experiment directories (``"cerlla=runs/a,baseline=runs/b"``,
     paths from the working directory), or, without it, those an earlier plot saved in
-    ``out/plot.json`` (paths from ``out``, so ``cerlla plot OUT`` redraws the same from anywhere)."""
+    ``out/plot.json`` (``saved``: :func:`saved_plot`; paths from ``out``, so ``cerlla plot OUT``
+    redraws the same from anywhere)."""
     sources = {p.name: p for p in sorted(out.iterdir()) if p.is_dir()} if out.is_dir() else {}
     origin = "--trials-from"
-    if trials_from is None and (out / PLOT_SOURCES_FILE).exists():
-        saved = json.loads((out / PLOT_SOURCES_FILE).read_text())
+    if trials_from is None and saved:
         base = out if saved.get("relative_to") == "plot directory" else Path()   # older files: from the cwd
         trials_from = {agent: str(base / experiment) for agent, experiment in saved.get("trials_from", {}).items()}
         origin = str(out / PLOT_SOURCES_FILE)
@@ -479,8 +486,8 @@ def plot_experiment(out: str | Path, trials_from: str | dict | None = None, pret
     from cerlla.plots import plot_bands
 
     out = Path(out)
-    sources = trial_sources(out, trials_from)
-    saved = json.loads((out / PLOT_SOURCES_FILE).read_text()) if (out / PLOT_SOURCES_FILE).exists() else {}
+    saved = saved_plot(out)
+    sources = trial_sources(out, trials_from, saved)
     if pretrain_steps is None:
         pretrain_steps = saved.get("pretrain_steps")
     if trials_from or pretrain_steps is not None:
