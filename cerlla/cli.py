@@ -139,6 +139,14 @@ class EvaluateConfig:
 
 
 def run_evaluate(cfg: EvaluateConfig) -> None:
+    ignored = ([f for f, on in (("--wvf", cfg.wvf), ("--exact", cfg.exact), ("--oracle", cfg.oracle)) if on]
+               if cfg.run else ["--t0-parse"] if cfg.t0_parse != "run" else [])
+    if ignored:
+        raise ValueError(f"{', '.join(ignored)} {'is' if len(ignored) == 1 else 'are'} "
+                         + ("for the WVFs' own evaluation: --run evaluates the run's parser on its own WVFs, beside "
+                            "the oracle" if cfg.run else "for --run (a learning run's T=0 parse)"))
+    if cfg.family and not (cfg.run or cfg.oracle):
+        raise ValueError("--family chooses the tasks of --oracle (or of --run): add one of them")
     if cfg.run:
         from cerlla.parser.evaluation import evaluate_run
 
@@ -199,7 +207,7 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
 class RenderConfig:
     """Save one episode of a composed WVF policy as a GIF."""
 
-    expression: str = arg("", "the Boolean expression over Symbol_0..Symbol_8 (or attribute names)")
+    expression: str = arg("", "the Boolean expression over Symbol_0..Symbol_8 (or attribute names)", required=True)
     task: str | None = arg(None, "the instruction (default: a random task)")
     wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
     seed: int = arg(0, "random seed of the layout")
@@ -244,7 +252,7 @@ def run_render(cfg: RenderConfig) -> None:
 class ExplainConfig:
     """Print the goal set an expression selects under the checkpoint's hidden symbol map."""
 
-    expression: str = arg("", "the Boolean expression", positional=True)
+    expression: str = arg("", "the Boolean expression", positional=True, required=True)
     wvf: str | None = arg(None, "WVF checkpoint directory (default: the shipped one)")
     json: bool = arg(False, "print the result as JSON")
 
@@ -414,7 +422,7 @@ class ParseConfig:
     family: str | None = arg(None, "with --all: parse this family's tasks (default: the run's own), e.g. "
                                       "'extended' for a run that learnt the paper's; else the family whose tasks "
                                       "the instructions are judged against")
-    beam: int = arg(10, "samples at T=1 whose agreement with the T=0 parse, times how near the sentence is to "
+    beam: int = arg(10, "(not with --all) samples at T=1 whose agreement with the T=0 parse, times how near the sentence is to "
                         "the stored forms (1 within CHECK_DISTANCE word edits, 0 where none has as many slots), is "
                         "its confidence; an analogy parse "
                         "read near the stored forms, every word it leaves unread stored and tied to nothing, gets "
@@ -442,6 +450,9 @@ def run_parse(cfg: ParseConfig) -> None:
     if stream and (len(cfg.instructions) > 1 or cfg.all or cfg.examples):
         raise ValueError(f"'{STDIN}' reads the instructions from standard input: give it alone, without "
                          "other instructions, --all or --examples")
+    if cfg.instructions and (cfg.all or cfg.examples):
+        raise ValueError(f"{'--all parses the family' if cfg.all else '--examples audits the store'} instead of "
+                         "given instructions: give one or the other")
     if cfg.examples:
         rows = [{**row, "split": half.get(row["instruction"], "new")} for row in audit_examples(cfg.run)]
         return show_parses(rows, cfg.json)

@@ -29,9 +29,11 @@ def use_bf16(precision: str) -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
-def arg(default, help: str, positional: bool = False, choices=None):
-    """A config field with its ``--help`` text."""
-    return field(default=default, metadata={"help": help, "positional": positional, "choices": choices})
+def arg(default, help: str, positional: bool = False, choices=None, required: bool = False):
+    """A config field with its ``--help`` text; ``required``: the command line must give it (``default``
+    is only what a config built in Python starts from)."""
+    return field(default=default, metadata={"help": help, "positional": positional, "choices": choices,
+                                            "required": required})
 
 
 BOUNDS: dict[str, tuple[float | None, float | None]] = {
@@ -78,7 +80,7 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
             kind = next(a for a in typing.get_args(kind) if a is not type(None))
         meta = dict(f.metadata)
         help_text = meta.get("help", "")
-        if f.default is not MISSING and f.default not in (None, ()) and kind is not bool:
+        if f.default is not MISSING and f.default not in (None, ()) and kind is not bool and not meta.get("required"):
             help_text += f" (default: {f.default})"
         if meta.get("positional"):
             many = typing.get_origin(kind) is list
@@ -91,7 +93,7 @@ def add_config(parser: argparse.ArgumentParser, config_cls: type) -> None:
         else:
             convert = bounded(kind, f.name) if kind in (int, float) else kind
             parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=convert, default=f.default,
-                                choices=meta.get("choices"), help=help_text)
+                                choices=meta.get("choices"), help=help_text, required=meta.get("required", False))
 
 
 def config_from_args(config_cls: type, args: argparse.Namespace):

@@ -68,7 +68,7 @@ class ExperimentConfig:
                                                  "the baselines")
     eval_episodes: int = arg(100, "episodes per task at each evaluation")
     learn_args: str = arg("", "more `cerlla learn` flags for every cerlla trial, after an '=': "
-                              "--learn-args='--no-augment' or --learn-args='--llm openai:gpt-4o'")
+                              "--learn-args='--no-augment' or --learn-args='--llm openai:gpt-4o --protocol paper'")
     baseline_args: str = arg("", "more `cerlla train-baseline` flags for every baseline trial, after an '=': "
                                  "--baseline-args='--lr 1e-3 --steps-per-update 8'")
     baseline_channels: int = arg(32, "channels of the baselines' convolutions (BabyAI: 128; see the README)")

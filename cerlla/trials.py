@@ -1,10 +1,12 @@
 """Running trials: each one ``cerlla`` command writing its own run directory, as local processes
 or as tasks on a Ray cluster.
 
-A trial is ``(name, run_dir, cerlla arguments)``.  Its process writes
-``run_dir/stdout.log``; the last JSON line it prints becomes ``run_dir/summary.json``,
-which marks it finished (finished trials are skipped).  A run directory with something in it
-but no summary is an unfinished trial, which only ``resume`` continues.
+A trial is ``(name, run_dir, cerlla arguments)``.  Its command is written to
+``run_dir/trial.json`` before it starts; its process writes ``run_dir/stdout.log``; the last
+JSON line it prints becomes ``run_dir/summary.json``, which marks it finished (finished trials
+are skipped).  A run directory with something in it but no summary is an unfinished trial,
+which only ``resume`` continues.  A trial whose recorded command differs from the one asked for
+now (but in ``--out`` and ``--resume``) is refused, finished or not: one folder, one setting.
 
 Backends:
 
@@ -20,6 +22,7 @@ Backends:
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -32,6 +35,8 @@ from cerlla.config import arg
 from cerlla.io import atomic_write_text
 
 SUMMARY_FILE = "summary.json"
+TRIAL_FILE = "trial.json"
+"""``{"command": [cerlla arguments]}`` of the trial in a run directory, written before it starts."""
 BACKENDS = ("local", "ray")
 RAY_RETRIES = 3
 """Times a Ray trial is started again after its worker or node is lost."""
@@ -75,12 +80,55 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def settings(args: list[str]) -> dict[str, str]:
+    """A trial command's ``{flag: value}`` (``"command"``: the subcommand; a switch's value is
+    ``"(given)"``), but its ``--out`` (the folder may move) and ``--resume`` (how it is continued)."""
+    found, rest = {"command": args[0] if args else ""}, args[1:]
+    for i, token in enumerate(rest):
+        if token.startswith("--"):
+            value = rest[i + 1] if i + 1 < len(rest) and not rest[i + 1].startswith("--") else "(given)"
+            found[token] = value
+    found.pop("--out", None)
+    found.pop("--resume", None)
+    return found
+
+
+def started(run_dir: Path) -> bool:
+    """Whether a trial's process has begun in ``run_dir`` (it holds more than its :data:`TRIAL_FILE`)."""
+    return run_dir.exists() and any(p.name != TRIAL_FILE for p in run_dir.iterdir())
+
+
+def check_recorded(trials: list[Trial]) -> int:
+    """A ValueError naming the first trial whose ``trial.json`` holds another command than the one
+    asked for now (:func:`settings`); the number of started trials that hold no record (run
+    before 2026-12-25, not checked)."""
+    unrecorded = 0
+    for name, run_dir, args in trials:
+        record = run_dir / TRIAL_FILE
+        if not record.exists():
+            unrecorded += started(run_dir)
+            continue
+        try:
+            before, now = settings(json.loads(record.read_text())["command"]), settings(args)
+        except (ValueError, KeyError, TypeError, IndexError) as err:
+            raise ValueError(f"{record}: not a trial's record ({type(err).__name__}: {err}); delete it, or the "
+                             "trial's folder") from None
+        differ = [f"{key} {before.get(key, '(not given)')} (now {now.get(key, '(not given)')})"
+                  for key in sorted(set(before) | set(now)) if before.get(key) != now.get(key)]
+        if differ:
+            raise ValueError(f"{run_dir} holds {name} run with other settings: {', '.join(differ)}; use another "
+                             "--out, or delete that trial's folder to run it again")
+    return unrecorded
+
+
 def unfinished(trials: list[Trial], resume: bool) -> list[Trial]:
-    """The trials without a ``summary.json``; a FileExistsError if one of them has started and
+    """The trials without a ``summary.json``; a ValueError if a trial's recorded command is not
+    its command now (:func:`check_recorded`), a FileExistsError if one of them has started and
     ``resume`` is off (an unfinished trial is only ever continued)."""
+    check_recorded(trials)
     queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
     for _, run_dir, _ in queue:
-        if not resume and run_dir.exists() and any(run_dir.iterdir()):
+        if not resume and started(run_dir):
             raise FileExistsError(f"{run_dir} holds an earlier trial: pass --resume, or another --out")
     return queue
 
@@ -111,6 +159,14 @@ def run_trials(trials: list[Trial], jobs: int, resume: bool, progress=print, bac
     """
     check_backend(backend, address)
     queue = unfinished(trials, resume)
+    unrecorded = check_recorded(trials)
+    if unrecorded:
+        progress(f"{unrecorded} started trials hold no {TRIAL_FILE} (run before it was written): their settings "
+                 "are taken to be these")
+    for _, run_dir, args in queue:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not (run_dir / TRIAL_FILE).exists():
+            atomic_write_text(run_dir / TRIAL_FILE, json.dumps({"command": args}))
     if backend == "ray":
         _run_on_ray(queue, jobs, address, progress)
     else:
@@ -196,7 +252,7 @@ def ray_trial(args: list[str], run_dir: str, threads: int) -> tuple[int, float, 
     (a retry after a lost worker).  Returns ``(exit code, wall seconds, resumed)``."""
     out = Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
-    resumed = "--resume" not in args and any(p.name != "stdout.log" for p in out.iterdir())
+    resumed = "--resume" not in args and any(p.name not in ("stdout.log", TRIAL_FILE) for p in out.iterdir())
     start = time.perf_counter()
     with (out / "stdout.log").open("a") as log:
         proc = subprocess.Popen([sys.executable, "-m", "cerlla", *args, *(["--resume"] if resumed else [])],

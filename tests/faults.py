@@ -270,6 +270,16 @@ def tasks_file(bad: str) -> Callable[[Path], Path]:
     return file_in("mine.jsonl", f"{good}\n{bad}\n")
 
 
+def finished_experiment(d: Path) -> None:
+    """An experiment of one baseline trial, finished with 1,000 steps (its ``trial.json`` says so)."""
+    write(d / "exp" / "experiment.json", json.dumps({"kind": "heldout", "agents": ["baseline"], "seeds": [0],
+                                                     "baseline_view": "egocentric"}))
+    trial = d / "exp" / "baseline" / "trial-0"
+    write(trial / "trial.json", json.dumps({"command": ["train-baseline", "--encoder", "gru", "--steps", "1000",
+                                                       "--out", str(trial)]}))
+    write(trial / "summary.json", json.dumps({"env_steps": 1000, "train_mean": 0.1, "held_out_mean": 0.1}))
+
+
 def unfinished_experiment(d: Path) -> None:
     """An experiment of three baseline trials whose first was cut short."""
     write(d / "exp" / "experiment.json", json.dumps({"kind": "heldout", "agents": ["baseline"], "trials": 3,
@@ -369,6 +379,29 @@ CASES: list[Case] = [
          cerlla("learn", "--resume", "--seed", "1", "--protocol", "paper", "--out", "{DIR}/run"),
          r"^cerlla learn: error: --resume: {DIR}/run was started with other settings: .*--seed 0 \(now 1\)"
          r".*--protocol cerlla \(now paper\)", learn_run()),
+    Case("learn-start-from-own-out", "`--start-from` the run `--overwrite` would delete: refused, kept",
+         cerlla("learn", "--start-from", "{DIR}/run", "--overwrite", "--out", "{DIR}/run"),
+         r"^cerlla learn: error: --start-from {DIR}/run is this run's own --out", learn_run()),
+    Case("learn-start-from-other-wvf", "`--start-from` a run that learnt on other WVFs (its symbols mean other attributes)",
+         cerlla("learn", "--start-from", "{DIR}/run", "--out", "{DIR}/new"),
+         r"^cerlla learn: error: --start-from {DIR}/run learnt on other WVFs than --wvf \(the shipped\) "
+         r"\(SHA-256 000000000000\.\.\.", learn_run(state={"wvf_sha256": "0" * 64})),
+    Case("learn-paper-vouch", "`--protocol paper` with cerlla's `--vouch` (it would be turned off)",
+         cerlla("learn", "--protocol", "paper", "--vouch", "--out", "{DIR}/run"),
+         r"^cerlla learn: error: --protocol paper runs as published, without --vouch or --ground"),
+    Case("learn-vouch-rollouts", "`--vouch` with `--verify rollouts` (it would do nothing)",
+         cerlla("learn", "--vouch", "--verify", "rollouts", "--out", "{DIR}/run"),
+         r"^cerlla learn: error: --vouch keeps a reading on goal verification's episodes: it needs --verify goals"),
+    Case("learn-ground-analogy", "`--ground` beside the analogy parse (it would do nothing)",
+         cerlla("learn", "--ground", "--out", "{DIR}/run"),
+         r"^cerlla learn: error: --ground is the grounded T=0 parse in place of the analogy parse .* add --no-analogy"),
+    Case("learn-task-ids-half", "`--task-ids` with `--tasks half` (the split would be dropped)",
+         cerlla("learn", "--tasks", "half", "--task-ids", "1,2", "--out", "{DIR}/run"),
+         r"^cerlla learn: error: --task-ids picks the training tasks itself: give it with --tasks all, not --tasks half$"),
+    Case("learn-half-of-one", "`--tasks half` of a one-task file (no training task left)",
+         cerlla("learn", "--family", "{DIR}/one.jsonl", "--tasks", "half", "--out", "{DIR}/run"),
+         r"^cerlla learn: error: --tasks half of {DIR}/one\.jsonl's 1 task leaves no training task",
+         file_in("one.jsonl", json.dumps({"instruction": "fetch a red key", "goals": [["red", "key"]]}) + "\n")),
     Case("learn-locked", "`--out` a run another process is running in",
          cerlla("learn", "--llm", "openai:m", *SERVER),
          rf"^cerlla learn: error: --out {{DIR}}/run is in use by process {os.getpid()}: wait for it to end",
@@ -398,6 +431,10 @@ CASES: list[Case] = [
          cerlla("experiment", "heldout", "--agents", "baseline", "--trials", "1", "--out", "{DIR}/exp"),
          r"^cerlla experiment: error: {DIR}/exp/baseline/trial-0 holds an earlier trial: pass --resume",
          unfinished_experiment),
+    Case("experiment-finished-other-settings", "`--resume` of an experiment whose finished trial ran other settings",
+         cerlla("experiment", "heldout", "--agents", "baseline", "--trials", "1", "--resume", "--out", "{DIR}/exp"),
+         r"^cerlla experiment: error: {DIR}/exp/baseline/trial-0 holds baseline trial 0 run with other settings: "
+         r".*--steps 1000 \(now 200000\).*use another --out", finished_experiment),
     Case("task-success-state-list", "`task-success` of a run whose `state.json` is a list",
          cerlla("task-success", "{DIR}/run"),
          r"^cerlla task-success: error: {DIR}/run/state\.json: a run state is a JSON object, got list$",
@@ -439,10 +476,10 @@ CASES: list[Case] = [
          r"^cerlla bench: error: {DIR}/run/parser holds no saved parser \(no config\.json\)", learn_run()),
 
     # ------------------------------------------------------------ run files
-    Case("store-torn-last-line", "`examples.jsonl`: a torn last line (a kill during an append): dropped, reported",
-         cerlla("parse", "--examples", "--run", "{DIR}/run"),
-         r"^{DIR}/run/examples\.jsonl, line 2: a torn last line \(an append cut short\) was dropped$",
-         learn_run(examples=f"{GOOD}\n{OTHER[:30]}"), status=0, torn="run/examples.jsonl"),
+    Case("store-torn-last-line", "`examples.jsonl`: a torn last line (a kill during an append), read by another "
+         "process: left out, reported, the file its run's to mend", cerlla("parse", "--examples", "--run", "{DIR}/run"),
+         r"^{DIR}/run/examples\.jsonl, line 2: a torn last line \(an append cut short\) is left out$",
+         learn_run(examples=f"{GOOD}\n{OTHER[:30]}"), status=0),
     store_line("torn-middle-line", "a torn line that is not the last", OTHER[:30], r"not a verified example"),
     store_line("unknown-key", "a line with an unknown key", OTHER[:-1] + ', "extra": 1}',
                r"not a verified example \(unknown key 'extra'\)"),
@@ -473,6 +510,22 @@ CASES: list[Case] = [
          cerlla("parse", "-", "pick up a red key", "--run", "{DIR}/run"),
          r"^cerlla parse: error: '-' reads the instructions from standard input: give it alone, without other "
          r"instructions, --all or --examples$", learn_run()),
+    Case("parse-all-and-instructions", "`parse --all` beside given instructions (they would be dropped)",
+         cerlla("parse", "--all", "pick up a red key", "--run", "{DIR}/run"),
+         r"^cerlla parse: error: --all parses the family instead of given instructions: give one or the other$",
+         learn_run()),
+    Case("evaluate-run-and-wvf", "`evaluate --run` with `--wvf` and `--oracle` (the run's own WVFs are used)",
+         cerlla("evaluate", "--run", "{DIR}/run", "--wvf", "{DIR}/wvf", "--oracle"),
+         r"^cerlla evaluate: error: --wvf, --oracle are for the WVFs' own evaluation: --run evaluates the run's "
+         r"parser on its own WVFs", learn_run()),
+    Case("evaluate-family-alone", "`evaluate --family` without `--oracle` (the family would not be read)",
+         cerlla("evaluate", "--family", "extended"),
+         r"^cerlla evaluate: error: --family chooses the tasks of --oracle \(or of --run\): add one of them$"),
+    Case("evaluate-t0-parse-alone", "`evaluate --t0-parse` without `--run`",
+         cerlla("evaluate", "--t0-parse", "plain"),
+         r"^cerlla evaluate: error: --t0-parse is for --run \(a learning run's T=0 parse\)$", fast=True),
+    Case("render-no-expression", "`render` without `--expression`", cerlla("render"),
+         r"^cerlla render: error: the following arguments are required: --expression$"),
     Case("learn-resume-bad-store", "`learn --resume` of a run whose `examples.jsonl` has a bad line: refused, kept",
          cerlla("learn", "--resume", "--llm", "openai:m", *SERVER),
          r"^cerlla learn: error: {DIR}/run/examples\.jsonl, line 1: not a verified example",

@@ -63,3 +63,33 @@ def test_the_baseline_agent_scores_what_its_trainer_scores(tmp_path):
     assert run_agent(BaselineAgent(trainer), tasks, 10, 4).tolist() == trainer.success(tasks, 4).tolist()
     with pytest.raises(ValueError, match="knows no 'grab a key'"):
         BaselineAgent(trainer).act(np.zeros((1, 56, 56, 3), dtype=np.uint8), ["grab a key"])
+
+
+@pytest.mark.slow
+def test_a_baseline_run_loads_as_the_agent_its_training_left(tmp_path):
+    """``baseline_agent(run_dir)``: the run's last checkpoint acts as the trainer that wrote it,
+    with the run's own settings; the caller's torch random state is untouched; a folder with no
+    checkpoint is named."""
+    from dataclasses import replace
+
+    import torch
+
+    from cerlla.agents import baseline_agent
+    from cerlla.baseline.train import BaselineConfig, BaselineTrainer
+
+    trainer = BaselineTrainer(BaselineConfig(encoder="gru", channels=8, num_envs=8, out=str(tmp_path / "run"), seed=1,
+                                             steps=64, learning_starts=16, batch_size=8, buffer_size=256,
+                                             eval_every=64, checkpoint_every=64, eval_episodes=2))
+    trainer.run(progress=lambda line: None)
+    tasks = [task_by_instruction(i) for i in INSTRUCTIONS]
+    before = torch.get_rng_state()
+    loaded = baseline_agent(tmp_path / "run")
+    assert torch.equal(torch.get_rng_state(), before)
+    assert loaded.trainer.cfg.channels == 8 and loaded.trainer.updates == trainer.updates > 0
+    weights, trained = loaded.trainer.online.state_dict(), trainer.online.state_dict()
+    assert all(torch.equal(weights[k], trained[k]) for k in trained)
+    untrained = BaselineTrainer(replace(trainer.cfg, out=str(tmp_path / "fresh"))).online.state_dict()
+    assert not all(torch.equal(untrained[k], trained[k]) for k in trained)    # the check would see a load missed
+    assert run_agent(loaded, tasks, 10, 4).tolist() == run_agent(BaselineAgent(trainer), tasks, 10, 4).tolist()
+    with pytest.raises(FileNotFoundError, match="holds no baseline checkpoint"):
+        baseline_agent(tmp_path)

@@ -468,6 +468,8 @@ def state_value(rng: random.Random) -> dict:
             return {f"k{n}": random_json(rng, 2) for n in range(rng.randint(0, 3))}
         if kind is list:
             return [random_json(rng, 2) for _ in range(rng.randint(0, 3))]
+        if kind is str:
+            return "".join(rng.choice("0123456789abcdef") for _ in range(64))
         return rng.randint(0, 10**9) if kind is int else rng.uniform(0, 1e5)
 
     value = {key: value_of(kind) for key, kind in STATE_TYPES.items() if key not in STATE_DEFAULTS or rng.random() < 0.7}

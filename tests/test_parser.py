@@ -272,6 +272,19 @@ def test_a_torn_last_line_is_dropped_and_reported_and_a_bad_line_is_named(tmp_pa
             ExampleStore(path)
 
 
+
+def test_a_reader_of_another_runs_store_leaves_its_file_as_it_is(tmp_path):
+    """``read_only`` (`cerlla parse`, ``--start-from``): a torn last line is left out of what is
+    read and said, the file keeps it for its run to mend, and what is added stays in memory."""
+    path = tmp_path / "examples.jsonl"
+    good = json.dumps({"instruction": "pick up a key", "expression": "Symbol_1", "success": 1.0, "env_steps": 5})
+    path.write_text(good + "\n" + good[:30])
+    said = []
+    store = ExampleStore(path, report=said.append, read_only=True)
+    assert list(store.examples) == ["pick up a key"] and "line 2: a torn last line" in said[0] and "left out" in said[0]
+    assert store.add(Example("pick up a ball", "Symbol_2", 1.0, 9)) and "pick up a ball" in store
+    assert path.read_text() == good + "\n" + good[:30]
+
 JSON_VALUES = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True) | st.text(max_size=6)
     | st.sampled_from(("pick up a key", "Symbol_3", "Symbol_3 &", "instruction", "expression")),
@@ -313,7 +326,7 @@ def test_a_state_saved_before_the_evaluation_memo_the_fine_tune_schedule_and_goa
     path = tmp_path / "state.json"
     path.write_text(json.dumps(old))
     assert read_state(path) == {**old, "eval_rates": {}, "unfitted": [], "labels": {}, "readings": {},
-                                "word_record": []}
+                                "word_record": [], "wvf_sha256": ""}
     for record in ([{}], [{}, {"a": "1"}], [{}, {"a": True}], [[], {}]):
         path.write_text(json.dumps({**old, "word_record": record}))
         with pytest.raises(ValueError, match=r"state.json: 'word_record' is \[right marks, wrong marks\]"):

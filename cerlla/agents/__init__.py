@@ -8,6 +8,14 @@ learned parser's expression, or the ground truth); the baselines on their Q-netw
 (:class:`BaselineAgent`).  All of them act through the loop guard unless told not to.
 """
 
-from cerlla.agents.agents import Agent, BaselineAgent, ComposedWVFAgent, cerlla_agent, oracle_agent, run_agent
+from cerlla.agents.agents import (
+    Agent,
+    BaselineAgent,
+    ComposedWVFAgent,
+    baseline_agent,
+    cerlla_agent,
+    oracle_agent,
+    run_agent,
+)
 
-__all__ = ["Agent", "BaselineAgent", "ComposedWVFAgent", "cerlla_agent", "oracle_agent", "run_agent"]
+__all__ = ["Agent", "BaselineAgent", "ComposedWVFAgent", "baseline_agent", "cerlla_agent", "oracle_agent", "run_agent"]

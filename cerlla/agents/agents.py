@@ -137,6 +137,30 @@ class BaselineAgent(GuardedAgent):
         return self.trainer.action_values(frames, np.array([self.index[i] for i in instructions]))
 
 
+def baseline_agent(run_dir: str | Path, loop_guard: bool = True) -> BaselineAgent:
+    """A baseline as its run (``cerlla train-baseline --out run_dir``) left it: the online
+    Q-network of its last checkpoint, with the run's settings (this process's torch random
+    state is left as it was); a FileNotFoundError if ``run_dir`` holds no checkpoint."""
+    import json
+    from dataclasses import fields
+
+    from cerlla.baseline.train import STATE_FILE, BaselineConfig, BaselineTrainer
+    from cerlla.io import read_safetensors
+
+    run = Path(run_dir)
+    if not (run / STATE_FILE).is_file():
+        raise FileNotFoundError(f"{run} holds no baseline checkpoint ({STATE_FILE}); train one with "
+                                f"`cerlla train-baseline --out {run}`")
+    saved = json.loads(read_safetensors(run / STATE_FILE)[1]["config"])
+    known = {f.name for f in fields(BaselineConfig)}
+    cfg = BaselineConfig(**{**{k: v for k, v in saved.items() if k in known}, "out": str(run), "resume": True,
+                            "overwrite": False})
+    with torch.random.fork_rng():
+        trainer = BaselineTrainer(cfg)
+        trainer.load()
+    return BaselineAgent(trainer, loop_guard)
+
+
 def run_agent(agent: Agent, tasks: Sequence[Task], episodes: int, seed: int,
               counter: StepCounter | None = None) -> np.ndarray:
     """``(len(tasks),) float`` success rate of ``agent`` on each task: ``episodes`` episodes of

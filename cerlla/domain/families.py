@@ -19,10 +19,8 @@ from cerlla.domain.attributes import ATTRIBUTES, COLOURS, OBJECT_INDEX, TYPES
 from cerlla.domain.expression import ExpressionError, evaluate, parse
 from cerlla.domain.tasks import TASKS, Task, tasks_by_numbers
 
-FAMILIES = ("paper", "extended")
 SPLITS = ("all", "half", "forms", "words", "random")
 """How a family's tasks divide into training and held-out ones (:func:`split_tasks`)."""
-"""The families that ship with cerlla (any other name is read as a task file)."""
 ENTRY_KEYS = frozenset({"instruction", "goals", "expression"})
 
 
@@ -144,18 +142,24 @@ def family_tasks(spec: str) -> list[Task]:
 
 
 def split_tasks(family: str, mode: str, seed: int, task_numbers: str | None = None) -> tuple[list[Task], list[Task]]:
-    """``(train, held_out)`` of a task family (:func:`cerlla.domain.families.family`): all its
+    """``(train, held_out)`` of a task family (:func:`family_tasks`): all its
     tasks and none, a seeded random half each, one of the extended family's fixed splits
     (``forms``, ``words``, ``random``), or (``task_numbers`` given, e.g. ``"150,144"``) those
-    tasks of the family and none."""
+    tasks of the family and none.  A ValueError if ``task_numbers`` comes with another split than
+    ``all`` (it picks the tasks itself), or if the split leaves no training task."""
     from cerlla.domain.extended import split
 
+    if task_numbers and mode != "all":
+        raise ValueError(f"--task-ids picks the training tasks itself: give it with --tasks all, not --tasks {mode}")
     tasks = family_tasks(family)
     if task_numbers:
         return tasks_by_numbers(task_numbers, tasks), []
     if mode == "all":
         return tasks, []
     if mode == "half":
+        if len(tasks) < 2:
+            raise ValueError(f"--tasks half of {family}'s {len(tasks)} task leaves no training task: give a "
+                             "family of two tasks or more, or --tasks all")
         order = np.random.default_rng(seed).permutation(len(tasks))
         half = len(tasks) // 2
         return [tasks[i] for i in sorted(order[:half])], [tasks[i] for i in sorted(order[half:])]

@@ -113,6 +113,7 @@ class Learner:
         from cerlla.parser.llm import LocalModel, make_model
         from cerlla.wvf.checkpoint import load_wvf
 
+        cfg.refuse_conflicts()
         self.cfg = cfg.effective()
         assert self.cfg.threshold is not None and self.cfg.rollouts is not None   # effective() sets both
         self.threshold: float = self.cfg.threshold
@@ -132,20 +133,26 @@ class Learner:
             if differ:
                 raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(
                     f"--{k.replace('_', '-')} {saved.get(k)} (now {getattr(self.cfg, k)})" for k in differ))
-        if cfg.start_from and state is None and not (Path(cfg.start_from) / STORE_FILE).is_file():
-            raise ValueError(f"--start-from {cfg.start_from}: not a learning run with verified examples (no "
-                             f"{STORE_FILE}); give a learning run's --out")
+        if cfg.start_from and state is None:
+            if Path(cfg.start_from).resolve() == self.out.resolve():
+                raise ValueError(f"--start-from {cfg.start_from} is this run's own --out: a run begins from another "
+                                 "(give a new --out), or continues itself (--resume)")
+            if not (Path(cfg.start_from) / STORE_FILE).is_file():
+                raise ValueError(f"--start-from {cfg.start_from}: not a learning run with verified examples (no "
+                                 f"{STORE_FILE}); give a learning run's --out")
         self.train_tasks, self.held_out = split_tasks(cfg.family, cfg.tasks, cfg.seed, cfg.task_ids)
         self.progress(f"cerlla learn: {len(self.train_tasks)} training tasks ({cfg.family}, --tasks {cfg.tasks}), "
                       f"{len(self.held_out)} held out, {cfg.steps:,} steps at most, seed {cfg.seed}; "
                       f"loading the WVFs and the language model ({cfg.llm})")
         self.wvf = load_wvf(cfg.wvf)
+        if cfg.start_from and state is None:
+            self.check_same_wvf(Path(cfg.start_from))
         self.llm = llm or make_model(cfg.llm, cfg.base_url, progress, cfg.timeout)
         if self.cfg.finetune and not isinstance(self.llm, LocalModel):
             raise ValueError("the cerlla protocol fine-tunes the local model; use --protocol paper with "
                              "openai:MODEL (or --no-finetune)")
         self.lock = start_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # held until the process ends
-        self.store = ExampleStore(self.out / STORE_FILE)
+        self.store = ExampleStore(self.out / STORE_FILE, report=self.progress)
         self.parser: FinetunedParser | InContextParser
         if self.cfg.finetune and isinstance(self.llm, LocalModel):     # (finetune without it was refused above)
             self.parser = FinetunedParser(self.llm, self.store, steps=self.cfg.finetune_steps,
@@ -214,11 +221,31 @@ class Learner:
         elif cfg.start_from:
             self.begin_from(Path(cfg.start_from))
 
+    def check_same_wvf(self, run: Path) -> None:
+        """A ValueError if the learning run in ``run`` (``start_from``) learnt on other WVFs than
+        this run's (each pretraining draws its own symbols, so its expressions would mean other
+        goals here), by the checkpoint's SHA-256 its state records; a run from before that record
+        is checked by the checkpoint its config names, where it names one still found, and
+        otherwise said to be unchecked."""
+        from cerlla.wvf.checkpoint import wvf_file
+
+        source = read_state(run / STATE_FILE) if (run / STATE_FILE).exists() else None
+        recorded, named = (source["wvf_sha256"], source["config"].get("wvf")) if source else ("", None)
+        if not recorded and named and wvf_file(named).is_file():
+            recorded = file_digest(wvf_file(named))
+        if not recorded:
+            self.progress(f"--start-from {run}: its state records no checksum of the WVFs it learnt on (a run from "
+                          f"before 2026-12-25); its expressions are taken to mean here what they meant there")
+        elif recorded != self.wvf.sha256:
+            raise ValueError(f"--start-from {run} learnt on other WVFs than --wvf {self.cfg.wvf or '(the shipped)'}"
+                             f" (SHA-256 {recorded[:12]}..., these {self.wvf.sha256[:12]}...): its symbols name "
+                             "other attributes here; give the --wvf it learnt on")
+
     def begin_from(self, run: Path) -> None:
         """A fresh run's start from the learning run in ``run`` (``start_from``): its verified
         examples join this run's store (they count as solved tasks only where they are this run's
         tasks) and, fine-tuning, its parser's weights are loaded."""
-        source = ExampleStore(run / STORE_FILE)
+        source = ExampleStore(run / STORE_FILE, read_only=True, report=self.progress)
         for example in source.examples.values():
             self.store.add(replace(example, env_steps=0))     # verified before this run's first step
         if self.cfg.finetune:
@@ -696,7 +723,8 @@ class Learner:
                  "last_eval": self.last_eval, "evaluated_at": self.evaluated_at, "eval_row": self.eval_row,
                  "eval_rates": self.eval_rates, "unfitted": self.unfitted,
                  "labels": {k: [v.right, v.wrong] for k, v in self.labels.items()},
-                 "readings": self.readings, "word_record": [self.record.right, self.record.wrong]}
+                 "readings": self.readings, "word_record": [self.record.right, self.record.wrong],
+                 "wvf_sha256": self.wvf.sha256}
         atomic_write_text(self.out / STATE_FILE, json.dumps(state))
 
     def log(self, row: dict) -> None:

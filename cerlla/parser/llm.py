@@ -16,7 +16,6 @@ model also takes plain text (the fine-tuned parser's format).
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 from collections.abc import Sequence
@@ -25,6 +24,8 @@ from typing import TYPE_CHECKING, Protocol, cast
 from urllib.parse import urlsplit
 
 import torch
+
+from cerlla.io import file_digest
 
 if TYPE_CHECKING:
     from openai.types.chat import ChatCompletionMessageParam
@@ -80,12 +81,9 @@ def smollm2_gguf() -> Path:
     return path
 
 
-def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+def short_digest(path: Path) -> str:
+    """The first 16 hex digits of a file's SHA-256 (a cache folder's name)."""
+    return file_digest(path)[:16]
 
 
 def load_saved(path: Path):
@@ -114,7 +112,7 @@ def load_smollm2(progress=print, path: Path | None = None):
     if path is not None:
         return load_saved(path)
     gguf = smollm2_gguf()
-    cached = cache_dir() / f"smollm2-135m-instruct-{file_digest(gguf)}"
+    cached = cache_dir() / f"smollm2-135m-instruct-{short_digest(gguf)}"
     if not (cached / "config.json").exists():
         progress(f"converting {gguf.name} to float32 (once; cached in {cached})")
         model = AutoModelForCausalLM.from_pretrained(gguf.parent, gguf_file=gguf.name, dtype=torch.float32)

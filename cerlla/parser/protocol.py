@@ -176,6 +176,21 @@ class LearnConfig:
     overwrite: bool = arg(False, "start again in an --out that holds a run (its examples, state, log and parser are "
                                  "deleted); without it or --resume such an --out is refused")
 
+    def refuse_conflicts(self) -> None:
+        """A ValueError naming the flags of which one would be ignored: the paper protocol with
+        cerlla's ``vouch`` or ``ground``, ``vouch`` without goal verification, ``ground`` beside the
+        analogy parse (which answers grounded itself where no stored form has as many slots)."""
+        if self.protocol == "paper" and (self.vouch or self.ground):
+            raise ValueError("--protocol paper runs as published, without --vouch or --ground (cerlla's): drop "
+                             "them, or use --protocol cerlla")
+        if self.vouch and self.verify != "goals":
+            raise ValueError(f"--vouch keeps a reading on goal verification's episodes: it needs --verify goals "
+                             f"(got --verify {self.verify})")
+        if self.ground and self.analogy:
+            raise ValueError("--ground is the grounded T=0 parse in place of the analogy parse (on by default), "
+                             "which already answers grounded where no stored form has as many slots: add "
+                             "--no-analogy, or drop --ground")
+
     def effective(self) -> LearnConfig:
         """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
         their protocol's defaults."""

@@ -158,11 +158,14 @@ def calibration(rows: list[dict], key: str = "confidence") -> dict | None:
 STATE_TYPES: dict[str, type | tuple[type, ...]] = {
     "config": dict, "counter": dict, "episodes": int, "wall_s": (int, float), "rng": dict, "tried": dict,
     "attempts": dict, "seconds": dict, "challenges": dict, "last_eval": dict, "evaluated_at": int,
-    "eval_row": dict, "eval_rates": dict, "unfitted": list, "labels": dict, "readings": dict, "word_record": list}
+    "eval_row": dict, "eval_rates": dict, "unfitted": list, "labels": dict, "readings": dict, "word_record": list,
+    "wvf_sha256": str}
 """The keys of a run's ``state.json`` and their JSON types (:meth:`Learner.save` writes them all)."""
-STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": [], "labels": {}, "readings": {}, "word_record": []}
+STATE_DEFAULTS: dict[str, Any] = {"eval_rates": {}, "unfitted": [], "labels": {}, "readings": {}, "word_record": [],
+                                  "wvf_sha256": ""}
 """Keys a run saved before they existed lacks (2026-12-17, labels 2026-12-18, the readings and their
-record of ``vouch`` 2026-12-24), and what such a run resumes with."""
+record of ``vouch`` 2026-12-24, the SHA-256 of its WVF checkpoint 2026-12-25), and what such a run
+resumes with."""
 
 
 def read_state(path: Path) -> dict:
@@ -211,7 +214,7 @@ def audit_examples(run_dir: str | Path) -> list[dict]:
     cfg = run_config(run_dir)
     wvf, tasks = load_wvf(cfg.wvf), {t.instruction: t for t in family_tasks(cfg.family)}
     rows = []
-    for example in ExampleStore(Path(run_dir) / STORE_FILE).examples.values():
+    for example in ExampleStore(Path(run_dir) / STORE_FILE, read_only=True).examples.values():
         goals = [list(g) for g in goals_of_mask(wvf.goal_signature(parse(example.expression)))]
         rows.append({"instruction": example.instruction, "expression": example.expression, "goals": goals,
                      **judged(goals, tasks.get(example.instruction)), "success": example.success,
@@ -251,7 +254,7 @@ def load_run_parser(run_dir: str | Path, t0_parse: str = "run"):
     if t0_parse not in T0_PARSES:
         raise ValueError(f"t0_parse is one of {', '.join(T0_PARSES)}, got {t0_parse!r}")
     run, cfg = Path(run_dir), run_config(run_dir)
-    store = ExampleStore(run / STORE_FILE)
+    store = ExampleStore(run / STORE_FILE, read_only=True)
     parser: FinetunedParser | InContextParser
     if cfg.finetune:
         saved = parser_dir(run)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -80,9 +81,14 @@ def example_of(entry) -> Example:
 class ExampleStore:
     """Verified ``instruction -> expression`` examples; optionally backed by a JSONL file."""
 
-    def __init__(self, path: str | Path | None = None, report=print):
-        """``report``: where to say that a torn last line (a kill during an append) was dropped."""
+    def __init__(self, path: str | Path | None = None, report=None, read_only: bool = False):
+        """``report``: where to say that a torn last line (a kill during an append) was dropped
+        (default: standard error).  ``read_only``: a reader of another process's run (``cerlla
+        parse``, ``--start-from``): the file is never written, a torn last line is left out in
+        memory (its run drops it from the file when it resumes), and :meth:`add` keeps examples in
+        memory only."""
         self.path = Path(path) if path else None
+        self.read_only = read_only
         self.examples: dict[str, Example] = {}
         self.version = 0
         """Counts the changes to ``examples``."""
@@ -90,11 +96,12 @@ class ExampleStore:
         self._ties: tuple[int, dict[str, str]] = (-1, {})
         """:meth:`word_symbols` at the ``version`` it was worked out for."""
         if self.path and self.path.exists():
-            self._load(report)
+            self._load(report or (lambda line: print(line, file=sys.stderr)))
 
     def _load(self, report) -> None:
         """Read the JSONL file; a line that is not a whole example is a ValueError naming it, except
-        a torn last line, which is dropped from the file (rewritten atomically) and reported."""
+        a torn last line, which is reported and dropped: from the file (rewritten atomically), or
+        ``read_only`` from what is read only."""
         from cerlla.io import atomic_write_text
 
         assert self.path is not None                       # only a store backed by a file is loaded
@@ -113,6 +120,9 @@ class ExampleStore:
                 torn = number == len(lines) and not text.endswith("\n") and isinstance(err, json.JSONDecodeError)
                 if not torn:
                     raise ValueError(f"{self.path}, line {number}: not a verified example ({err})") from None
+                if self.read_only:
+                    report(f"{self.path}, line {number}: a torn last line (an append cut short) is left out")
+                    continue
                 atomic_write_text(self.path, "".join(f"{kept}\n" for kept in lines[:-1]))
                 report(f"{self.path}, line {number}: a torn last line (an append cut short) was dropped")
 
@@ -134,7 +144,7 @@ class ExampleStore:
     def add(self, example: Example) -> bool:
         """Store ``example`` unless the instruction already has one at most as long; True if kept."""
         kept = self._keep(example)
-        if kept and self.path:
+        if kept and self.path and not self.read_only:
             from cerlla.io import failpoint
 
             entry = asdict(example)

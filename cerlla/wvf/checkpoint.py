@@ -18,7 +18,7 @@ import torch
 
 from cerlla.domain.attributes import ATTRIBUTES
 from cerlla.domain.expression import SYMBOLS, Expr
-from cerlla.io import CheckpointError, atomic_save, read_safetensors
+from cerlla.io import CheckpointError, atomic_save, file_digest, read_safetensors
 from cerlla.wvf.compose import Basis, compose, goal_signature, symbol_basis
 from cerlla.wvf.network import WVFNetwork
 
@@ -55,6 +55,8 @@ class WVF:
     pretrain_steps: int
     seed: int
     meta: dict
+    sha256: str
+    """SHA-256 (hex) of the checkpoint file: which WVFs a run learnt on."""
     basis: Basis = field(init=False)
 
     def __post_init__(self):
@@ -100,10 +102,16 @@ def save_wvf(directory: str | Path, network: WVFNetwork, symbol_map: dict[str, s
     return path
 
 
+def wvf_file(directory: str | Path | None = None) -> Path:
+    """The checkpoint file of a ``--wvf`` (a directory holding ``wvf.safetensors``, or the file
+    itself; default: the shipped checkpoint)."""
+    directory = Path(directory) if directory is not None else default_wvf_dir()
+    return directory / WVF_FILE if directory.is_dir() or not directory.suffix else directory
+
+
 def load_wvf(directory: str | Path | None = None) -> WVF:
     """Load ``wvf.safetensors`` from ``directory`` (default: the shipped checkpoint)."""
-    directory = Path(directory) if directory is not None else default_wvf_dir()
-    path = directory / WVF_FILE if directory.is_dir() or not directory.suffix else directory
+    path = wvf_file(directory)
     tensors, meta = read_safetensors(path)
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a cerlla WVF checkpoint (format {meta.get('format')!r}, "
@@ -128,4 +136,4 @@ def load_wvf(directory: str | Path | None = None) -> WVF:
         raise CheckpointError(f"{path} does not match the network it declares ({meta['network']}): "
                               f"{problems[0]}{more}") from err
     network.eval()
-    return WVF(network, symbol_map, steps, seed, meta)
+    return WVF(network, symbol_map, steps, seed, meta, file_digest(path))
