@@ -3,8 +3,8 @@
 A subclass collects one batched-environment step at a time (``collect``),
 takes one gradient update per ``steps_per_update`` environment steps once
 ``learning_starts`` steps are in (``update``), and evaluates every
-``eval_every`` steps (``evaluation_row``: the metrics logged and the line
-shown), and between evaluations shows a progress line every
+``eval_every`` steps (``evaluation_row``: the metrics logged; ``evaluation_text``:
+how the progress line shows them), and between evaluations shows a progress line every
 ``progress_every`` seconds (steps, steps/s, loss, exploration, the last
 evaluation, ETA).  Every ``checkpoint_every`` steps the loop writes one atomic
 safetensors file with everything needed to continue exactly: the online and
@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Mapping
 from dataclasses import Field, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
@@ -159,8 +160,12 @@ class OffPolicyTrainer:
         self.updates += 1
         return loss.item()
 
-    def evaluation_row(self) -> tuple[dict, str]:
-        """Evaluate now: ``(metrics for the log, a short text for the progress line)``."""
+    def evaluation_row(self) -> dict:
+        """Evaluate now: the metrics for the log."""
+        raise NotImplementedError
+
+    def evaluation_text(self, row: Mapping[str, Any]) -> str:
+        """A log row's metrics (numbers, or the log's strings), short, for the progress line."""
         raise NotImplementedError
 
     def save(self) -> None:
@@ -232,15 +237,16 @@ class OffPolicyTrainer:
     def log(self, row: dict) -> None:
         append_csv_row(self.out / self.log_file, self.log_fields, row)
 
-    def forget_log_after(self, steps: int) -> None:
+    def forget_log_after(self, steps: int) -> dict[str, str] | None:
         """Drop the log's rows beyond ``steps`` (the checkpoint's): a run killed between logging an
-        evaluation and its next checkpoint evaluates there again on resume, and logs it once."""
+        evaluation and its next checkpoint evaluates there again on resume, and logs it once.
+        The last row kept (``None`` for none)."""
         import csv
         import io
 
         path = self.out / self.log_file
         if not path.exists():
-            return
+            return None
         with path.open(newline="") as f:
             reader = csv.DictReader(f)
             rows = list(reader)
@@ -252,6 +258,7 @@ class OffPolicyTrainer:
             writer.writeheader()
             writer.writerows(kept)
             atomic_write_text(path, text.getvalue())
+        return kept[-1] if kept else None
 
     def run(self, progress=print) -> dict:
         """Train to ``steps``, evaluating, logging and checkpointing as the config says; the
@@ -265,9 +272,12 @@ class OffPolicyTrainer:
     def _run(self, progress) -> dict:
         c = self.cfg
         self.losses = []
+        last_text = "not evaluated yet"
         if c.resume and (self.out / self.state_file).exists():
             self.load()
-            self.forget_log_after(self.counter["train"])
+            logged = self.forget_log_after(self.counter["train"])
+            if logged is not None:
+                last_text = f"{self.evaluation_text(logged)} at {int(logged['env_steps']):,} steps"
             progress(f"resumed {self.out} at {self.counter['train']:,} steps")
         else:
             if c.resume:                                   # killed before its first checkpoint: say so, start anew
@@ -281,7 +291,7 @@ class OffPolicyTrainer:
         start, start_steps = time.perf_counter(), self.counter["train"]
         next_eval = (self.counter["train"] // c.eval_every + 1) * c.eval_every
         next_ckpt = (self.counter["train"] // c.checkpoint_every + 1) * c.checkpoint_every
-        debt, shown_at, last_text = 0, start, "not evaluated since start"
+        debt, shown_at = 0, start
         while self.counter["train"] < c.steps:
             self.collect()
             debt += c.num_envs
@@ -294,7 +304,8 @@ class OffPolicyTrainer:
             steps = self.counter["train"]
             if steps >= next_eval or steps >= c.steps:
                 next_eval += c.eval_every
-                metrics, last_text = self.evaluation_row()
+                metrics = self.evaluation_row()
+                last_text = self.evaluation_text(metrics)
                 elapsed = time.perf_counter() - start
                 row = {"env_steps": steps, "updates": self.updates, "wall_s": round(self.wall_s + elapsed, 1),
                        "loss": round(mean_loss(self.losses), 5), "epsilon": round(self.epsilon(), 3), **metrics}

@@ -6,7 +6,7 @@ import torch
 
 from cerlla.baseline.encoders import MPNET_DIM, GRUEncoder, MPNetEncoder, make_encoder, vocabulary
 from cerlla.baseline.model import EGOCENTRIC_SIZE, BabyAIQNetwork, egocentric
-from cerlla.baseline.train import LOG_FILE, STATE_FILE, BaselineConfig, BaselineTrainer
+from cerlla.baseline.train import LOG_FIELDS, LOG_FILE, STATE_FILE, BaselineConfig, BaselineTrainer
 from cerlla.domain.tasks import TASKS
 from cerlla.env.vector import PickUpVectorEnv
 from cerlla.io import CheckpointError
@@ -131,8 +131,15 @@ def test_progress_shows_between_evaluations_every_progress_every_seconds(tmp_pat
     between = [line for line in lines if "last evaluation" in line]
     assert lines[0].startswith(f"started {cfg.out}: 128 steps, 8 rooms")  # at once, before any step
     assert len(lines) == 1 + 128 // 8 and len(between) == 128 // 8 - 2  # 8 envs; evaluations at 64, 128
-    assert between[0].startswith("steps 8/128 ") and "last evaluation: not evaluated since start" in between[0]
+    assert between[0].startswith("steps 8/128 ") and "last evaluation: not evaluated yet" in between[0]
     assert "last evaluation: success" in between[-1] and "ETA" in between[-1] and "steps/s" in between[-1]
+    logged = (tmp_path / "a" / LOG_FILE).read_text().splitlines()[-1].split(",")   # the 128-step evaluation
+    longer = tiny(tmp_path / "a", 192, resume=True)
+    longer.eval_every, longer.progress_every = 64, 0.0
+    resumed: list[str] = []
+    BaselineTrainer(longer).run(progress=resumed.append)     # the line before its first evaluation: the log's last
+    success = float(logged[LOG_FIELDS.index("train_mean")])
+    assert f"last evaluation: success {success:.1%} at 128 steps" in next(x for x in resumed if "last evaluation" in x)
     quiet, cfg = [], tiny(tmp_path / "b", 128)
     cfg.progress_every = 3600.0                                   # none between: the last step's line only
     BaselineTrainer(cfg).run(progress=quiet.append)

@@ -14,9 +14,10 @@ evaluation apart.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -205,14 +206,16 @@ class BaselineTrainer(OffPolicyTrainer):
         self.last_eval = result
         return result
 
-    def evaluation_row(self) -> tuple[dict, str]:
+    def evaluation_row(self) -> dict:
         result = self.evaluate()
-        row = {"train_mean": round(result["train"]["mean"], 4),
-               "held_out_mean": round(result["held_out"]["mean"], 4) if "held_out" in result else ""}
-        text = f"success {row['train_mean']:.1%}"
-        if "held_out" in result:
-            text += f" (held-out {row['held_out_mean']:.1%})"
-        return row, text
+        return {"train_mean": round(result["train"]["mean"], 4),
+                "held_out_mean": round(result["held_out"]["mean"], 4) if "held_out" in result else ""}
+
+    def evaluation_text(self, row: Mapping[str, Any]) -> str:
+        text = f"success {float(row['train_mean']):.1%}"
+        if row.get("held_out_mean", "") != "":
+            text += f" (held-out {float(row['held_out_mean']):.1%})"
+        return text
 
     # ------------------------------------------------------------ the run
 

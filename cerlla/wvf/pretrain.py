@@ -42,6 +42,7 @@ and oversamples pickups, whose hit targets are the sparse signal.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -384,7 +385,7 @@ class Pretrainer(OffPolicyTrainer):
 
     # ------------------------------------------------------------ the run
 
-    def evaluation_row(self) -> tuple[dict, str]:
+    def evaluation_row(self) -> dict:
         """Evaluate; an evaluation better than every earlier one (:func:`basis_score`) also
         writes the WVF to ``out/best/`` (``--wvf OUT/best`` loads it), so a run that falls back
         later keeps its best without a hand stopping it."""
@@ -396,7 +397,10 @@ class Pretrainer(OffPolicyTrainer):
         if kept is None or basis_score(rates) > basis_score(json.loads(kept["extra"])["basis"]):
             save_wvf(best.parent, self.online, self.symbol_map, self.counter["train"], self.cfg.seed,
                      extra={"config": asdict(self.cfg), "counter": self.counter.to_dict(), "basis": rates})
-        return row, f"basis mean {row['basis_mean']:.1%} min {row['basis_min']:.1%}"
+        return row
+
+    def evaluation_text(self, row: Mapping[str, Any]) -> str:
+        return f"basis mean {float(row['basis_mean']):.1%} min {float(row['basis_min']):.1%}"
 
     def plot(self) -> None:
         plot_log(self.out / LOG_FILE, self.out / "curve.png", PRETRAIN_LINES, "pretraining environment steps",
