@@ -234,8 +234,8 @@ class Learner:
         if not recorded and named and wvf_file(named).is_file():
             recorded = file_digest(wvf_file(named))
         if not recorded:
-            self.progress(f"--start-from {run}: its state records no checksum of the WVFs it learnt on (a run from "
-                          f"before 2026-12-25); its expressions are taken to mean here what they meant there")
+            self.progress(f"--start-from {run}: no checksum of the WVFs it learnt on (no {STATE_FILE}, or a run from "
+                          "before 2026-12-25); its expressions are taken to mean here what they meant there")
         elif recorded != self.wvf.sha256:
             raise ValueError(f"--start-from {run} learnt on other WVFs than --wvf {self.cfg.wvf or '(the shipped)'}"
                              f" (SHA-256 {recorded[:12]}..., these {self.wvf.sha256[:12]}...): its symbols name "
