@@ -38,6 +38,7 @@ from cerlla.trials import (
     address_arg,
     backend_arg,
     check_backend,
+    check_recorded,
     run_trials,
     seeds_arg,
     trial_seeds,
@@ -172,6 +173,7 @@ def experiment_trials(cfg: ExperimentConfig, agents: list[str], out: Path) -> li
               for seed in trial_seeds(cfg.trials, cfg.seeds)                                 # a cut run has every
               for agent in agents if agent != "oracle"
               for run_dir in [out / agent / f"trial-{seed}"]]                               # agent's first trials
+    check_recorded(trials)
     unfinished(trials, cfg.resume)
     return trials
 

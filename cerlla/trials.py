@@ -122,10 +122,9 @@ def check_recorded(trials: list[Trial]) -> int:
 
 
 def unfinished(trials: list[Trial], resume: bool) -> list[Trial]:
-    """The trials without a ``summary.json``; a ValueError if a trial's recorded command is not
-    its command now (:func:`check_recorded`), a FileExistsError if one of them has started and
-    ``resume`` is off (an unfinished trial is only ever continued)."""
-    check_recorded(trials)
+    """The trials without a ``summary.json``; a FileExistsError if one of them has started and
+    ``resume`` is off (an unfinished trial is only ever continued).  Call :func:`check_recorded`
+    first."""
     queue = [t for t in trials if not (t[1] / SUMMARY_FILE).exists()]
     for _, run_dir, _ in queue:
         if not resume and started(run_dir):
@@ -158,8 +157,8 @@ def run_trials(trials: list[Trial], jobs: int, resume: bool, progress=print, bac
     continues from their last saves.
     """
     check_backend(backend, address)
-    queue = unfinished(trials, resume)
     unrecorded = check_recorded(trials)
+    queue = unfinished(trials, resume)
     if unrecorded:
         progress(f"{unrecorded} started trials hold no {TRIAL_FILE} (run before it was written): their settings "
                  "are taken to be these")

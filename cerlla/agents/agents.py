@@ -151,7 +151,7 @@ def baseline_agent(run_dir: str | Path, loop_guard: bool = True) -> BaselineAgen
     if not (run / STATE_FILE).is_file():
         raise FileNotFoundError(f"{run} holds no baseline checkpoint ({STATE_FILE}); train one with "
                                 f"`cerlla train-baseline --out {run}`")
-    saved = json.loads(read_safetensors(run / STATE_FILE)[1]["config"])
+    saved = json.loads(read_safetensors(run / STATE_FILE, tensors=False)[1]["config"])   # load() reads the tensors
     known = {f.name for f in fields(BaselineConfig)}
     cfg = BaselineConfig(**{**{k: v for k, v in saved.items() if k in known}, "out": str(run), "resume": True,
                             "overwrite": False})
