@@ -187,10 +187,14 @@ class OffPolicyTrainer:
                 "last_eval": json.dumps(self.last_eval), "losses": json.dumps(self.losses)}
         atomic_save(tensors, self.out / self.state_file, meta)
 
+    def as_recorded(self, saved: dict[str, Any]) -> dict[str, Any]:
+        """A saved config's settings as this code records them (a subclass normalises paths)."""
+        return saved
+
     def load(self) -> None:
         """Continue from the checkpoint in ``out``; a run with other ``resume_keys`` is refused."""
         tensors, meta = read_safetensors(self.out / self.state_file)
-        saved = json.loads(meta["config"])
+        saved = self.as_recorded(json.loads(meta["config"]))
         defaults = {f.name: f.default for f in fields(self.cfg)}    # a key newer than the run: its default then
         mismatched = sorted(k for k in self.resume_keys if saved.get(k, defaults[k]) != getattr(self.cfg, k))
         if mismatched:

@@ -11,8 +11,8 @@ from cerlla.wvf.checkpoint import random_symbol_map, save_wvf
 from cerlla.wvf.network import WVFNetwork
 
 
-def cerlla(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "cerlla.cli", *args], capture_output=True, text=True,
+def cerlla(*args, check=True, cwd=None):
+    proc = subprocess.run([sys.executable, "-m", "cerlla.cli", *args], capture_output=True, text=True, cwd=cwd,
                           env={"SDL_VIDEODRIVER": "dummy", "PATH": "/usr/bin:/bin"})
     if check and proc.returncode != 0:
         raise AssertionError(proc.stderr)
@@ -126,6 +126,39 @@ def test_parse_examples_audits_a_runs_store_against_its_tasks(tmp_path):
     assert "(WRONG goals: narrower)" in text
     assert "'grab a red key' -> " in text and text.split("'grab a red key' -> ")[1].split("\n")[0].endswith("vouched")
     assert "trained on: 1 of 3 select exactly their task's goals; of the rest 1 narrower, 1 broader, 0 other" in text
+
+
+def test_a_run_started_with_relative_paths_is_read_from_any_directory(tmp_path, monkeypatch):
+    """A run records its task file, WVFs and --start-from absolute (``LearnConfig.effective``, as
+    ``cerlla learn`` saves them), so ``cerlla parse --run`` from another directory reads its tasks
+    and WVFs, not files of that name there; a resume of a run that recorded them relative still matches."""
+    from dataclasses import asdict
+
+    from cerlla.parser.protocol import RESUME_KEYS, LearnConfig, absolute_paths
+    from cerlla.parser.run import STATE_TYPES
+    from cerlla.parser.store import Example, ExampleStore
+    from cerlla.wvf.checkpoint import default_wvf_dir, load_wvf
+
+    where, elsewhere = tmp_path / "project", tmp_path / "elsewhere"
+    (where / "runs" / "run").mkdir(parents=True)
+    elsewhere.mkdir()
+    (where / "mine.json").write_text(json.dumps([{"instruction": "fetch a crimson key", "goals": [["red", "key"]]}]))
+    (where / "wvf").symlink_to(default_wvf_dir())
+    monkeypatch.chdir(where)
+    cfg = LearnConfig(family="mine.json", wvf="wvf", start_from="runs/before", out="runs/run").effective()
+    assert (cfg.family, cfg.wvf, cfg.start_from) == (str(where / "mine.json"), str(where / "wvf"),
+                                                     str(where / "runs" / "before"))
+    old = {**asdict(cfg), "family": "mine.json", "wvf": "wvf", "start_from": "runs/before"}   # a record before
+    assert all({**old, **absolute_paths(old)}[k] == getattr(cfg, k) for k in RESUME_KEYS)
+    inverse = {a: s for s, a in load_wvf(default_wvf_dir()).symbol_map.items()}
+    ExampleStore(where / "runs" / "run" / "examples.jsonl").add(
+        Example("fetch a crimson key", f"{inverse['red']} & {inverse['key']}", 0.99, 500))
+    state = {key: kind() if isinstance(kind, type) else 0 for key, kind in STATE_TYPES.items()}
+    (where / "runs" / "run" / "state.json").write_text(json.dumps({**state, "config": asdict(cfg)}))
+    rows = json.loads(cerlla("parse", "--examples", "--run", str(where / "runs" / "run"), "--json",
+                             cwd=elsewhere).stdout)
+    assert [(r["instruction"], r["relation"], r["goals"]) for r in rows] == [
+        ("fetch a crimson key", "exact", [["red", "key"]])]
 
 
 @pytest.mark.slow

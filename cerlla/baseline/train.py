@@ -15,7 +15,7 @@ evaluation apart.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -27,7 +27,7 @@ from cerlla.baseline import ENCODERS, VIEWS
 from cerlla.baseline.encoders import make_encoder
 from cerlla.baseline.model import VIEW_CODES, BabyAIQNetwork
 from cerlla.config import arg
-from cerlla.domain.families import SPLITS, family_tasks, split_tasks
+from cerlla.domain.families import SPLITS, family_spec, family_tasks, split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
@@ -110,7 +110,7 @@ class BaselineTrainer(OffPolicyTrainer):
     env: PickUpVectorEnv
 
     def __init__(self, cfg: BaselineConfig):
-        self.cfg = cfg
+        self.cfg = replace(cfg, family=family_spec(cfg.family))       # a task file recorded absolute
         self.out = Path(cfg.out)
         check_run_dir(self.out, self.run_files, cfg.resume, cfg.overwrite)  # before any work
         torch.manual_seed(cfg.seed)
@@ -216,6 +216,10 @@ class BaselineTrainer(OffPolicyTrainer):
         if row.get("held_out_mean", "") != "":
             text += f" (held-out {float(row['held_out_mean']):.1%})"
         return text
+
+    def as_recorded(self, saved: dict[str, Any]) -> dict[str, Any]:
+        """A task file recorded relative (before 2026-12-25) is read from here, as it was."""
+        return {**saved, "family": family_spec(saved["family"])} if "family" in saved else saved
 
     # ------------------------------------------------------------ the run
 

@@ -24,6 +24,12 @@ SPLITS = ("all", "half", "forms", "words", "random")
 ENTRY_KEYS = frozenset({"instruction", "goals", "expression"})
 
 
+def family_spec(spec: str) -> str:
+    """``spec`` as a run records it: a family's name as is, a task file's path made absolute, so
+    that the run's record names the same file when it is read from another directory."""
+    return spec if spec in ("paper", "extended") else str(Path(spec).absolute())
+
+
 class TaskFileError(ValueError):
     """A task file that cannot be read; the message names the file, the line and the problem."""
 

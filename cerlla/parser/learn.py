@@ -75,6 +75,7 @@ from cerlla.parser.protocol import (
     RESUME_KEYS,
     STUCK_ATTEMPTS,
     LearnConfig,
+    absolute_paths,
 )
 from cerlla.parser.run import (
     LOG_FIELDS,
@@ -129,6 +130,7 @@ class Learner:
         state = read_state(self.out / STATE_FILE) if cfg.resume and (self.out / STATE_FILE).exists() else None
         if state is not None:                              # and before the model loads
             saved = {**asdict(LearnConfig().effective()), **LEGACY_SETTINGS, **state["config"]}
+            saved.update(absolute_paths(saved))
             differ = [k for k in RESUME_KEYS if saved.get(k) != getattr(self.cfg, k)]
             if differ:
                 raise ValueError(f"--resume: {self.out} was started with other settings: " + ", ".join(

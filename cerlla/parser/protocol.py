@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 from typing import Any
 
 from cerlla.config import arg, precision_arg
-from cerlla.domain.families import SPLITS
+from cerlla.domain.families import SPLITS, family_spec
 from cerlla.env.loop_guard import LOOP_GUARD_HELP
 from cerlla.parser.search import MAX_LEAVES
 from cerlla.parser.vouching import MIN_RECORD
@@ -31,6 +33,18 @@ LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "fi
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
 """Settings a resumed run must share with the run it continues."""
+
+
+def absolute_paths(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The paths among a run's ``settings`` (``family`` when a task file, ``wvf``, ``start_from``)
+    as its ``state.json`` records them: absolute, so that ``cerlla parse --run`` and
+    ``--start-from`` find the same files from any directory.  A run that recorded them relative
+    (before 2026-12-25) reads them from the directory it is read from, as it did."""
+    paths: dict[str, Any] = {"family": family_spec(settings["family"])}
+    for key in ("wvf", "start_from"):
+        if settings.get(key):
+            paths[key] = str(Path(settings[key]).absolute())
+    return paths
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell",
                     "analogy", "pooled_confirm")
@@ -193,7 +207,7 @@ class LearnConfig:
 
     def effective(self) -> LearnConfig:
         """The paper protocol turns every cerlla addition off; the threshold and the rollouts get
-        their protocol's defaults."""
+        their protocol's defaults; the paths are made absolute (:func:`absolute_paths`)."""
         paper = self.protocol == "paper"
         changes: dict[str, Any] = (dict(dict.fromkeys(CERLLA_ADDITIONS, False), search="off", verify="rollouts",
                                         ground=False, vouch=False)
@@ -202,4 +216,4 @@ class LearnConfig:
             changes["threshold"] = PAPER_THRESHOLD if paper else CERLLA_THRESHOLD
         if self.rollouts is None:
             changes["rollouts"] = PAPER_ROLLOUTS if paper else CERLLA_ROLLOUTS
-        return replace(self, **changes)
+        return replace(self, **changes, **absolute_paths(asdict(self)))
