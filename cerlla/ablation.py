@@ -21,7 +21,6 @@ import numpy as np
 
 from cerlla.config import arg
 from cerlla.parser.protocol import CERLLA_ADDITIONS, PAPER_ROLLOUTS, PAPER_THRESHOLD, RATE_ONLY
-from cerlla.parser.run import STATE_FILE
 from cerlla.trials import SUMMARY_FILE, address_arg, backend_arg, check_backend, run_trials, seeds_arg, trial_seeds
 
 
@@ -91,6 +90,8 @@ def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
 
 def ablation_table(out: str | Path, names: list[str] | None = None) -> list[dict]:
     """Rows of the table from the runs' summaries (``ablation.json``, ``ablation.md`` in ``out``)."""
+    from cerlla.parser.run import STATE_FILE  # (the parsers' torch modules: not for checking flags)
+
     out = Path(out)
     names = names or [p.name for p in sorted(out.iterdir()) if p.is_dir()]
     rows: list[dict[str, Any]] = []

@@ -175,8 +175,8 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
         from functools import partial
 
         from cerlla.env.layout import WRONG_REWARD
+        from cerlla.wvf.config import PretrainConfig
         from cerlla.wvf.exact import optimal_q
-        from cerlla.wvf.pretrain import PretrainConfig
 
         train = {"gamma": PretrainConfig.gamma, "penalty": PretrainConfig.penalty,
                  "min_reward": WRONG_REWARD, **wvf.pretrain_config}        # (checkpoints before --min-reward: 0)
@@ -440,12 +440,6 @@ STDIN = "-"
 
 
 def run_parse(cfg: ParseConfig) -> None:
-    from cerlla.domain.families import family_tasks, split_tasks
-    from cerlla.parser.run import audit_examples, judged, load_run_parser, run_config
-
-    run = run_config(cfg.run)
-    train, held_out = split_tasks(run.family, run.tasks, run.seed, run.task_ids)
-    half = {t.instruction: "train" for t in train} | {t.instruction: "held_out" for t in held_out}
     stream = STDIN in cfg.instructions
     if stream and (len(cfg.instructions) > 1 or cfg.all or cfg.examples):
         raise ValueError(f"'{STDIN}' reads the instructions from standard input: give it alone, without "
@@ -453,6 +447,12 @@ def run_parse(cfg: ParseConfig) -> None:
     if cfg.instructions and (cfg.all or cfg.examples):
         raise ValueError(f"{'--all parses the family' if cfg.all else '--examples audits the store'} instead of "
                          "given instructions: give one or the other")
+    from cerlla.domain.families import family_tasks, split_tasks
+    from cerlla.parser.run import audit_examples, judged, load_run_parser, run_config
+
+    run = run_config(cfg.run)
+    train, held_out = split_tasks(run.family, run.tasks, run.seed, run.task_ids)
+    half = {t.instruction: "train" for t in train} | {t.instruction: "held_out" for t in held_out}
     if cfg.examples:
         rows = [{**row, "split": half.get(row["instruction"], "new")} for row in audit_examples(cfg.run)]
         return show_parses(rows, cfg.json)
@@ -593,10 +593,10 @@ def run_task_success(cfg: TaskSuccessConfig) -> None:
 
 def _commands() -> dict[str, tuple[type, Callable]]:
     from cerlla.ablation import AblationConfig
-    from cerlla.baseline.train import BaselineConfig
+    from cerlla.baseline.config import BaselineConfig
     from cerlla.experiments import ExperimentConfig
     from cerlla.parser.protocol import LearnConfig
-    from cerlla.wvf.pretrain import PretrainConfig
+    from cerlla.wvf.config import PretrainConfig
 
     more = {"pretrain": (PretrainConfig, run_pretrain), "learn": (LearnConfig, run_learn),
             "parse": (ParseConfig, run_parse), "train-baseline": (BaselineConfig, run_train_baseline),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import types
 import typing
-from dataclasses import MISSING, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 
 PRECISIONS = ("auto", "bf16", "fp32")
 
@@ -117,3 +117,20 @@ def check_values(config_cls: type, values: dict, where: str) -> None:
             names = " or ".join("null" if k is type(None) else k.__name__ for k in kinds if isinstance(k, type))
             raise ValueError(f"{where}: {f.name!r} is {type(value).__name__} {value!r:.40}, not {names}")
 
+
+@dataclass
+class LoopConfig:
+    """The loop's own settings, shared by every off-policy trainer's config (which adds
+    ``steps``, ``num_envs``, ``steps_per_update`` and its own)."""
+
+    epsilon_start: float = arg(1.0, "initial exploration rate")
+    epsilon_end: float = arg(0.05, "final exploration rate")
+    epsilon_decay_steps: int = arg(100_000, "environment steps over which epsilon decays linearly")
+    target_tau: float = arg(0.01, "Polyak rate of the target network per update")
+    learning_starts: int = arg(5_000, "environment steps before the first update")
+    eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
+    eval_episodes: int = arg(100, "episodes per task at each evaluation")
+    checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
+    progress_every: float = arg(10.0, "seconds between progress lines between evaluations")
+    resume: bool = arg(False, "continue the run in --out from its last checkpoint")
+    overwrite: bool = arg(False, "start again in an --out that holds a run (its checkpoint and log are deleted)")

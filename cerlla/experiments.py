@@ -99,7 +99,7 @@ def extra_args(cfg: ExperimentConfig, agent: str) -> list[str]:
     """The ``--learn-args`` (cerlla) or ``--baseline-args`` (the baselines) of ``agent``'s trials,
     split like a shell would and checked against the trial command's options before any trial
     starts (a ValueError names the flag that is unknown or the experiment's own)."""
-    from cerlla.baseline.train import BaselineConfig
+    from cerlla.baseline.config import BaselineConfig
     from cerlla.config import add_config
     from cerlla.parser.protocol import LearnConfig
 

@@ -19,14 +19,13 @@ import json
 import shutil
 import time
 from collections.abc import Mapping
-from dataclasses import Field, asdict, dataclass, fields
+from dataclasses import Field, asdict, fields
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
 
-from cerlla.config import arg
 from cerlla.io import (
     CheckpointError,
     append_csv_row,
@@ -51,24 +50,6 @@ class Resumable(Protocol):
 def mean_loss(losses: list[float]) -> float:
     """The mean of the losses of some updates; NaN before the first."""
     return float(np.mean(losses)) if losses else float("nan")
-
-
-@dataclass
-class LoopConfig:
-    """The loop's own settings, shared by every off-policy trainer's config (which adds
-    ``steps``, ``num_envs``, ``steps_per_update`` and its own)."""
-
-    epsilon_start: float = arg(1.0, "initial exploration rate")
-    epsilon_end: float = arg(0.05, "final exploration rate")
-    epsilon_decay_steps: int = arg(100_000, "environment steps over which epsilon decays linearly")
-    target_tau: float = arg(0.01, "Polyak rate of the target network per update")
-    learning_starts: int = arg(5_000, "environment steps before the first update")
-    eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
-    eval_episodes: int = arg(100, "episodes per task at each evaluation")
-    checkpoint_every: int = arg(25_000, "environment steps between checkpoints")
-    progress_every: float = arg(10.0, "seconds between progress lines between evaluations")
-    resume: bool = arg(False, "continue the run in --out from its last checkpoint")
-    overwrite: bool = arg(False, "start again in an --out that holds a run (its checkpoint and log are deleted)")
 
 
 class TrainerConfig(Protocol):

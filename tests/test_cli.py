@@ -32,6 +32,31 @@ def test_tasks_json():
     assert tasks[0] == {"instruction": "pick up a red key", "expression": "red & key", "goals": [["red", "key"]]}
 
 
+FLAG_FAULTS = [["learn", "--seed", "-1"], ["pretrain", "--steps", "0"], ["train-baseline", "--channels", "0"],
+               ["experiment", "simultaneous", "--jobs", "0"], ["ablation", "--steps", "-5"], ["parse", "-", "pick up a key"],
+               ["bench", "env", "--num-envs", "0"]]
+"""A bad flag of each command that trains or loads a model (``parse``: standard input and an instruction)."""
+
+
+def test_the_command_line_checks_flags_and_lists_tasks_without_loading_torch():
+    """Every command's flags are read and checked, and ``cerlla tasks`` answers, before torch is
+    imported (seconds sooner: torch alone takes several to import): the help of every command is
+    built, each bad flag is refused with exit status 2 and its message, and torch is not loaded."""
+    code = ("import contextlib, io, json, sys\n"
+            "from cerlla.cli import build_parser, main\n"
+            "def status(argv):\n"
+            "    try:\n        return main(argv)\n"
+            "    except SystemExit as exit:\n        return exit.code\n"
+            "build_parser()\n"
+            f"codes = [status(argv) for argv in {FLAG_FAULTS!r}]\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    codes.append(status(['tasks']))\n"
+            "print(json.dumps({'codes': codes, 'torch': 'torch' in sys.modules}))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert json.loads(proc.stdout.splitlines()[-1]) == {"codes": [2] * len(FLAG_FAULTS) + [0], "torch": False}
+    assert len([line for line in proc.stderr.splitlines() if ": error: " in line]) == len(FLAG_FAULTS)
+
+
 def test_explain_uses_the_hidden_map(wvf_dir):
     smap = random_symbol_map(0)
     key_symbol = next(s for s, a in smap.items() if a == "key")

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cerlla.config import arg
 from cerlla.domain.attributes import ATTRIBUTES, NUM_OBJECTS, attribute_mask
 from cerlla.env.layout import GOAL_REWARD, STEP_REWARD, WRONG_REWARD
 from cerlla.env.symmetry import NUM_SYMMETRIES, transform_actions, transform_codes, transform_directions
@@ -59,9 +58,10 @@ from cerlla.env.vector import LEFT, RIGHT, PickUpVectorEnv
 from cerlla.io import check_run_dir, read_safetensors
 from cerlla.plots import Line, plot_log
 from cerlla.steps import StepCounter
-from cerlla.training import LoopConfig, OffPolicyTrainer
+from cerlla.training import OffPolicyTrainer
 from cerlla.wvf.checkpoint import WVF_FILE, random_symbol_map, save_wvf
 from cerlla.wvf.compose import goal_vector, greedy_actions, select
+from cerlla.wvf.config import PretrainConfig
 from cerlla.wvf.evaluate import basis_success
 from cerlla.wvf.network import AGENT_KIND, EMPTY_KIND, INNER, MAX_TASK, MIN_TASK, NUM_ACTIONS, WVFNetwork
 
@@ -72,36 +72,6 @@ BEST_DIR = "best"
 """Where a pretraining run keeps the WVF of its best evaluation (:meth:`Pretrainer.evaluation_row`)."""
 LOG_FILE = "log.csv"
 LOG_FIELDS = ("env_steps", "updates", "wall_s", "loss", "epsilon", "basis_mean", "basis_min")
-
-
-@dataclass
-class PretrainConfig(LoopConfig):
-    """Pretrain the min and max task world value functions (DQN, all-goal targets)."""
-
-    steps: int = arg(50_000, "environment steps of experience")
-    seed: int = arg(0, "random seed (also draws the hidden symbol-to-attribute map)")
-    out: str = arg("runs/wvf", "run directory: checkpoints, log.csv, curve.png")
-    num_envs: int = arg(64, "rooms stepped together")
-    steps_per_update: int = arg(8, "environment steps per gradient update")
-    batch_size: int = arg(256, "transitions per gradient update")
-    lr: float = arg(5e-4, "Adam learning rate")
-    gamma: float = arg(0.9, "discount")
-    penalty: float = arg(-2.0, "r-bar_MIN: reward for ending at a goal other than the intended one; "
-                               "safe below the never-ending return -0.1/(1-gamma) (-1 at gamma 0.9)")
-    min_reward: float = arg(WRONG_REWARD, "r_MIN: the min task's reward for a pickup (0: the environment's for a "
-                                          "wrong object; -1: no composed task prefers a near wrong object to a far right one)")
-    buffer_size: int = arg(200_000, "replay capacity, transitions")
-    pickup_fraction: float = arg(0.25, "share of each batch drawn from pickup transitions")
-    hit_weight: float = arg(8.0, "loss weight of the picked goal's entries, against the 17 penalty entries beside them")
-    identity_weight: float = arg(1.0, "weight of the object-identity loss on the cells a step changed")
-    lookahead: int = arg(8, "k of the k-step lower bound on every goal's target (0: off)")
-    augment: bool = arg(True, "show each sampled transition under a random one of the room's 8 symmetries")
-    channels: int = arg(32, "convolution channels")
-    hidden: int = arg(256, "hidden units of the value MLPs")
-    epsilon_decay_steps: int = arg(50_000, "environment steps over which epsilon decays linearly")
-    eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
-    eval_episodes: int = arg(1000, "episodes per basis task at each evaluation (1,000: the target's measure, ~5 s)")
-    checkpoint_every: int = arg(12_500, "environment steps between checkpoints")
 
 
 class Replay:
