@@ -195,10 +195,11 @@ OTHER = json.dumps({"instruction": "pick up a ball", "expression": "Symbol_2", "
 
 
 def learn_run(examples: str | None = GOOD + "\n", state: dict | None = None, raw_state: str | None = None,
-              config: dict | None = None) -> Callable[[Path], None]:
+              config: dict | None = None, unsaved: dict | None = None) -> Callable[[Path], None]:
     """A setup: a `cerlla learn` run in ``DIR/run``: its ``examples.jsonl`` (``examples``), a
-    ``state.json`` of the shape ``Learner.save`` writes (its config that of ``LearnConfig(**config)``;
-    entries ``state`` over it, or the text ``raw_state`` instead) and a ``log.csv``."""
+    ``state.json`` of the shape ``Learner.save`` writes (its config that of ``LearnConfig(**config)``
+    with the entries ``unsaved``, values no run saves, over it; entries ``state`` over the whole, or
+    the text ``raw_state`` instead) and a ``log.csv``."""
     def setup(d: Path) -> None:
         from dataclasses import asdict
 
@@ -206,7 +207,7 @@ def learn_run(examples: str | None = GOOD + "\n", state: dict | None = None, raw
         from cerlla.parser.run import STATE_TYPES
 
         whole = {key: kind() if isinstance(kind, type) else 0 for key, kind in STATE_TYPES.items()}
-        whole["config"] = asdict(LearnConfig(**(config or {})).effective())
+        whole["config"] = asdict(LearnConfig(**(config or {})).effective()) | (unsaved or {})
         write(d / "run" / "state.json", raw_state if raw_state is not None else json.dumps({**whole, **(state or {})}))
         write(d / "run" / "log.csv", "env_steps,learning_episodes,solved,eval_mean,oracle_mean,wall_s\n0,0,0,0.0,1.0,1.0\n")
         if examples is not None:
@@ -497,7 +498,7 @@ CASES: list[Case] = [
               r"'word_record' is \[right marks, wrong marks\], two \{word: count\} objects$", state={"word_record": [{}]}),
     Case("state-config-wrong-type", "`state.json`: a setting of the wrong type in its config",
          cerlla("parse", "--examples", "--run", "{DIR}/run"), r"^cerlla parse: error: {DIR}/run/state\.json, config: 'family'",
-         learn_run(config={"family": 5})),
+         learn_run(unsaved={"family": 5})),
     Case("parse-not-a-run", "`parse --run` of a directory that is not a learning run",
          cerlla("parse", "pick up a red key", "--run", "{DIR}"),
          r"^cerlla parse: error: {DIR} is not a learning run \(no state\.json\)"),

@@ -34,6 +34,5 @@ class PretrainConfig(LoopConfig):
     channels: int = arg(32, "convolution channels")
     hidden: int = arg(256, "hidden units of the value MLPs")
     epsilon_decay_steps: int = arg(50_000, "environment steps over which epsilon decays linearly")
-    eval_every: int = arg(25_000, "environment steps between evaluations (their steps are counted apart)")
     eval_episodes: int = arg(1000, "episodes per basis task at each evaluation (1,000: the target's measure, ~5 s)")
     checkpoint_every: int = arg(12_500, "environment steps between checkpoints")
