@@ -33,18 +33,6 @@ LEGACY_SETTINGS = {"verify": "rollouts", "respell": False, "analogy": False, "fi
 RESUME_KEYS = ("family", "tasks", "task_ids", "seed", "protocol", "llm", "wvf", "rollouts", "threshold", "search",
                "verify", "start_from")
 """Settings a resumed run must share with the run it continues."""
-
-
-def absolute_paths(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """The paths among a run's ``settings`` (``family`` when a task file, ``wvf``, ``start_from``)
-    as its ``state.json`` records them: absolute, so that ``cerlla parse --run`` and
-    ``--start-from`` find the same files from any directory.  A run that recorded them relative
-    (before 2026-12-25) reads them from the directory it is read from, as it did."""
-    paths: dict[str, Any] = {"family": family_spec(settings["family"])}
-    for key in ("wvf", "start_from"):
-        if settings.get(key):
-            paths[key] = str(Path(settings[key]).absolute())
-    return paths
 CERLLA_ADDITIONS = ("finetune", "augment", "constrained", "prefixes", "focus_unsolved", "dedupe", "sequential",
                     "curriculum", "greedy_first", "atoms", "atom_pairs", "challenge", "loop_guard", "respell",
                     "analogy", "pooled_confirm")
@@ -72,6 +60,18 @@ half the steps of 96 of 100, and the right expression, at 97-99%, passes about a
 0.95); a candidate at 90% slips through more often (11% against 2%; a challenger that loses
 fewer of its episodes still replaces it).  On the held-out splits it doubles the verified examples by
 20k steps (README, Held-out tasks)."""
+
+
+def absolute_paths(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The paths among a run's ``settings`` (``family`` when a task file, ``wvf``, ``start_from``)
+    as its ``state.json`` records them: absolute, so that ``cerlla parse --run`` and
+    ``--start-from`` find the same files from any directory.  A run that recorded them relative
+    (before 2026-12-25) reads them from the directory it is read from, as it did."""
+    paths: dict[str, Any] = {"family": family_spec(settings["family"])}
+    for key in ("wvf", "start_from"):
+        if settings.get(key):
+            paths[key] = str(Path(settings[key]).absolute())
+    return paths
 
 
 @dataclass
