@@ -193,6 +193,38 @@ def test_a_run_on_listed_tasks_trains_and_evaluates_on_those_alone(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_run_on_a_relative_task_file_records_it_absolute_and_is_read_from_any_directory(tmp_path, monkeypatch):
+    """``--family mine.json`` is recorded as the file's absolute path, so ``baseline_agent`` loads the
+    run from another directory with its own tasks; a checkpoint that recorded it relative (before
+    2026-12-25) still resumes from the directory it was started in."""
+    import json
+
+    from cerlla.agents import baseline_agent
+    from cerlla.io import atomic_save, read_safetensors
+
+    mine = [{"instruction": "fetch a crimson key", "goals": [["red", "key"]]},
+            {"instruction": "grab anything that is not a ball", "expression": "~ball"}]
+    (tmp_path / "mine.json").write_text(json.dumps(mine))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path)
+    cfg = tiny("run", 128)
+    cfg.family = "mine.json"
+    BaselineTrainer(cfg).run(progress=lambda _: None)
+    tensors, meta = read_safetensors(tmp_path / "run" / STATE_FILE)
+    saved = json.loads(meta["config"])
+    assert saved["family"] == str(tmp_path / "mine.json")
+    atomic_save(tensors, tmp_path / "run" / STATE_FILE, {**meta, "config": json.dumps({**saved, "family": "mine.json"})})
+    longer = tiny("run", 256, resume=True)
+    longer.family = "mine.json"
+    resumed = BaselineTrainer(longer)
+    resumed.run(progress=lambda _: None)
+    assert resumed.counter["train"] == 256
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    agent = baseline_agent(tmp_path / "run")
+    assert [t.instruction for t in agent.trainer.train_tasks] == [entry["instruction"] for entry in mine]
+
+
+@pytest.mark.slow
 def test_a_short_run_learns_measurably(tmp_path):
     """The TD loss on a fixed replay batch falls with training (the agent fits its targets)."""
     trainer = BaselineTrainer(tiny(tmp_path, 10**9))
