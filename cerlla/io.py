@@ -17,6 +17,7 @@ import os
 import shutil
 import signal
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
@@ -175,6 +176,36 @@ def atomic_write_text(path: Path, text: str) -> None:
     tmp.write_text(text)
     failpoint("atomic-write")
     os.replace(tmp, path)
+
+
+def build_once(target: Path, build: Callable[[Path], None], marker: str) -> Path:
+    """``target``, a folder that ``build(tmp)`` fills, built once however many processes ask
+    at the same moment (trials that start together all need the same model cache).
+
+    The first asker builds while the others wait on a lock file beside ``target``; it fills a
+    private folder and renames it into place, so a killed build leaves no half folder and
+    ``marker`` (a file relative to ``target``) appears only with the whole.  A ``target``
+    without its marker (an older, interrupted build) is removed and built again; a whole one
+    is never touched, so a process reading it is safe.
+    """
+    if (target / marker).exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with (target.parent / f"{target.name}.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (target / marker).exists():  # built while this process waited
+            return target
+        shutil.rmtree(target, ignore_errors=True)
+        tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{target.name}.", suffix=".tmp"))
+        try:
+            build(tmp)
+            if not (tmp / marker).exists():
+                raise RuntimeError(f"building {target} left no {marker} in it")
+            os.chmod(tmp, 0o755)  # mkdtemp makes folders private; a cache is meant to be shared
+            os.rename(tmp, target)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
 
 
 def append_csv_row(path: Path, fields: tuple[str, ...], row: dict) -> None:

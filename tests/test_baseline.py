@@ -1,5 +1,10 @@
 """The baseline agents: encoders, the BabyAI network, training end to end, resume."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -38,6 +43,26 @@ def test_mpnet_encoder_gives_unit_sentence_embeddings_that_know_similar_sentence
     assert torch.equal(again.table, encoder.table)
     with pytest.raises(ValueError, match="unknown encoder"):
         make_encoder("bert", INSTRUCTIONS)
+
+
+@pytest.mark.slow
+def test_two_trials_that_start_at_once_both_get_the_mpnet_folder_assembled_once(tmp_path):
+    """Two processes assemble all-mpnet-base-v2 from its part packages into an empty cache at the
+    same moment (two ``lm-baseline`` trials starting together): both get the whole folder."""
+    code = ("import sys; from cerlla.baseline.encoders import mpnet_dir; "
+            "sys.stdin.read(1); print(mpnet_dir())")
+    env = {**os.environ, "CERLLA_CACHE": str(tmp_path)}
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    for p in procs:                                                 # both imported: release them together
+        assert p.stdin is not None
+        p.stdin.write("g")
+        p.stdin.flush()
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err for _, err in outs]
+    (first, _), (second, _) = outs
+    assert first == second and (Path(first.strip()) / "config.json").is_file()
+    assert len([p for p in tmp_path.iterdir() if p.is_dir()]) == 1
 
 
 @pytest.mark.parametrize("encoder", ["gru", pytest.param("mpnet", marks=pytest.mark.slow)])

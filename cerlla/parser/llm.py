@@ -17,7 +17,6 @@ model also takes plain text (the fine-tuned parser's format).
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol, cast
@@ -25,7 +24,7 @@ from urllib.parse import urlsplit
 
 import torch
 
-from cerlla.io import file_digest
+from cerlla.io import build_once, file_digest
 
 if TYPE_CHECKING:
     from openai.types.chat import ChatCompletionMessageParam
@@ -113,18 +112,18 @@ def load_smollm2(progress=print, path: Path | None = None):
         return load_saved(path)
     gguf = smollm2_gguf()
     cached = cache_dir() / f"smollm2-135m-instruct-{short_digest(gguf)}"
-    if not (cached / "config.json").exists():
+
+    def convert(tmp: Path) -> None:
         progress(f"converting {gguf.name} to float32 (once; cached in {cached})")
         model = AutoModelForCausalLM.from_pretrained(gguf.parent, gguf_file=gguf.name, dtype=torch.float32)
         tokenizer = AutoTokenizer.from_pretrained(gguf.parent, gguf_file=gguf.name)
-        tmp = cached.with_name(cached.name + f".tmp{os.getpid()}")
         # Dequantised, these are plain float32 weights: drop the GGUF marker that blocks saving.
         model.hf_quantizer = None  # type: ignore[assignment]  # torch's Module.__setattr__ takes tensors and modules only
         model.config.__dict__.pop("quantization_config", None)
         model.save_pretrained(tmp)
         tokenizer.save_pretrained(tmp)
-        shutil.rmtree(cached, ignore_errors=True)
-        tmp.rename(cached)
+
+    build_once(cached, convert, marker="config.json")
     model = AutoModelForCausalLM.from_pretrained(cached, dtype=torch.float32)
     tokenizer = AutoTokenizer.from_pretrained(cached)
     model.eval()
