@@ -3,6 +3,7 @@
 import contextlib
 import io
 import re
+import shlex
 from pathlib import Path
 
 from cerlla.domain.expression import SYMBOLS, evaluate, parse
@@ -32,3 +33,53 @@ def test_the_quickstarts_expression_over_the_symbols_is_its_expression_over_the_
     symbols = re.search(r'# or over the symbols: "([^"]+)"', code)
     assert words is not None and symbols is not None
     assert evaluate(parse(symbols.group(1), SYMBOLS), load_wvf().symbol_map) == evaluate(parse(words.group(1)))
+
+
+def readme_commands() -> list[list[str]]:
+    """Every ``cerlla`` command line of the README's shell blocks, as argv after ``cerlla``:
+    continuation lines joined, comments dropped, ``&&`` chains and redirections split off."""
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            words = shlex.shlex(line, posix=True, punctuation_chars=True)
+            words.whitespace_split, words.commenters = True, "#"
+            argv: list[str] | None = None
+            for word in list(words) + ["&&"]:
+                if word in ("&&", "||", "|", ";", "<", ">", "2>", "&"):
+                    if argv:
+                        commands.append(argv)
+                    argv = None
+                elif argv is not None:
+                    argv.append(word)
+                elif word == "cerlla" or word.endswith("/bin/cerlla"):
+                    argv = []
+    return commands
+
+
+def test_every_cerlla_command_the_readme_shows_is_one_the_command_line_takes():
+    """Each parses and makes its command's config (whose checks refuse bad values and names)."""
+    from cerlla.ablation import variant_flags
+    from cerlla.cli import build_parser
+    from cerlla.config import config_from_args
+
+    commands = readme_commands()
+    assert len(commands) >= 20 and ["learn", "--out", "runs/learn"] in commands
+    parser = build_parser()
+    for argv in commands:
+        try:
+            args = parser.parse_args(argv)
+            config = config_from_args(args._config_cls, args)
+        except (SystemExit, ValueError) as err:
+            raise AssertionError(f"the README's `cerlla {shlex.join(argv)}` is refused: {err}") from None
+        if argv[0] == "ablation" and config.variants:            # checked as the ablation starts
+            assert set(config.variants.split(",")) <= variant_flags().keys(), argv
+
+
+def test_the_agents_example_imports_what_it_uses():
+    block = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)[1]
+    imports = [line for line in block.splitlines() if line.startswith("from cerlla")]
+    assert imports
+    names: dict = {}
+    exec("\n".join(imports), names)
+    used = set(re.findall(r"\b([a-z_]+_agent)\(", README.read_text()))
+    assert used and used <= names.keys()
