@@ -44,9 +44,9 @@ def run_tasks(cfg: TasksConfig) -> None:
     if cfg.json:
         print(json.dumps([t.to_json() for t in tasks]))
         return
-    width = max(len(t.instruction) for t in tasks)
+    width = max(len("instruction"), *(len(t.instruction) for t in tasks))
     shown = [t.expression or "(goals)" for t in tasks]
-    column = max(len(e) for e in shown)
+    column = max(len("expression"), *(len(e) for e in shown))
     print(f"{'#':>4}  {'instruction':<{width}}  {'expression':<{column}}  goals")
     for i, (t, expression) in enumerate(zip(tasks, shown)):
         print(f"{i:>4}  {t.instruction:<{width}}  {expression:<{column}}  {len(t.goals):>2} object{'s' if len(t.goals) > 1 else ''}")

@@ -19,7 +19,7 @@ from cerlla.domain.extended import (
     instances,
     split,
 )
-from cerlla.domain.families import TaskFileError, family_tasks, load_tasks, split_tasks
+from cerlla.domain.families import TaskFileError, family_spec, family_tasks, load_tasks, split_tasks
 from cerlla.domain.tasks import TASKS, Task, expression_of_goals
 
 
@@ -123,6 +123,12 @@ def test_a_task_file_with_goals_and_expressions_loads(tmp_path):
     ('{"instruction": "x", "goals": [', "line 2: not valid JSON"),
     ({"instruction": "fetch a red key", "goals": [["blue", "key"]]}, "line 2: 'fetch a red key' is also at line 1 "
                                                                      "with another goal set"),
+    ('{"instruction": "x", "goals": [["red", "box"]], "goals": [["blue", "key"]]}',
+     "line 2: key 'goals' given twice in one object"),
+    ({"instruction": "x\u0000y", "goals": [["red", "box"]]}, "line 2: .* holds the control character '\\\\x00'"),
+    ({"instruction": "x", "expression": "red and box"}, "line 2: .*write 'and' as &"),
+    ({"instruction": "x", "expression": "not red"}, "line 2: .*expected red, green, .*, box; write 'not' as ~"),
+    ({"instruction": "x", "expression": "RED & box"}, "line 2: .*names are lower case: 'red'"),
 ])
 def test_every_bad_entry_names_its_line_and_problem(tmp_path, line, message):
     path = write_lines(tmp_path / "bad.jsonl", [{"instruction": "fetch a red key", "goals": [["red", "key"]]}, line])
@@ -142,6 +148,32 @@ def test_bad_files_are_named(tmp_path):
     (tmp_path / "entry.json").write_text(json.dumps([{"instruction": "x", "goals": [["red", "key"]]}, {"x": 1}]))
     with pytest.raises(TaskFileError, match="entry 2: unknown key 'x'"):
         load_tasks(tmp_path / "entry.json")
+
+
+def test_files_as_editors_save_them_load_or_say_how_to_mend_them(tmp_path):
+    """A byte-order mark, an upper-case .JSON, a list in a .txt file and ``"goals": null`` beside an
+    expression load; a pretty-printed object in a JSONL file, bytes that are not UTF-8 and a
+    misspelt family's name are refused with what to do."""
+    entry = {"instruction": "get a red box", "goals": [["red", "box"]]}
+    (tmp_path / "bom.jsonl").write_bytes(b"\xef\xbb\xbf" + json.dumps(entry).encode() + b"\r\n")
+    (tmp_path / "upper.JSON").write_text(json.dumps([entry]))
+    (tmp_path / "list.txt").write_text(json.dumps([entry], indent=2))
+    for name in ("bom.jsonl", "upper.JSON", "list.txt"):
+        assert [t.goals for t in load_tasks(tmp_path / name)] == [[("red", "box")]], name
+    (tmp_path / "null.jsonl").write_text(json.dumps({"instruction": "a key", "goals": None, "expression": "key"}))
+    assert len(load_tasks(tmp_path / "null.jsonl")[0].goals) == 6
+    (tmp_path / "pretty.jsonl").write_text(json.dumps(entry, indent=2))
+    with pytest.raises(TaskFileError, match="one JSON object over several lines; JSONL holds one whole object a line"):
+        load_tasks(tmp_path / "pretty.jsonl")
+    (tmp_path / "latin1.jsonl").write_bytes(json.dumps(entry).encode() + b"\n" + "caf\u00e9".encode("latin-1"))
+    with pytest.raises(TaskFileError, match="latin1.jsonl, line 2: not UTF-8"):
+        load_tasks(tmp_path / "latin1.jsonl")
+    (tmp_path / "wide.jsonl").write_bytes(json.dumps(entry).encode("utf-16"))
+    with pytest.raises(TaskFileError, match="line 1: not UTF-8 .*looks like UTF-16"):
+        load_tasks(tmp_path / "wide.jsonl")
+    with pytest.raises(TaskFileError, match="unknown family 'papr' \\(did you mean 'paper'\\?\\)"):
+        family_tasks("papr")
+    assert family_spec("papr") == "papr" and family_spec("mine.jsonl").endswith("/mine.jsonl")
 
 
 @settings(max_examples=300, deadline=None)

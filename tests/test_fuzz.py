@@ -530,24 +530,26 @@ def check_state(path: Path, file: FuzzFile) -> str:
 TASK_OF = {t.instruction: t for t in TASKS}
 BAD_ENTRIES = ({"other": 1}, {"instruction": ""}, {"instruction": " \u2028 "}, {"instruction": 3}, {"instruction": None},
                {"goals": []}, {"goals": "red key"}, {"goals": [["red"]]}, {"goals": [["pink", "key"]]}, {"goals": [["red", "car"]]},
-               {"goals": [[1, 2]]}, {"goals": [["red", "key"], "x"]}, {"goals": None}, {"goals": {}},
+               {"goals": [[1, 2]]}, {"goals": [["red", "key"], "x"]}, {"goals": {}},
                {"expression": 5}, {"expression": []}, {"expression": True}, {"expression": "red & ~red"},
                {"expression": "key & ball"}, {"expression": "Symbol_0"}, {"expression": "red &"}, {"expression": "(red"})
 """Fields that make any task entry bad (put into a valid one)."""
 
 
 def task_entry(rng: random.Random, task=None) -> dict:
-    """A valid task entry: by goals, by expression (printed anew), by both, or by goals beside a
-    null expression."""
+    """A valid task entry: by goals, by expression (printed anew), by both, by goals beside a
+    null expression, or by an expression beside null goals."""
     task = task or rng.choice(TASKS)
     entry: dict = {"instruction": spaced(task.instruction, rng)}
-    form = rng.randrange(4)
-    if form != 1:
+    form = rng.randrange(5)
+    if form in (0, 2, 3):
         entry["goals"] = rng.sample([list(g) for g in task.goals], len(task.goals))
-    if form in (1, 2):
+    if form in (1, 2, 4):
         entry["expression"] = render(parse(task.expression), rng, 0.1)[0]
     if form == 3:
         entry["expression"] = None
+    if form == 4:
+        entry["goals"] = None
     return entry
 
 
@@ -563,7 +565,8 @@ def task_line(rng: random.Random, valid: list[str], number: int) -> Line:
     if roll < 0.6:
         return json_line({**entry, **rng.choice(BAD_ENTRIES)}, BAD, rng)
     if roll < 0.65:
-        return json_line({"instruction": entry["instruction"], **rng.choice(({}, {"expression": None}))}, BAD, rng)
+        return json_line({"instruction": entry["instruction"], **rng.choice(({}, {"expression": None}, {"goals": None},
+                                                                   {"goals": None, "expression": None}))}, BAD, rng)
     if roll < 0.72:
         if rng.random() < 0.5:
             return json_line({"instruction": a.instruction, "goals": [list(g) for g in a.goals], "expression": b.expression},
@@ -588,14 +591,14 @@ def jsonl_tasks_file(rng: random.Random) -> FuzzFile:
 
 def json_tasks_file(rng: random.Random) -> FuzzFile:
     """A JSON task file: a list of 0-6 entries as :func:`task_line` makes them, or (one in five)
-    broken as a whole: cut short, not a list, behind a byte-order mark, garbage, nesting deeper than
-    the decoder goes, an integer too long."""
+    broken as a whole: cut short, not a list, garbage, nesting deeper than the decoder goes, an
+    integer too long.  One whole file in ten stands behind a byte-order mark, which is read past."""
     valid: list[str] = []
     entries = [line for line in (task_line(rng, valid, n) for n in range(rng.randint(0, 6))) if line.value is not NO_VALUE]
     text = json.dumps([line.value for line in entries], ensure_ascii=rng.random() < 0.5, indent=rng.choice((None, 1)))
     if rng.random() < 0.8:
-        return FuzzFile(entries, text.encode())
-    broken = (text[:rng.randint(0, len(text) - 1)].encode(), json.dumps({"tasks": text}).encode(), b"\xef\xbb\xbf" + text.encode(),
+        return FuzzFile(entries, (b"\xef\xbb\xbf" if rng.random() < 0.1 else b"") + text.encode())
+    broken = (text[:rng.randint(0, len(text) - 1)].encode(), json.dumps({"tasks": text}).encode(),
               rng.randbytes(rng.randint(1, 40)), b"[" * rng.randint(500, 5000), b"[" + b"7" * 5000 + b"]")
     return FuzzFile(entries, rng.choice(broken), corrupt=True)
 
@@ -617,7 +620,7 @@ def check_tasks(path: Path, file: FuzzFile) -> str:
         elif where[1]:
             assert tags[int(where[2]) - 1] in (BAD, UNKNOWN, TORN), message
         else:
-            assert "cannot be read: 'utf-8' codec can't decode" in message and {UNKNOWN, TORN} & set(tags), message
+            raise AssertionError(f"names no line of a file that is not broken as a whole: {message}") from err
         return "TaskFileError"
     assert not file.corrupt and BAD not in tags and TORN not in tags, tags
     if UNKNOWN not in tags:

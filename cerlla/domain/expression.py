@@ -31,6 +31,8 @@ SYMBOLS: tuple[str, ...] = tuple(f"Symbol_{i}" for i in range(NUM_SYMBOLS))
 
 OPERANDS: frozenset[str] = frozenset(SYMBOLS) | frozenset(ATTRIBUTES)
 MAX_LENGTH = 512
+WORD_OPERATORS = {"and": "write 'and' as &", "or": "write 'or' as |", "not": "write 'not' as ~"}
+"""The operators spelt as words, which the grammar writes as symbols: the hint an error gives."""
 """Longest accepted input, in characters (a 10-symbol task needs under 100)."""
 MAX_DEPTH = 64
 """Deepest accepted nesting of parentheses and negations."""
@@ -150,9 +152,19 @@ class _Parser:
             self.fail(f"dangling operator {prev!r}: the input ends where an operand was expected"
                       if prev else "empty expression", pos)
         if tok not in self.operands:
-            expected = "Symbol_0..Symbol_8" + (" or an attribute name" if set(ATTRIBUTES) & self.operands else "")
-            self.fail(f"unknown symbol {tok!r} (expected {expected})", pos)
+            self.fail(f"unknown symbol {tok!r} ({self.expected(tok)})", pos)
         return Var(tok)
+
+    def expected(self, tok: str) -> str:
+        """What an operand may be here, with a hint where ``tok`` is a near miss."""
+        names = [*(["Symbol_0..Symbol_8"] if set(SYMBOLS) <= self.operands else []),
+                 *(a for a in ATTRIBUTES if a in self.operands)]
+        hint = ""
+        if tok.lower() in WORD_OPERATORS:
+            hint = f"; {WORD_OPERATORS[tok.lower()]}"
+        elif tok.lower() in self.operands:
+            hint = f"; names are lower case: {tok.lower()!r}"
+        return f"expected {', '.join(names)}{hint}"
 
     def parse(self) -> Expr:
         node = self.expression(0)
@@ -160,7 +172,8 @@ class _Parser:
         if tok == ")":
             self.fail("unbalanced parenthesis: ')' closes nothing", pos)
         if tok:
-            self.fail(f"unexpected {tok!r} after a complete expression", pos)
+            hint = f" ({WORD_OPERATORS[tok.lower()]})" if tok.lower() in WORD_OPERATORS else ""
+            self.fail(f"unexpected {tok!r} after a complete expression{hint}", pos)
         return node
 
 

@@ -1,7 +1,8 @@
 """Task families: the paper's 162, the extended family, or a file a user brings.
 
-A task file is JSON (a list of objects) or JSONL (one object a line).  Each
-entry is ``{"instruction": str, "goals": [[colour, type], ...]}`` or
+A task file is JSON (a list of objects: a ``.json`` file, or any file whose
+text begins with ``[``) or JSONL (one object a line), in UTF-8 (a byte-order
+mark is allowed).  Each entry is ``{"instruction": str, "goals": [[colour, type], ...]}`` or
 ``{"instruction": str, "expression": str}`` (over attribute names, e.g.
 ``"~yellow & box"``), or both when they agree.  Every bad entry raises a
 :class:`TaskFileError` that names the file, the line (JSONL) or entry number
@@ -10,7 +11,9 @@ entry is ``{"instruction": str, "goals": [[colour, type], ...]}`` or
 
 from __future__ import annotations
 
+import difflib
 import json
+import unicodedata
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +25,21 @@ from cerlla.domain.tasks import TASKS, Task, tasks_by_numbers
 SPLITS = ("all", "half", "forms", "words", "random")
 """How a family's tasks divide into training and held-out ones (:func:`split_tasks`)."""
 ENTRY_KEYS = frozenset({"instruction", "goals", "expression"})
+FAMILIES = ("paper", "extended")
+"""The families a name gives; anything else is the path of a task file."""
 
 
 def family_spec(spec: str) -> str:
     """``spec`` as a run records it: a family's name as is, a task file's path made absolute, so
     that the run's record names the same file when it is read from another directory."""
-    return spec if spec in ("paper", "extended") else str(Path(spec).absolute())
+    return spec if spec in FAMILIES or _meant_as_a_name(spec) else str(Path(spec).absolute())
+
+
+def _meant_as_a_name(spec: str) -> bool:
+    """Whether ``spec`` reads as a family's name rather than a path: no such file, no suffix, no
+    folder (``papr``): :func:`family_tasks` names the families for it."""
+    path = Path(spec)
+    return not path.exists() and not path.suffix and len(path.parts) == 1
 
 
 class TaskFileError(ValueError):
@@ -45,11 +57,15 @@ def task_of_entry(entry, where: str) -> Task:
     instruction = entry.get("instruction")
     if not isinstance(instruction, str) or not instruction.strip():
         raise TaskFileError(f"{where}: \"instruction\" must be a non-empty string")
-    if "goals" not in entry and entry.get("expression") is None:       # "expression": null is no expression
+    control = next((c for c in instruction if unicodedata.category(c) == "Cc" and not c.isspace()), None)
+    if control is not None:
+        raise TaskFileError(f"{where}: the instruction {instruction!r} holds the control character {control!r}")
+    goals = entry.get("goals")                                           # null is no goals, as for an expression
+    if goals is None and entry.get("expression") is None:
         raise TaskFileError(f"{where}: {instruction!r} has neither \"goals\" nor \"expression\"")
     mask = None
-    if "goals" in entry:
-        mask = goal_mask_of(entry["goals"], f"{where} ({instruction!r})")
+    if goals is not None:
+        mask = goal_mask_of(goals, f"{where} ({instruction!r})")
     expression = entry.get("expression")
     if expression is not None:
         if not isinstance(expression, str):
@@ -84,13 +100,27 @@ def goal_mask_of(goals, where: str = "goals") -> int:
     return mask
 
 
+class _RepeatedKey(ValueError):
+    """A key given twice in one JSON object (which plain ``json.loads`` settles, in silence, for the last)."""
+
+
+def _object_of_pairs(pairs: list[tuple[str, object]]) -> dict:
+    keys = [key for key, _ in pairs]
+    repeated = next((key for key in keys if keys.count(key) > 1), None)
+    if repeated is not None:
+        raise _RepeatedKey(f"key {repeated!r} given twice in one object")
+    return dict(pairs)
+
+
 def _decode(text: str, path: Path, number: int | None = None):
     """The JSON value of ``text`` (line ``number`` of a JSONL file, or a whole JSON file), or a
-    :class:`TaskFileError` naming the file and line: not JSON, an integer too long to convert, or
-    lists and objects nested deeper than the decoder goes."""
+    :class:`TaskFileError` naming the file and line: not JSON, a key given twice in one object, an
+    integer too long to convert, or lists and objects nested deeper than the decoder goes."""
     line: int | None
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_object_of_pairs)
+    except _RepeatedKey as err:
+        raise TaskFileError(f"{path}{'' if number is None else f', line {number}'}: {err}") from None
     except json.JSONDecodeError as err:
         problem, line = err.msg, number or err.lineno
     except RecursionError:
@@ -104,22 +134,24 @@ def load_tasks(path: str | Path) -> list[Task]:
     """The tasks of a JSON or JSONL task file, in file order; an exact repeat of an entry is
     kept once, an instruction given two different goal sets is an error."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise TaskFileError(f"{path}: no such task file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise TaskFileError(f"{path}: cannot be read: {err}") from None
+    text = _read_text(path)
     entries: list[tuple[str, object]] = []
-    if path.suffix == ".json":
+    if path.suffix.lower() == ".json" or text.lstrip().startswith("[") and _one_value(text):
         data = _decode(text, path)
         if not isinstance(data, list):
             raise TaskFileError(f"{path}: a .json task file holds a list of tasks, got {type(data).__name__}")
         entries = [(f"{path}, entry {n}", entry) for n, entry in enumerate(data, start=1)]
     else:
-        for number, line in enumerate(text.split("\n"), start=1):     # not splitlines: U+2028 may be in a string
+        lines = text.split("\n")                                       # not splitlines: U+2028 may be in a string
+        for number, line in enumerate(lines, start=1):
             if line.strip():
-                entries.append((f"{path}, line {number}", _decode(line, path, number)))
+                try:
+                    entries.append((f"{path}, line {number}", _decode(line, path, number)))
+                except TaskFileError:
+                    if not entries and sum(1 for line in lines if line.strip()) > 1 and _one_value(text):
+                        raise TaskFileError(f"{path}: holds one JSON object over several lines; JSONL holds one "
+                                            "whole object a line (or give a list of objects in a .json file)") from None
+                    raise
     tasks: dict[str, tuple[Task, str]] = {}
     for where, entry in entries:
         task = task_of_entry(entry, where)
@@ -135,15 +167,48 @@ def load_tasks(path: str | Path) -> list[Task]:
     return [task for task, _ in tasks.values()]
 
 
+def _one_value(text: str) -> bool:
+    """Whether ``text`` is one JSON value (a list in a file not named .json; a pretty-printed object
+    in a JSONL file)."""
+    try:
+        json.loads(text)
+    except (ValueError, RecursionError):
+        return False
+    return True
+
+
+def _read_text(path: Path) -> str:
+    """A task file's text, UTF-8 with or without a byte-order mark, or a :class:`TaskFileError`
+    naming the file and the problem (for bytes that are not UTF-8, their line)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise TaskFileError(f"{path}: no such task file") from None
+    except OSError as err:
+        raise TaskFileError(f"{path}: cannot be read: {err.strerror or err}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        wide = " (it looks like UTF-16: save it as UTF-8)" if data[:2] in (b"\xff\xfe", b"\xfe\xff") else ""
+        line = data[:err.start].count(b"\n") + 1
+        raise TaskFileError(f"{path}, line {line}: not UTF-8 (byte {data[err.start]:#04x}){wide}") from None
+
+
 def family_tasks(spec: str) -> list[Task]:
     """The tasks of a family: ``paper`` (the 162), ``extended`` (:mod:`cerlla.domain.extended`),
-    or the path of a task file."""
+    or the path of a task file; a name that is neither, and no file, is a :class:`TaskFileError`
+    that names the families."""
     if spec == "paper":
         return list(TASKS)
     if spec == "extended":
         from cerlla.domain.extended import generate
 
         return [g.task for g in generate()]
+    if _meant_as_a_name(spec):
+        close = difflib.get_close_matches(spec.lower(), FAMILIES, n=1)
+        guess = f" (did you mean {close[0]!r}?)" if close else ""
+        raise TaskFileError(f"unknown family {spec!r}{guess}: expected {' or '.join(map(repr, FAMILIES))}, "
+                            "or the path of a JSON/JSONL task file")
     return load_tasks(spec)
 
 
