@@ -185,8 +185,8 @@ def build_once(target: Path, build: Callable[[Path], None], marker: str) -> Path
     The first asker builds while the others wait on a lock file beside ``target``; it fills a
     private folder and renames it into place, so a killed build leaves no half folder and
     ``marker`` (a file relative to ``target``) appears only with the whole.  A ``target``
-    without its marker (an older, interrupted build) is removed and built again; a whole one
-    is never touched, so a process reading it is safe.
+    without its marker (an older, interrupted build) is removed and built again, and so are the
+    private folders of killed builds; a whole one is never touched, so a process reading it is safe.
     """
     if (target / marker).exists():
         return target
@@ -195,7 +195,8 @@ def build_once(target: Path, build: Callable[[Path], None], marker: str) -> Path
         fcntl.flock(lock, fcntl.LOCK_EX)
         if (target / marker).exists():  # built while this process waited
             return target
-        shutil.rmtree(target, ignore_errors=True)
+        for stale in [target, *target.parent.glob(f"{target.name}.*.tmp")]:  # a killed build's: no one else builds
+            shutil.rmtree(stale, ignore_errors=True)
         tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{target.name}.", suffix=".tmp"))
         try:
             build(tmp)

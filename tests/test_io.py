@@ -51,8 +51,11 @@ def test_a_folder_without_its_marker_is_built_again_and_a_whole_one_is_left_alon
     target, log = tmp_path / "model", tmp_path / "builds.log"
     target.mkdir()
     (target / "weights.bin").write_bytes(b"half")  # an older build, cut off before its marker
+    (tmp_path / "model.x1y2.tmp").mkdir()          # the private folder of a build killed mid-way
+    (tmp_path / "model.x1y2.tmp" / "weights.bin").write_bytes(b"half")
     build_once(target, _slow_build(log), marker="config.json")
     assert len((target / "weights.bin").read_bytes()) == 100_000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["builds.log", "model", "model.lock"]
     build_once(target, _slow_build(log), marker="config.json")
     assert log.read_text() == "built\n"
 
