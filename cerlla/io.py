@@ -195,9 +195,12 @@ def build_once(target: Path, build: Callable[[Path], None], marker: str) -> Path
         fcntl.flock(lock, fcntl.LOCK_EX)
         if (target / marker).exists():  # built while this process waited
             return target
-        for stale in [target, *target.parent.glob(f"{target.name}.*.tmp")]:  # a killed build's: no one else builds
+        if target.exists():
+            shutil.rmtree(target)
+        # Killed builds' private folders (and the older code's X.tmp, X.tmp<pid>): no one else builds now.
+        for stale in [*target.parent.glob(f"{target.name}.build-*"), *target.parent.glob(f"{target.name}.tmp*")]:
             shutil.rmtree(stale, ignore_errors=True)
-        tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{target.name}.", suffix=".tmp"))
+        tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f"{target.name}.build-"))
         try:
             build(tmp)
             if not (tmp / marker).exists():

@@ -69,6 +69,8 @@ def test_paper_examples_parse():
     ("Symbol_1 and Symbol_2", "unexpected 'and' after a complete expression (write 'and' as &)", 9),
     ("not Symbol_1", "unknown symbol 'not' (expected Symbol_0..Symbol_8; write 'not' as ~)", 0),
     ("symbol_1", "unknown symbol 'symbol_1' (expected Symbol_0..Symbol_8)", 0),
+    ("Symbol_2 & (Symbol_1 or Symbol_3)", "unexpected 'or' (write 'or' as |)", 21),
+    ("(Symbol_1 Symbol_2)", "unexpected 'Symbol_2': an operator or the ')' of '(' at position 0 was expected", 10),
 ])
 def test_bad_input_names_problem_and_position(text, problem, position):
     with pytest.raises(ExpressionError) as err:

@@ -168,6 +168,16 @@ def test_files_as_editors_save_them_load_or_say_how_to_mend_them(tmp_path):
     (tmp_path / "latin1.jsonl").write_bytes(json.dumps(entry).encode() + b"\n" + "caf\u00e9".encode("latin-1"))
     with pytest.raises(TaskFileError, match="latin1.jsonl, line 2: not UTF-8"):
         load_tasks(tmp_path / "latin1.jsonl")
+    (tmp_path / "bom-latin1.jsonl").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "latin1.jsonl").read_bytes())
+    with pytest.raises(TaskFileError, match="line 2: not UTF-8 \\(byte 0xe9\\)"):
+        load_tasks(tmp_path / "bom-latin1.jsonl")
+    (tmp_path / "typo.txt").write_text(json.dumps([entry, entry], indent=1).replace("}\n]", "},\n]"))
+    with pytest.raises(TaskFileError, match="typo.txt, line 1: .*over several lines, the file breaks at line 20"):
+        load_tasks(tmp_path / "typo.txt")
+    (tmp_path / "twice.json").write_text('[{"instruction": "x", "goals": [["red", "box"]]}, '
+                                         '{"instruction": "y", "goals": [["red", "box"]], "goals": [["red", "key"]]}]')
+    with pytest.raises(TaskFileError, match="twice.json, entry 2: key 'goals' given twice"):
+        load_tasks(tmp_path / "twice.json")
     (tmp_path / "wide.jsonl").write_bytes(json.dumps(entry).encode("utf-16"))
     with pytest.raises(TaskFileError, match="line 1: not UTF-8 .*looks like UTF-16"):
         load_tasks(tmp_path / "wide.jsonl")

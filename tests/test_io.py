@@ -51,11 +51,13 @@ def test_a_folder_without_its_marker_is_built_again_and_a_whole_one_is_left_alon
     target, log = tmp_path / "model", tmp_path / "builds.log"
     target.mkdir()
     (target / "weights.bin").write_bytes(b"half")  # an older build, cut off before its marker
-    (tmp_path / "model.x1y2.tmp").mkdir()          # the private folder of a build killed mid-way
-    (tmp_path / "model.x1y2.tmp" / "weights.bin").write_bytes(b"half")
+    for stale in ("model.build-x1y2", "model.tmp", "model.tmp4242"):   # folders of builds killed mid-way
+        (tmp_path / stale).mkdir()
+        (tmp_path / stale / "weights.bin").write_bytes(b"half")
+    (tmp_path / "model.v2.build-abc").mkdir()      # another cache's build under way: not this one's
     build_once(target, _slow_build(log), marker="config.json")
     assert len((target / "weights.bin").read_bytes()) == 100_000
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["builds.log", "model", "model.lock"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["builds.log", "model", "model.lock", "model.v2.build-abc"]
     build_once(target, _slow_build(log), marker="config.json")
     assert log.read_text() == "built\n"
 

@@ -35,21 +35,22 @@ def test_the_quickstarts_expression_over_the_symbols_is_its_expression_over_the_
     assert evaluate(parse(symbols.group(1), SYMBOLS), load_wvf().symbol_map) == evaluate(parse(words.group(1)))
 
 
-def readme_commands() -> list[list[str]]:
+def readme_commands(text: str | None = None) -> list[list[str]]:
     """Every ``cerlla`` command line of the README's shell blocks, as argv after ``cerlla``:
     continuation lines joined, comments dropped, ``&&`` chains and redirections split off."""
     commands = []
-    for block in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S):
+    for block in re.findall(r"```bash\n(.*?)```", README.read_text() if text is None else text, re.S):
         for line in block.replace("\\\n", " ").splitlines():
             words = shlex.shlex(line, posix=True, punctuation_chars=True)
             words.whitespace_split, words.commenters = True, "#"
             argv: list[str] | None = None
-            for word in list(words) + ["&&"]:
-                if word in ("&&", "||", "|", ";", "<", ">", "2>", "&"):
+            tokens = list(words) + ["&&"]
+            for word, after in zip(tokens, tokens[1:] + [""]):
+                if set(word) <= set("&|;<>()"):                  # an operator or a redirection ends a command
                     if argv:
                         commands.append(argv)
                     argv = None
-                elif argv is not None:
+                elif argv is not None and not (word.isdigit() and after[:1] in "<>"):   # the 2 of 2>&1
                     argv.append(word)
                 elif word == "cerlla" or word.endswith("/bin/cerlla"):
                     argv = []
@@ -57,13 +58,17 @@ def readme_commands() -> list[list[str]]:
 
 
 def test_every_cerlla_command_the_readme_shows_is_one_the_command_line_takes():
-    """Each parses and makes its command's config (whose checks refuse bad values and names)."""
+    """Each parses and makes its command's config; an experiment's flags for its trials and an
+    ablation's variants are checked as those commands check them before they start."""
     from cerlla.ablation import variant_flags
     from cerlla.cli import build_parser
     from cerlla.config import config_from_args
+    from cerlla.experiments import extra_args
 
     commands = readme_commands()
     assert len(commands) >= 20 and ["learn", "--out", "runs/learn"] in commands
+    assert readme_commands("```bash\ncerlla learn --out r 2>&1 | tee log && cerlla tasks >> x\n```") == [
+        ["learn", "--out", "r"], ["tasks"]]
     parser = build_parser()
     for argv in commands:
         try:
@@ -71,8 +76,11 @@ def test_every_cerlla_command_the_readme_shows_is_one_the_command_line_takes():
             config = config_from_args(args._config_cls, args)
         except (SystemExit, ValueError) as err:
             raise AssertionError(f"the README's `cerlla {shlex.join(argv)}` is refused: {err}") from None
-        if argv[0] == "ablation" and config.variants:            # checked as the ablation starts
+        if argv[0] == "ablation" and config.variants:
             assert set(config.variants.split(",")) <= variant_flags().keys(), argv
+        if argv[0] == "experiment":
+            for agent in ("cerlla", "baseline"):
+                extra_args(config, agent)
 
 
 def test_the_agents_example_imports_what_it_uses():

@@ -31,11 +31,11 @@ SYMBOLS: tuple[str, ...] = tuple(f"Symbol_{i}" for i in range(NUM_SYMBOLS))
 
 OPERANDS: frozenset[str] = frozenset(SYMBOLS) | frozenset(ATTRIBUTES)
 MAX_LENGTH = 512
-WORD_OPERATORS = {"and": "write 'and' as &", "or": "write 'or' as |", "not": "write 'not' as ~"}
-"""The operators spelt as words, which the grammar writes as symbols: the hint an error gives."""
 """Longest accepted input, in characters (a 10-symbol task needs under 100)."""
 MAX_DEPTH = 64
 """Deepest accepted nesting of parentheses and negations."""
+WORD_OPERATORS = {"and": "write 'and' as &", "or": "write 'or' as |", "not": "write 'not' as ~"}
+"""The operators spelt as words, which the grammar writes as symbols: the hint an error gives."""
 
 
 class ExpressionError(ValueError):
@@ -138,6 +138,10 @@ class _Parser:
             self.open_parens += 1
             node = self.expression(depth + 1)
             close, cpos = self.take()
+            if close.lower() in WORD_OPERATORS:
+                self.fail(f"unexpected {close!r} ({WORD_OPERATORS[close.lower()]})", cpos)
+            if close and close != ")":
+                self.fail(f"unexpected {close!r}: an operator or the ')' of '(' at position {pos} was expected", cpos)
             if close != ")":
                 self.fail(f"unbalanced parenthesis: '(' at position {pos} is never closed", cpos)
             self.open_parens -= 1

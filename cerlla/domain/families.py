@@ -11,6 +11,7 @@ mark is allowed).  Each entry is ``{"instruction": str, "goals": [[colour, type]
 
 from __future__ import annotations
 
+import codecs
 import difflib
 import json
 import unicodedata
@@ -51,6 +52,8 @@ def task_of_entry(entry, where: str) -> Task:
     if not isinstance(entry, dict):
         raise TaskFileError(f"{where}: expected an object with \"instruction\" and \"goals\" or \"expression\", "
                             f"got {type(entry).__name__}")
+    if isinstance(entry, _Object) and entry.repeated:
+        raise TaskFileError(f"{where}: key {entry.repeated[0]!r} given twice in one object")
     unknown = sorted(set(entry) - ENTRY_KEYS)
     if unknown:
         raise TaskFileError(f"{where}: unknown key {unknown[0]!r} (expected instruction, goals, expression)")
@@ -100,27 +103,31 @@ def goal_mask_of(goals, where: str = "goals") -> int:
     return mask
 
 
-class _RepeatedKey(ValueError):
-    """A key given twice in one JSON object (which plain ``json.loads`` settles, in silence, for the last)."""
+class _Object(dict):
+    """A JSON object of a task file, with the keys it gave more than once (which plain
+    ``json.loads`` settles, in silence, for the last): :func:`task_of_entry` refuses them."""
+
+    repeated: tuple[str, ...] = ()
 
 
-def _object_of_pairs(pairs: list[tuple[str, object]]) -> dict:
-    keys = [key for key, _ in pairs]
-    repeated = next((key for key in keys if keys.count(key) > 1), None)
-    if repeated is not None:
-        raise _RepeatedKey(f"key {repeated!r} given twice in one object")
-    return dict(pairs)
+def _object_of_pairs(pairs: list[tuple[str, object]]) -> _Object:
+    obj = _Object(pairs)
+    if len(obj) < len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                obj.repeated += (key,)
+            seen.add(key)
+    return obj
 
 
 def _decode(text: str, path: Path, number: int | None = None):
     """The JSON value of ``text`` (line ``number`` of a JSONL file, or a whole JSON file), or a
-    :class:`TaskFileError` naming the file and line: not JSON, a key given twice in one object, an
-    integer too long to convert, or lists and objects nested deeper than the decoder goes."""
+    :class:`TaskFileError` naming the file and line: not JSON, an integer too long to convert, or
+    lists and objects nested deeper than the decoder goes."""
     line: int | None
     try:
         return json.loads(text, object_pairs_hook=_object_of_pairs)
-    except _RepeatedKey as err:
-        raise TaskFileError(f"{path}{'' if number is None else f', line {number}'}: {err}") from None
     except json.JSONDecodeError as err:
         problem, line = err.msg, number or err.lineno
     except RecursionError:
@@ -130,30 +137,57 @@ def _decode(text: str, path: Path, number: int | None = None):
     raise TaskFileError(f"{path}{'' if line is None else f', line {line}'}: not valid JSON: {problem}")
 
 
+def _entries(text: str, path: Path) -> list[tuple[str, object]]:
+    """``(where, JSON value)`` of each entry: of the list a ``.json`` file holds, or any file whose
+    first line opens a value that goes on past it (a pretty-printed list); else of each line not
+    blank (JSONL).  A pretty-printed object is refused with what JSONL wants; a multi-line value
+    with a mistake, with the line of its first line and the line where the whole breaks."""
+    lines = text.split("\n")                                   # not splitlines: U+2028 may be in a string
+    jsonl = [(f"{path}, line {number}", line, number) for number, line in enumerate(lines, start=1) if line.strip()]
+    if path.suffix.lower() == ".json":
+        data = _decode(text, path)
+    elif jsonl and _opens_a_value(jsonl[0][1]):
+        try:
+            data = json.loads(text, object_pairs_hook=_object_of_pairs)
+        except json.JSONDecodeError as whole:
+            try:
+                _decode(jsonl[0][1], path, jsonl[0][2])
+            except TaskFileError as err:
+                raise TaskFileError(f"{err}; read as one JSON value over several lines, the file breaks at line "
+                                    f"{whole.lineno}: {whole.msg}") from None
+            raise
+        except (ValueError, RecursionError):
+            data = None
+        if isinstance(data, dict):
+            raise TaskFileError(f"{path}: holds one JSON object over several lines; JSONL holds one whole "
+                                "object a line (or give a list of objects in a .json file)")
+    else:
+        data = None
+    if data is None and path.suffix.lower() != ".json":
+        return [(where, _decode(line, path, number)) for where, line, number in jsonl]
+    if not isinstance(data, list):
+        raise TaskFileError(f"{path}: a .json task file holds a list of tasks, got {type(data).__name__}")
+    return [(f"{path}, entry {n}", entry) for n, entry in enumerate(data, start=1)]
+
+
+def _opens_a_value(line: str) -> bool:
+    """Whether ``line`` begins a JSON value that the line does not end (the first line of a
+    pretty-printed list or object), not a whole value nor a mistake within the line."""
+    try:
+        json.loads(line)
+    except json.JSONDecodeError as err:
+        return err.pos >= len(line.rstrip())
+    except (ValueError, RecursionError):
+        return False
+    return False
+
+
 def load_tasks(path: str | Path) -> list[Task]:
     """The tasks of a JSON or JSONL task file, in file order; an exact repeat of an entry is
     kept once, an instruction given two different goal sets is an error."""
     path = Path(path)
-    text = _read_text(path)
-    entries: list[tuple[str, object]] = []
-    if path.suffix.lower() == ".json" or text.lstrip().startswith("[") and _one_value(text):
-        data = _decode(text, path)
-        if not isinstance(data, list):
-            raise TaskFileError(f"{path}: a .json task file holds a list of tasks, got {type(data).__name__}")
-        entries = [(f"{path}, entry {n}", entry) for n, entry in enumerate(data, start=1)]
-    else:
-        lines = text.split("\n")                                       # not splitlines: U+2028 may be in a string
-        for number, line in enumerate(lines, start=1):
-            if line.strip():
-                try:
-                    entries.append((f"{path}, line {number}", _decode(line, path, number)))
-                except TaskFileError:
-                    if not entries and sum(1 for line in lines if line.strip()) > 1 and _one_value(text):
-                        raise TaskFileError(f"{path}: holds one JSON object over several lines; JSONL holds one "
-                                            "whole object a line (or give a list of objects in a .json file)") from None
-                    raise
     tasks: dict[str, tuple[Task, str]] = {}
-    for where, entry in entries:
+    for where, entry in _entries(_read_text(path), path):
         task = task_of_entry(entry, where)
         if task.instruction in tasks:
             first, first_where = tasks[task.instruction]
@@ -167,16 +201,6 @@ def load_tasks(path: str | Path) -> list[Task]:
     return [task for task, _ in tasks.values()]
 
 
-def _one_value(text: str) -> bool:
-    """Whether ``text`` is one JSON value (a list in a file not named .json; a pretty-printed object
-    in a JSONL file)."""
-    try:
-        json.loads(text)
-    except (ValueError, RecursionError):
-        return False
-    return True
-
-
 def _read_text(path: Path) -> str:
     """A task file's text, UTF-8 with or without a byte-order mark, or a :class:`TaskFileError`
     naming the file and the problem (for bytes that are not UTF-8, their line)."""
@@ -186,10 +210,11 @@ def _read_text(path: Path) -> str:
         raise TaskFileError(f"{path}: no such task file") from None
     except OSError as err:
         raise TaskFileError(f"{path}: cannot be read: {err.strerror or err}") from None
+    data = data.removeprefix(codecs.BOM_UTF8)
     try:
-        return data.decode("utf-8-sig")
+        return data.decode("utf-8")
     except UnicodeDecodeError as err:
-        wide = " (it looks like UTF-16: save it as UTF-8)" if data[:2] in (b"\xff\xfe", b"\xfe\xff") else ""
+        wide = " (it looks like UTF-16: save it as UTF-8)" if data[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE) else ""
         line = data[:err.start].count(b"\n") + 1
         raise TaskFileError(f"{path}, line {line}: not UTF-8 (byte {data[err.start]:#04x}){wide}") from None
 
