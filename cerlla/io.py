@@ -178,6 +178,25 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def moved_with_run(settings: dict, keys: tuple[str, ...], run_dir: str | Path) -> dict:
+    """A run's recorded ``settings`` with each absolute path among ``keys`` that no longer exists
+    found where the run's move took it.  Runs record their files and their own directory
+    (``out``) absolute; a checkout moved or copied with its runs (``/a/proj`` to ``/b/proj``)
+    then finds ``/a/proj/mine.json`` at ``/b/proj/mine.json``, the same place relative to the run
+    now in ``run_dir``.  Paths that exist, relative ones, and ones not found there stay as recorded."""
+    recorded_run, here = settings.get("out"), os.path.abspath(run_dir)
+    if not isinstance(recorded_run, str) or not os.path.isabs(recorded_run) or os.path.normpath(recorded_run) == here:
+        return settings
+    moved = dict(settings)
+    for key in keys:
+        value = settings.get(key)
+        if isinstance(value, str) and os.path.isabs(value) and not os.path.exists(value):
+            candidate = os.path.normpath(os.path.join(here, os.path.relpath(value, recorded_run)))
+            if os.path.exists(candidate):
+                moved[key] = candidate
+    return moved
+
+
 def build_once(target: Path, build: Callable[[Path], None], marker: str) -> Path:
     """``target``, a folder that ``build(tmp)`` fills, built once however many processes ask
     at the same moment (trials that start together all need the same model cache).

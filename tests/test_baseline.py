@@ -1,6 +1,7 @@
 """The baseline agents: encoders, the BabyAI network, training end to end, resume."""
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -221,7 +222,8 @@ def test_a_run_on_listed_tasks_trains_and_evaluates_on_those_alone(tmp_path):
 def test_a_run_on_a_relative_task_file_records_it_absolute_and_is_read_from_any_directory(tmp_path, monkeypatch):
     """``--family mine.json`` is recorded as the file's absolute path, so ``baseline_agent`` loads the
     run from another directory with its own tasks; a checkpoint that recorded it relative (before
-    2026-12-25) still resumes from the directory it was started in."""
+    2026-12-25) still resumes from the directory it was started in; moved with its task file, the
+    run loads and resumes there."""
     import json
 
     from cerlla.agents import baseline_agent
@@ -247,6 +249,17 @@ def test_a_run_on_a_relative_task_file_records_it_absolute_and_is_read_from_any_
     monkeypatch.chdir(tmp_path / "elsewhere")
     agent = baseline_agent(tmp_path / "run")
     assert [t.instruction for t in agent.trainer.train_tasks] == [entry["instruction"] for entry in mine]
+    moved = tmp_path / "moved"                         # the run and its task file moved together
+    shutil.copytree(tmp_path / "run", moved / "run")
+    shutil.move(tmp_path / "mine.json", moved / "mine.json")
+    agent = baseline_agent(moved / "run")
+    assert [t.instruction for t in agent.trainer.train_tasks] == [entry["instruction"] for entry in mine]
+    monkeypatch.chdir(moved)
+    again = tiny("run", 384, resume=True)
+    again.family = "mine.json"
+    trainer = BaselineTrainer(again)
+    trainer.run(progress=lambda _: None)
+    assert trainer.counter["train"] == 384
 
 
 @pytest.mark.slow

@@ -30,7 +30,7 @@ from cerlla.domain.families import family_spec, family_tasks, split_tasks
 from cerlla.domain.tasks import Task
 from cerlla.env.render import FrameCodec
 from cerlla.env.vector import PickUpVectorEnv
-from cerlla.io import check_run_dir, read_safetensors
+from cerlla.io import check_run_dir, moved_with_run, read_safetensors
 from cerlla.plots import Line, plot_log
 from cerlla.steps import StepCounter
 from cerlla.training import OffPolicyTrainer
@@ -80,7 +80,7 @@ class BaselineTrainer(OffPolicyTrainer):
     env: PickUpVectorEnv
 
     def __init__(self, cfg: BaselineConfig):
-        self.cfg = replace(cfg, family=family_spec(cfg.family))       # a task file recorded absolute
+        self.cfg = replace(cfg, family=family_spec(cfg.family), out=str(Path(cfg.out).absolute()))   # recorded absolute
         self.out = Path(cfg.out)
         check_run_dir(self.out, self.run_files, cfg.resume, cfg.overwrite)  # before any work
         torch.manual_seed(cfg.seed)
@@ -188,7 +188,9 @@ class BaselineTrainer(OffPolicyTrainer):
         return text
 
     def as_recorded(self, saved: dict[str, Any]) -> dict[str, Any]:
-        """A task file recorded relative (before 2026-12-25) is read from here, as it was."""
+        """A task file recorded relative (before 2026-12-25) is read from here, as it was; one
+        recorded absolute is found where a move of the run took it."""
+        saved = moved_with_run(saved, ("family",), self.out)
         return {**saved, "family": family_spec(saved["family"])} if "family" in saved else saved
 
     # ------------------------------------------------------------ the run

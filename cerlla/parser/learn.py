@@ -63,7 +63,7 @@ from cerlla.config import use_bf16
 from cerlla.domain.expression import SYMBOLS, Expr, length, parse
 from cerlla.domain.families import split_tasks
 from cerlla.domain.tasks import Task
-from cerlla.io import check_run_dir, failpoint, file_digest, start_run_dir
+from cerlla.io import check_run_dir, failpoint, file_digest, moved_with_run, start_run_dir
 from cerlla.parser.evaluation import EVAL_SEED, evaluate_parser
 from cerlla.parser.goals import GoalLabels, destinations, disputed, own_episodes_needed
 from cerlla.parser.grounding import GroundedParser, named_symbols
@@ -72,6 +72,7 @@ from cerlla.parser.protocol import (
     CHALLENGERS,
     GOAL_CONFIRM,
     LEGACY_SETTINGS,
+    PATH_SETTINGS,
     RESUME_KEYS,
     STUCK_ATTEMPTS,
     LearnConfig,
@@ -129,7 +130,8 @@ class Learner:
         check_run_dir(self.out, RUN_FILES, cfg.resume, cfg.overwrite)   # every check before any file is touched
         state = read_state(self.out / STATE_FILE) if cfg.resume and (self.out / STATE_FILE).exists() else None
         if state is not None:                              # and before the model loads
-            saved = {**asdict(LearnConfig().effective()), **LEGACY_SETTINGS, **state["config"]}
+            saved = moved_with_run({**asdict(LearnConfig().effective()), **LEGACY_SETTINGS, **state["config"]},
+                                   PATH_SETTINGS, self.out)
             saved.update(absolute_paths(saved))
             differ = [k for k in RESUME_KEYS if saved.get(k) != getattr(self.cfg, k)]
             if differ:

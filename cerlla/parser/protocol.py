@@ -62,12 +62,18 @@ fewer of its episodes still replaces it).  On the held-out splits it doubles the
 20k steps (README, Held-out tasks)."""
 
 
+PATH_SETTINGS = ("family", "wvf", "start_from")
+"""The settings that name files (``family`` when a task file): recorded absolute, found again
+after a move (:func:`cerlla.io.moved_with_run`)."""
+
+
 def absolute_paths(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """The paths among a run's ``settings`` (``family`` when a task file, ``wvf``, ``start_from``)
-    as its ``state.json`` records them: absolute, so that ``cerlla parse --run`` and
-    ``--start-from`` find the same files from any directory.  A run that recorded them relative
-    (before 2026-12-25) reads them from the directory it is read from, as it did."""
-    paths: dict[str, Any] = {"family": family_spec(settings["family"])}
+    """The paths among a run's ``settings`` (:data:`PATH_SETTINGS` and the run's own ``out``) as
+    its ``state.json`` records them: absolute, so that ``cerlla parse --run`` and
+    ``--start-from`` find the same files from any directory, and a run moved with its checkout
+    finds them where they moved.  A run that recorded them relative (before 2026-12-25) reads
+    them from the directory it is read from, as it did."""
+    paths: dict[str, Any] = {"family": family_spec(settings["family"]), "out": str(Path(settings["out"]).absolute())}
     for key in ("wvf", "start_from"):
         if settings.get(key):
             paths[key] = str(Path(settings[key]).absolute())

@@ -11,9 +11,9 @@ from typing import Any
 from cerlla.config import check_values, use_bf16
 from cerlla.domain.expression import parse
 from cerlla.domain.tasks import Task
-from cerlla.io import CheckpointError, check_sidecar
+from cerlla.io import CheckpointError, check_sidecar, moved_with_run
 from cerlla.parser.parsers import FinetunedParser, InContextParser
-from cerlla.parser.protocol import LEGACY_SETTINGS, T0_PARSES, LearnConfig
+from cerlla.parser.protocol import LEGACY_SETTINGS, PATH_SETTINGS, T0_PARSES, LearnConfig
 from cerlla.parser.search import parse_or_none
 from cerlla.parser.store import ExampleStore
 from cerlla.plots import Line, plot_log
@@ -198,7 +198,7 @@ def run_config(run_dir: str | Path) -> LearnConfig:
     run = Path(run_dir)
     if not (run / STATE_FILE).exists():
         raise FileNotFoundError(f"{run} is not a learning run (no {STATE_FILE}); run `cerlla learn --out {run}`")
-    saved = {**LEGACY_SETTINGS, **read_state(run / STATE_FILE)["config"]}
+    saved = moved_with_run({**LEGACY_SETTINGS, **read_state(run / STATE_FILE)["config"]}, PATH_SETTINGS, run)
     return LearnConfig(**{f.name: saved[f.name] for f in fields(LearnConfig) if f.name in saved})
 
 
