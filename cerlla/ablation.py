@@ -65,13 +65,20 @@ class AblationConfig:
     resume: bool = arg(False, "resume unfinished runs, skip finished ones")
 
 
-def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
-    """Run every unfinished (variant, seed), then :func:`ablation_table`."""
+def variant_names(cfg: AblationConfig) -> list[str]:
+    """The variants ``--variants`` names (all of :func:`variant_flags` without it), or a
+    ValueError naming the unknown ones."""
     flags = variant_flags()
     names = [v.strip() for v in cfg.variants.split(",")] if cfg.variants else list(flags)
     unknown = sorted(set(names) - set(flags))
     if unknown:
         raise ValueError(f"unknown variants {', '.join(unknown)}: choose among {', '.join(flags)}")
+    return names
+
+
+def run_ablation(cfg: AblationConfig, progress=print) -> list[dict]:
+    """Run every unfinished (variant, seed), then :func:`ablation_table`."""
+    flags, names = variant_flags(), variant_names(cfg)
     seeds = trial_seeds(cfg.trials, cfg.seeds)
     check_backend(cfg.backend, cfg.address)
     out = Path(cfg.out)

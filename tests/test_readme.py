@@ -60,7 +60,7 @@ def readme_commands(text: str | None = None) -> list[list[str]]:
 def test_every_cerlla_command_the_readme_shows_is_one_the_command_line_takes():
     """Each parses and makes its command's config; an experiment's flags for its trials and an
     ablation's variants are checked as those commands check them before they start."""
-    from cerlla.ablation import variant_flags
+    from cerlla.ablation import variant_names
     from cerlla.cli import build_parser
     from cerlla.config import config_from_args
     from cerlla.experiments import extra_args
@@ -76,11 +76,14 @@ def test_every_cerlla_command_the_readme_shows_is_one_the_command_line_takes():
             config = config_from_args(args._config_cls, args)
         except (SystemExit, ValueError) as err:
             raise AssertionError(f"the README's `cerlla {shlex.join(argv)}` is refused: {err}") from None
-        if argv[0] == "ablation" and config.variants:
-            assert set(config.variants.split(",")) <= variant_flags().keys(), argv
-        if argv[0] == "experiment":
-            for agent in ("cerlla", "baseline"):
-                extra_args(config, agent)
+        try:
+            if argv[0] == "ablation":
+                variant_names(config)
+            if argv[0] == "experiment":
+                for agent in ("cerlla", "baseline"):
+                    extra_args(config, agent)
+        except ValueError as err:
+            raise AssertionError(f"the README's `cerlla {shlex.join(argv)}` would stop at its start: {err}") from None
 
 
 def test_the_agents_example_imports_what_it_uses():

@@ -144,15 +144,14 @@ def baseline_agent(run_dir: str | Path, loop_guard: bool = True) -> BaselineAgen
     import json
     from dataclasses import fields
 
-    from cerlla.baseline.train import STATE_FILE, BaselineConfig, BaselineTrainer
-    from cerlla.io import moved_with_run, read_safetensors
+    from cerlla.baseline.train import STATE_FILE, BaselineConfig, BaselineTrainer, recorded_config
+    from cerlla.io import read_safetensors
 
     run = Path(run_dir)
     if not (run / STATE_FILE).is_file():
         raise FileNotFoundError(f"{run} holds no baseline checkpoint ({STATE_FILE}); train one with "
                                 f"`cerlla train-baseline --out {run}`")
-    saved = moved_with_run(json.loads(read_safetensors(run / STATE_FILE, tensors=False)[1]["config"]),   # load(): tensors
-                           ("family",), run)
+    saved = recorded_config(json.loads(read_safetensors(run / STATE_FILE, tensors=False)[1]["config"]), run)  # load(): tensors
     known = {f.name for f in fields(BaselineConfig)}
     cfg = BaselineConfig(**{**{k: v for k, v in saved.items() if k in known}, "out": str(run), "resume": True,
                             "overwrite": False})

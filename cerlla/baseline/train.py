@@ -66,6 +66,14 @@ class TransitionReplay:
         return {k: v[index] for k, v in self.arrays.items()}
 
 
+def recorded_config(saved: dict[str, Any], run_dir: str | Path) -> dict[str, Any]:
+    """A baseline run's saved config with its task file where it is now: one recorded relative
+    (before 2026-12-25) read from here, as it was; one recorded absolute found where a move of
+    the run took it (:func:`cerlla.io.moved_with_run`)."""
+    saved = moved_with_run(saved, ("family",), run_dir)
+    return {**saved, "family": family_spec(saved["family"])} if "family" in saved else saved
+
+
 class BaselineTrainer(OffPolicyTrainer):
     """The baseline agent's training loop, state and checkpoints (exact resume)."""
 
@@ -188,10 +196,7 @@ class BaselineTrainer(OffPolicyTrainer):
         return text
 
     def as_recorded(self, saved: dict[str, Any]) -> dict[str, Any]:
-        """A task file recorded relative (before 2026-12-25) is read from here, as it was; one
-        recorded absolute is found where a move of the run took it."""
-        saved = moved_with_run(saved, ("family",), self.out)
-        return {**saved, "family": family_spec(saved["family"])} if "family" in saved else saved
+        return recorded_config(saved, self.out)
 
     # ------------------------------------------------------------ the run
 

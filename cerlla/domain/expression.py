@@ -94,6 +94,11 @@ def _tokenize(text: str) -> list[tuple[str, int]]:
     return tokens
 
 
+def _word_hint(tok: str) -> str:
+    """`` (write 'and' as &)`` where ``tok`` is an operator spelt as a word, else nothing."""
+    return f" ({WORD_OPERATORS[tok.lower()]})" if tok.lower() in WORD_OPERATORS else ""
+
+
 class _Parser:
     def __init__(self, text: str, operands: frozenset[str]):
         self.text, self.operands = text, operands
@@ -139,7 +144,7 @@ class _Parser:
             node = self.expression(depth + 1)
             close, cpos = self.take()
             if close.lower() in WORD_OPERATORS:
-                self.fail(f"unexpected {close!r} ({WORD_OPERATORS[close.lower()]})", cpos)
+                self.fail(f"unexpected {close!r}{_word_hint(close)}", cpos)
             if close and close != ")":
                 self.fail(f"unexpected {close!r}: an operator or the ')' of '(' at position {pos} was expected", cpos)
             if close != ")":
@@ -163,12 +168,11 @@ class _Parser:
         """What an operand may be here, with a hint where ``tok`` is a near miss."""
         names = [*(["Symbol_0..Symbol_8"] if set(SYMBOLS) <= self.operands else []),
                  *(a for a in ATTRIBUTES if a in self.operands)]
-        hint = ""
         if tok.lower() in WORD_OPERATORS:
-            hint = f"; {WORD_OPERATORS[tok.lower()]}"
-        elif tok.lower() in self.operands:
-            hint = f"; names are lower case: {tok.lower()!r}"
-        return f"expected {', '.join(names)}{hint}"
+            return f"expected {', '.join(names)}; {WORD_OPERATORS[tok.lower()]}"
+        if tok.lower() in self.operands:
+            return f"expected {', '.join(names)}; names are lower case: {tok.lower()!r}"
+        return f"expected {', '.join(names)}"
 
     def parse(self) -> Expr:
         node = self.expression(0)
@@ -176,8 +180,7 @@ class _Parser:
         if tok == ")":
             self.fail("unbalanced parenthesis: ')' closes nothing", pos)
         if tok:
-            hint = f" ({WORD_OPERATORS[tok.lower()]})" if tok.lower() in WORD_OPERATORS else ""
-            self.fail(f"unexpected {tok!r} after a complete expression{hint}", pos)
+            self.fail(f"unexpected {tok!r} after a complete expression{_word_hint(tok)}", pos)
         return node
 
 

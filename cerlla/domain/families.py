@@ -1,8 +1,8 @@
 """Task families: the paper's 162, the extended family, or a file a user brings.
 
 A task file is JSON (a list of objects: a ``.json`` file, or any file whose
-text begins with ``[``) or JSONL (one object a line), in UTF-8 (a byte-order
-mark is allowed).  Each entry is ``{"instruction": str, "goals": [[colour, type], ...]}`` or
+first line opens a list that goes on past it) or JSONL (one object a line), in
+UTF-8 (a byte-order mark is allowed).  Each entry is ``{"instruction": str, "goals": [[colour, type], ...]}`` or
 ``{"instruction": str, "expression": str}`` (over attribute names, e.g.
 ``"~yellow & box"``), or both when they agree.  Every bad entry raises a
 :class:`TaskFileError` that names the file, the line (JSONL) or entry number
@@ -145,8 +145,8 @@ def _entries(text: str, path: Path) -> list[tuple[str, object]]:
     lines = text.split("\n")                                   # not splitlines: U+2028 may be in a string
     jsonl = [(f"{path}, line {number}", line, number) for number, line in enumerate(lines, start=1) if line.strip()]
     if path.suffix.lower() == ".json":
-        data = _decode(text, path)
-    elif jsonl and _opens_a_value(jsonl[0][1]):
+        return _list_entries(_decode(text, path), path)
+    if jsonl and _opens_a_value(jsonl[0][1]):
         try:
             data = json.loads(text, object_pairs_hook=_object_of_pairs)
         except json.JSONDecodeError as whole:
@@ -156,15 +156,18 @@ def _entries(text: str, path: Path) -> list[tuple[str, object]]:
                 raise TaskFileError(f"{err}; read as one JSON value over several lines, the file breaks at line "
                                     f"{whole.lineno}: {whole.msg}") from None
             raise
-        except (ValueError, RecursionError):
-            data = None
-        if isinstance(data, dict):
-            raise TaskFileError(f"{path}: holds one JSON object over several lines; JSONL holds one whole "
-                                "object a line (or give a list of objects in a .json file)")
-    else:
-        data = None
-    if data is None and path.suffix.lower() != ".json":
-        return [(where, _decode(line, path, number)) for where, line, number in jsonl]
+        except (ValueError, RecursionError):                   # read line by line below, each named
+            pass
+        else:
+            if isinstance(data, dict):
+                raise TaskFileError(f"{path}: holds one JSON object over several lines; JSONL holds one whole "
+                                    "object a line (or give a list of objects in a .json file)")
+            return _list_entries(data, path)
+    return [(where, _decode(line, path, number)) for where, line, number in jsonl]
+
+
+def _list_entries(data, path: Path) -> list[tuple[str, object]]:
+    """``(where, entry)`` of each entry of a task file that is one JSON list."""
     if not isinstance(data, list):
         raise TaskFileError(f"{path}: a .json task file holds a list of tasks, got {type(data).__name__}")
     return [(f"{path}, entry {n}", entry) for n, entry in enumerate(data, start=1)]

@@ -74,8 +74,8 @@ def absolute_paths(settings: Mapping[str, Any]) -> dict[str, Any]:
     finds them where they moved.  A run that recorded them relative (before 2026-12-25) reads
     them from the directory it is read from, as it did."""
     paths: dict[str, Any] = {"family": family_spec(settings["family"]), "out": str(Path(settings["out"]).absolute())}
-    for key in ("wvf", "start_from"):
-        if settings.get(key):
+    for key in PATH_SETTINGS:
+        if key != "family" and settings.get(key):
             paths[key] = str(Path(settings[key]).absolute())
     return paths
 
