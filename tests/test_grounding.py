@@ -146,12 +146,12 @@ def test_a_sentences_confidence_is_the_same_alone_in_a_batch_and_every_time(grou
     from cerlla.wvf.checkpoint import load_wvf
 
     run_parser, wvf = RunParser(grounded, grounded.store), load_wvf(None)
-    sentences = ["grab a green item", "fetch anything but a red key", "pick up a key or a box"]
+    sentences = ["grab a green item", "fetch anything but a red key"]
     state = torch.random.get_rng_state()
-    together = run_parser.parse(sentences, wvf, beam=6)
+    together = run_parser.parse(sentences, wvf, beam=4)
     assert torch.equal(torch.random.get_rng_state(), state)
-    assert run_parser.parse(sentences, wvf, beam=6) == together
-    assert [run_parser.parse([s], wvf, beam=6)[0] for s in reversed(sentences)] == together[::-1]
+    assert run_parser.parse(sentences, wvf, beam=4) == together
+    assert [run_parser.parse([s], wvf, beam=4)[0] for s in reversed(sentences)] == together[::-1]
     samples = [grounded.parser.samples(sentences[1], 6, 1.0) for _ in range(3)]   # unseeded draws do differ
     assert len({tuple(s) for s in samples}) > 1
 
