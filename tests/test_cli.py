@@ -195,8 +195,8 @@ def test_a_run_started_with_relative_paths_is_read_from_any_directory(tmp_path, 
     shutil.copytree(where, moved, symlinks=True)
     (where / "wvf").unlink()                           # what the run recorded is gone from where it was
     (where / "mine.json").unlink()
-    assert (run_config(moved / "runs" / "run").family, run_config(moved / "runs" / "run").wvf) == (
-        str(moved / "mine.json"), str(moved / "wvf"))
+    found = run_config(moved / "runs" / "run")
+    assert (found.family, found.wvf) == (str(moved / "mine.json"), str(moved / "wvf"))
     rows = json.loads(cerlla("parse", "--examples", "--run", str(moved / "runs" / "run"), "--json",
                              cwd=elsewhere).stdout)
     assert [(r["instruction"], r["relation"]) for r in rows] == [("fetch a crimson key", "exact")]
@@ -205,16 +205,17 @@ def test_a_run_started_with_relative_paths_is_read_from_any_directory(tmp_path, 
 def test_a_path_a_run_recorded_is_found_where_a_move_of_the_run_took_it(tmp_path):
     """Only a recorded path that is gone moves, and only to a place that exists; relative
     records and runs that did not move stay as they are."""
+    from cerlla.parser.protocol import PATH_SETTINGS
+
     (tmp_path / "b" / "runs" / "r").mkdir(parents=True)
     (tmp_path / "b" / "mine.json").write_text("[]")
     (tmp_path / "kept.json").write_text("[]")
     a, b = tmp_path / "a", tmp_path / "b"
     saved = {"out": str(a / "runs" / "r"), "family": str(a / "mine.json"), "wvf": str(a / "gone"),
              "start_from": str(tmp_path / "kept.json"), "seed": 3}
-    keys = ("family", "wvf", "start_from")
-    assert moved_with_run(saved, keys, b / "runs" / "r") == {**saved, "family": str(b / "mine.json")}
-    assert moved_with_run(saved, keys, a / "runs" / "r") == saved
-    assert moved_with_run({**saved, "out": "runs/r"}, keys, b / "runs" / "r") == {**saved, "out": "runs/r"}
+    assert moved_with_run(saved, PATH_SETTINGS, b / "runs" / "r") == {**saved, "family": str(b / "mine.json")}
+    assert moved_with_run(saved, PATH_SETTINGS, a / "runs" / "r") == saved
+    assert moved_with_run({**saved, "out": "runs/r"}, PATH_SETTINGS, b / "runs" / "r") == {**saved, "out": "runs/r"}
 
 
 @pytest.mark.slow

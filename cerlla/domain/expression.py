@@ -168,11 +168,12 @@ class _Parser:
         """What an operand may be here, with a hint where ``tok`` is a near miss."""
         names = [*(["Symbol_0..Symbol_8"] if set(SYMBOLS) <= self.operands else []),
                  *(a for a in ATTRIBUTES if a in self.operands)]
+        expected = f"expected {', '.join(names)}"
         if tok.lower() in WORD_OPERATORS:
-            return f"expected {', '.join(names)}; {WORD_OPERATORS[tok.lower()]}"
+            return f"{expected}; {WORD_OPERATORS[tok.lower()]}"
         if tok.lower() in self.operands:
-            return f"expected {', '.join(names)}; names are lower case: {tok.lower()!r}"
-        return f"expected {', '.join(names)}"
+            return f"{expected}; names are lower case: {tok.lower()!r}"
+        return expected
 
     def parse(self) -> Expr:
         node = self.expression(0)
