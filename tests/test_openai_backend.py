@@ -1,7 +1,7 @@
 """The ``openai:MODEL`` backend against real servers on 127.0.0.1.
 
-- llama-cpp-python's OpenAI-compatible server with the same SmolLM2 GGUF the
-  local backend uses, started and stopped by the module fixture;
+- llama.cpp's OpenAI-compatible server (the C++ one, from xllamacpp's prebuilt wheel) with the
+  same SmolLM2 GGUF the local backend uses, started and stopped by the module fixture;
 - a small ``http.server`` that fails with 503 a set number of times before
   answering, for the retry and back-off path.
 """
@@ -33,16 +33,30 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+LLAMA_SERVER = """
+import os, sys, time
+import xllamacpp
+params = xllamacpp.CommonParams()
+params.model.path, params.model_alias, params.port = sys.argv[1], {sys.argv[2]}, int(sys.argv[3])
+params.n_ctx = 2048
+params.cpuparams.n_threads = params.cpuparams_batch.n_threads = len(os.sched_getaffinity(0))
+server = xllamacpp.Server(params)
+print("listening on", server.listening_address, flush=True)
+while True:
+    time.sleep(60)
+"""
+"""llama.cpp's own C++ server (xllamacpp's prebuilt wheel) on 127.0.0.1: argv GGUF, alias, port;
+it serves until the process is stopped."""
+
+
 @pytest.fixture(scope="module")
 def llama_server(tmp_path_factory):
     """``http://127.0.0.1:PORT/v1`` of a llama.cpp server, up until the module's tests end
     (its log goes to a file: a pipe nobody reads would fill and stall it)."""
     port = free_port()
     log = (tmp_path_factory.mktemp("llama") / "server.log").open("w")
-    server = subprocess.Popen(
-        [sys.executable, "-m", "llama_cpp.server", "--model", str(smollm2_gguf()), "--model_alias", MODEL_ALIAS,
-         "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "2048", "--n_threads", "2"],
-        stdout=log, stderr=subprocess.STDOUT)
+    server = subprocess.Popen([sys.executable, "-c", LLAMA_SERVER, str(smollm2_gguf()), MODEL_ALIAS, str(port)],
+                              stdout=log, stderr=subprocess.STDOUT)
     base_url = f"http://127.0.0.1:{port}/v1"
     deadline = time.monotonic() + 120
     while True:
@@ -51,10 +65,10 @@ def llama_server(tmp_path_factory):
             break
         except OSError:
             if server.poll() is not None:
-                pytest.fail(f"llama_cpp.server exited: {Path(log.name).read_text()[-2000:]}")
+                pytest.fail(f"the llama.cpp server exited: {Path(log.name).read_text()[-2000:]}")
             if time.monotonic() > deadline:
                 server.kill()
-                pytest.fail("llama_cpp.server did not answer within 120 s")
+                pytest.fail("the llama.cpp server did not answer within 120 s")
             time.sleep(0.5)
     yield base_url
     server.terminate()
