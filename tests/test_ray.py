@@ -22,9 +22,9 @@ from tests.crash import PYTHON, TRAIN_STATE, durable, resumed_at, same_state
 
 RAY = str(Path(sys.executable).parent / "ray")
 TRIALS = 4
-EXPERIMENT = ["experiment", "simultaneous", "--agents", "baseline", "--trials", str(TRIALS), "--baseline-steps", "1024",
-              "--eval-every", "512", "--eval-episodes", "1", "--baseline-channels", "8", "--jobs", "2"]
-"""Four small baseline trials, two at a time, a checkpoint every 512 steps (two each)."""
+EXPERIMENT = ["experiment", "simultaneous", "--agents", "baseline", "--trials", str(TRIALS), "--baseline-steps", "512",
+              "--eval-every", "256", "--eval-episodes", "1", "--baseline-channels", "8", "--jobs", "2"]
+"""Four small baseline trials, two at a time, a checkpoint every 256 steps (two each)."""
 
 
 def wait_for_nodes(address: str, nodes: int, env: dict, timeout_s: float = 120) -> None:
